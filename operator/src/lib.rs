@@ -1,0 +1,1 @@
+//! teleop-operator: the operator-PC agent.
