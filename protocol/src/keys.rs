@@ -1,0 +1,273 @@
+//! Key-expression builders for every key of DESIGN §4, plus the wildcard subscriptions.
+//!
+//! Keys are built only from validated ids, so no caller can produce a key that escapes its cell.
+
+use crate::ids::{CellId, OperatorId, check_id};
+
+/// Top-level prefix of every Teleop key.
+pub const ROOT: &str = "teleop";
+
+/// The key expressions of one robot cell.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    cell: CellId,
+    prefix: String,
+}
+
+impl Keys {
+    /// Keys of cell `cell`.
+    pub fn new(cell: &CellId) -> Self {
+        Self {
+            cell: cell.clone(),
+            prefix: format!("{ROOT}/{}", cell.as_str()),
+        }
+    }
+
+    /// The cell these keys belong to.
+    pub fn cell(&self) -> &CellId {
+        &self.cell
+    }
+
+    fn site(&self, leaf: &str) -> String {
+        format!("{}/site/{leaf}", self.prefix)
+    }
+
+    /// `teleop/{cell}/operator/{op}/cmd`: `DeltaCommand`, operator → site.
+    pub fn cmd(&self, op: &OperatorId) -> String {
+        format!("{}/operator/{}/cmd", self.prefix, op.as_str())
+    }
+    /// `teleop/{cell}/operator/*/cmd`: the site's subscription to every operator's commands.
+    pub fn cmd_all(&self) -> String {
+        format!("{}/operator/*/cmd", self.prefix)
+    }
+    /// `teleop/{cell}/operator/{op}/clock`: the operator's clock queryable.
+    pub fn clock(&self, op: &OperatorId) -> String {
+        format!("{}/operator/{}/clock", self.prefix, op.as_str())
+    }
+    /// `teleop/{cell}/estop`: `EStop`, anyone → site.
+    pub fn estop(&self) -> String {
+        format!("{}/estop", self.prefix)
+    }
+    /// `teleop/{cell}/site/joint_states`.
+    pub fn joint_states(&self) -> String {
+        self.site("joint_states")
+    }
+    /// `teleop/{cell}/site/ee_pose`.
+    pub fn ee_pose(&self) -> String {
+        self.site("ee_pose")
+    }
+    /// `teleop/{cell}/site/wrench`.
+    pub fn wrench(&self) -> String {
+        self.site("wrench")
+    }
+    /// `teleop/{cell}/site/status`.
+    pub fn status(&self) -> String {
+        self.site("status")
+    }
+    /// `teleop/{cell}/site/events`.
+    pub fn events(&self) -> String {
+        self.site("events")
+    }
+    /// `teleop/{cell}/site/lease`: the lease queryable.
+    pub fn lease(&self) -> String {
+        self.site("lease")
+    }
+    /// Selector for a lease query: `teleop/{cell}/site/lease?op=ID;action=ACTION`.
+    pub fn lease_selector(&self, op: &OperatorId, action: LeaseAction) -> String {
+        format!(
+            "{}?op={};action={}",
+            self.lease(),
+            op.as_str(),
+            action.as_str()
+        )
+    }
+    /// `teleop/{cell}/site/config`: the effective-configuration queryable.
+    pub fn config(&self) -> String {
+        self.site("config")
+    }
+    /// `teleop/{cell}/site/robot_description`: the URDF queryable.
+    pub fn robot_description(&self) -> String {
+        self.site("robot_description")
+    }
+    /// Liveliness token `teleop/{cell}/alive/site`.
+    pub fn alive_site(&self) -> String {
+        format!("{}/alive/site", self.prefix)
+    }
+    /// Liveliness token `teleop/{cell}/alive/operator/{op}`.
+    pub fn alive_operator(&self, op: &OperatorId) -> String {
+        format!("{}/alive/operator/{}", self.prefix, op.as_str())
+    }
+    /// `teleop/{cell}/alive/operator/*`: every operator's liveliness token.
+    pub fn alive_operator_all(&self) -> String {
+        format!("{}/alive/operator/*", self.prefix)
+    }
+    /// `teleop/{cell}/site/*`: everything the site publishes.
+    pub fn site_all(&self) -> String {
+        self.site("*")
+    }
+    /// `teleop/{cell}/**`: everything of this cell.
+    pub fn all(&self) -> String {
+        format!("{}/**", self.prefix)
+    }
+
+    /// The operator id in a `…/operator/{op}/cmd` (or `…/clock`) key, or in an
+    /// `…/alive/operator/{op}` token; `None` if the key is not of this cell or the id is invalid.
+    pub fn operator_of(&self, key: &str) -> Option<OperatorId> {
+        let rest = key.strip_prefix(&self.prefix)?.strip_prefix('/')?;
+        let id = if let Some(r) = rest.strip_prefix("operator/") {
+            let (id, leaf) = r.split_once('/')?;
+            if leaf != "cmd" && leaf != "clock" {
+                return None;
+            }
+            id
+        } else {
+            rest.strip_prefix("alive/operator/")?
+        };
+        check_id(id).ok()?;
+        OperatorId::new(id).ok()
+    }
+}
+
+/// What a lease query asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LeaseAction {
+    /// Take the lease if it is free (or already ours).
+    Acquire,
+    /// Extend a lease we hold.
+    Renew,
+    /// Give the lease back.
+    Release,
+}
+
+impl LeaseAction {
+    /// The selector spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Acquire => "acquire",
+            Self::Renew => "renew",
+            Self::Release => "release",
+        }
+    }
+}
+
+/// Why lease-query parameters are unusable.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LeaseParamsError {
+    /// `op=` is missing.
+    #[error("lease query lacks op=ID")]
+    MissingOp,
+    /// `action=` is missing.
+    #[error("lease query lacks action=acquire|renew|release")]
+    MissingAction,
+    /// The operator id is invalid.
+    #[error("lease query op is invalid: {0}")]
+    BadOp(#[from] crate::ids::IdError),
+    /// The action is not one of the three.
+    #[error("lease action {0:?} is not one of acquire, renew, release")]
+    BadAction(String),
+}
+
+/// Parses Zenoh selector parameters `op=ID;action=ACTION` (`;`-separated, `&` also accepted).
+pub fn parse_lease_params(params: &str) -> Result<(OperatorId, LeaseAction), LeaseParamsError> {
+    let mut op = None;
+    let mut action = None;
+    for pair in params.split([';', '&']).filter(|p| !p.is_empty()) {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        match k {
+            "op" => op = Some(v),
+            "action" => action = Some(v),
+            _ => {}
+        }
+    }
+    let op = OperatorId::new(op.ok_or(LeaseParamsError::MissingOp)?)?;
+    let action = match action.ok_or(LeaseParamsError::MissingAction)? {
+        "acquire" => LeaseAction::Acquire,
+        "renew" => LeaseAction::Renew,
+        "release" => LeaseAction::Release,
+        other => return Err(LeaseParamsError::BadAction(other.to_owned())),
+    };
+    Ok((op, action))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn keys() -> Keys {
+        Keys::new(&CellId::new("cell1").unwrap())
+    }
+
+    #[test]
+    fn every_key_of_design_section_4() {
+        let k = keys();
+        let op = OperatorId::new("alice").unwrap();
+        assert_eq!(k.cmd(&op), "teleop/cell1/operator/alice/cmd");
+        assert_eq!(k.cmd_all(), "teleop/cell1/operator/*/cmd");
+        assert_eq!(k.estop(), "teleop/cell1/estop");
+        assert_eq!(k.joint_states(), "teleop/cell1/site/joint_states");
+        assert_eq!(k.ee_pose(), "teleop/cell1/site/ee_pose");
+        assert_eq!(k.wrench(), "teleop/cell1/site/wrench");
+        assert_eq!(k.status(), "teleop/cell1/site/status");
+        assert_eq!(k.events(), "teleop/cell1/site/events");
+        assert_eq!(k.lease(), "teleop/cell1/site/lease");
+        assert_eq!(
+            k.lease_selector(&op, LeaseAction::Renew),
+            "teleop/cell1/site/lease?op=alice;action=renew"
+        );
+        assert_eq!(k.config(), "teleop/cell1/site/config");
+        assert_eq!(k.robot_description(), "teleop/cell1/site/robot_description");
+        assert_eq!(k.clock(&op), "teleop/cell1/operator/alice/clock");
+        assert_eq!(k.alive_site(), "teleop/cell1/alive/site");
+        assert_eq!(k.alive_operator(&op), "teleop/cell1/alive/operator/alice");
+        assert_eq!(k.alive_operator_all(), "teleop/cell1/alive/operator/*");
+        assert_eq!(k.all(), "teleop/cell1/**");
+    }
+
+    #[test]
+    fn operator_of_parses_only_this_cell() {
+        let k = keys();
+        assert_eq!(
+            k.operator_of("teleop/cell1/operator/bob/cmd")
+                .unwrap()
+                .as_str(),
+            "bob"
+        );
+        assert_eq!(
+            k.operator_of("teleop/cell1/alive/operator/bob")
+                .unwrap()
+                .as_str(),
+            "bob"
+        );
+        assert!(k.operator_of("teleop/cell2/operator/bob/cmd").is_none());
+        assert!(k.operator_of("teleop/cell1/operator/bob/other").is_none());
+        assert!(k.operator_of("teleop/cell1/operator/b@b/cmd").is_none());
+        assert!(k.operator_of("teleop/cell10/operator/bob/cmd").is_none());
+    }
+
+    #[test]
+    fn lease_params() {
+        let (op, a) = parse_lease_params("op=alice;action=acquire").unwrap();
+        assert_eq!((op.as_str(), a), ("alice", LeaseAction::Acquire));
+        assert_eq!(
+            parse_lease_params("action=release&op=x").unwrap().1,
+            LeaseAction::Release
+        );
+        assert_eq!(
+            parse_lease_params("action=renew"),
+            Err(LeaseParamsError::MissingOp)
+        );
+        assert_eq!(
+            parse_lease_params("op=a"),
+            Err(LeaseParamsError::MissingAction)
+        );
+        assert!(matches!(
+            parse_lease_params("op=a;action=steal"),
+            Err(LeaseParamsError::BadAction(_))
+        ));
+        assert!(matches!(
+            parse_lease_params("op=a/b;action=renew"),
+            Err(LeaseParamsError::BadOp(_))
+        ));
+    }
+}

@@ -1,0 +1,136 @@
+//! Golden JSON from DESIGN §5: outside tools rely on these exact field names.
+
+use teleop_protocol::messages::*;
+use teleop_protocol::{decode, decode_valid, encode};
+
+fn keys_of(v: &serde_json::Value) -> Vec<String> {
+    let mut k: Vec<_> = v.as_object().unwrap().keys().cloned().collect();
+    k.sort();
+    k
+}
+
+fn sorted(xs: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = xs.iter().map(|s| s.to_string()).collect();
+    v.sort();
+    v
+}
+
+/// Decodes `golden` as `T`, re-encodes it and checks that the top-level field names survive.
+fn round_trip<T: serde::de::DeserializeOwned + serde::Serialize + PartialEq + std::fmt::Debug>(
+    golden: &str,
+) -> T {
+    let msg: T = decode(golden.as_bytes()).expect("golden decodes");
+    let back = encode(&msg).unwrap();
+    let again: T = decode(&back).unwrap();
+    assert_eq!(msg, again);
+    let g: serde_json::Value = serde_json::from_str(golden).unwrap();
+    let b: serde_json::Value = serde_json::from_slice(&back).unwrap();
+    assert_eq!(keys_of(&g), keys_of(&b), "field names of {golden}");
+    msg
+}
+
+#[test]
+fn delta_command() {
+    let c: DeltaCommand = round_trip(
+        r#"{"op":"alice","seq":42,"t_ns":1765530000123456789,"epoch":3,"engaged":true,
+            "delta":{"p":[0.010,0.0,0.0],"r":[0.0,0.0,0.05]},"gripper":0.0}"#,
+    );
+    assert_eq!(c.seq, 42);
+    assert_eq!(c.t_ns, 1_765_530_000_123_456_789);
+    assert_eq!(c.delta.r[2], 0.05);
+    assert_eq!(c.gripper, Some(0.0));
+    // gripper is optional; unknown fields are tolerated.
+    let c = decode_valid::<DeltaCommand>(
+        br#"{"op":"bob","seq":1,"t_ns":1,"epoch":0,"engaged":false,
+             "delta":{"p":[0,0,0],"r":[0,0,0]},"future_field":{"x":1}}"#,
+    )
+    .unwrap();
+    assert_eq!(c.gripper, None);
+}
+
+#[test]
+fn joint_state() {
+    let j: JointState = round_trip(
+        r#"{"t_ns":1,"seq":2,"name":["j1","j2","j3","j4","j5","j6"],
+            "position":[0,0.1,1.5,0,1.5,0],"velocity":[0,0,0,0,0,0]}"#,
+    );
+    assert_eq!(j.name[5], "j6");
+}
+
+#[test]
+fn wrench() {
+    let w: Wrench =
+        round_trip(r#"{"t_ns":1,"frame":"tool","force":[1,2,3],"torque":[0.1,0.2,0.3]}"#);
+    assert_eq!(w.force[2], 3.0);
+}
+
+#[test]
+fn ee_pose_with_and_without_nulls() {
+    let e: EePose = round_trip(
+        r#"{"t_ns":1,"frame":"base","measured":{"p":[0.5,0,0.8],"q":[0,1,0,0]},
+            "target":null,"commanded":{"p":[0.5,0,0.8],"q":[0,1,0,0]}}"#,
+    );
+    assert!(e.target.is_none());
+    let v: serde_json::Value = serde_json::from_slice(&encode(&e).unwrap()).unwrap();
+    assert!(
+        v["target"].is_null(),
+        "null fields are written, not omitted"
+    );
+}
+
+#[test]
+fn site_status() {
+    let s: SiteStatus = round_trip(
+        r#"{"t_ns":1,"state":"holding","filter":"smooth",
+            "lease":{"holder":"alice","expires_ns":99},"fault":null,
+            "latency_ms":{"last":1.0,"p50":0.8,"p99":2.5},"speed_scale":1.0,
+            "controller":{"kind":"sim","cycle_ms":3.5,"connected":true},
+            "counters":{"accepted":1,"stale":2,"invalid":3,"unauthorized":4,"duplicate":5,
+                        "watchdog_holds":6,"missed_replies":7,"faults":8},
+            "clock_synced":true}"#,
+    );
+    assert_eq!(s.state, SiteState::Holding);
+    assert_eq!(s.filter, FilterKind::Smooth);
+    assert_eq!(s.counters.faults, 8);
+    let v: serde_json::Value = serde_json::from_slice(&encode(&s).unwrap()).unwrap();
+    assert_eq!(
+        keys_of(&v["counters"]),
+        sorted(&[
+            "accepted",
+            "stale",
+            "invalid",
+            "unauthorized",
+            "duplicate",
+            "watchdog_holds",
+            "missed_replies",
+            "faults"
+        ])
+    );
+    for st in ["idle", "engaged", "holding", "stopped", "fault", "estop"] {
+        let j = format!("\"{st}\"");
+        let parsed: SiteState = serde_json::from_str(&j).unwrap();
+        assert_eq!(parsed.as_str(), st);
+    }
+}
+
+#[test]
+fn estop_and_lease_reply() {
+    let e: EStop = round_trip(r#"{"source":"alice","reason":"hand slipped","t_ns":5}"#);
+    assert_eq!(e.source, "alice");
+    let l: LeaseReply =
+        round_trip(r#"{"granted":true,"holder":"alice","expires_ns":7,"reason":null}"#);
+    assert!(l.granted);
+    let l: LeaseReply =
+        round_trip(r#"{"granted":false,"holder":"bob","expires_ns":7,"reason":"held by bob"}"#);
+    assert_eq!(l.reason.as_deref(), Some("held by bob"));
+}
+
+#[test]
+fn site_event_and_clock() {
+    let e: SiteEvent = round_trip(
+        r#"{"t_ns":1,"kind":"watchdog","code":"command_timeout","message":"no command for 100 ms","state":"holding"}"#,
+    );
+    assert_eq!(e.kind, EventKind::Watchdog);
+    let c: ClockReply = round_trip(r#"{"t_ns":123}"#);
+    assert_eq!(c.t_ns, 123);
+}
