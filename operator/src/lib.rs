@@ -1,1 +1,13 @@
 //! teleop-operator: the operator-PC agent.
+//!
+//! - [`rosbridge`]: rosbridge v2 WebSocket server for the Unity ROS# client (and roslibpy).
+//! - [`input`]: clutch, axis map, re-centre, scaling → `DeltaCommand`.
+//! - [`link`]: the Zenoh side: liveliness, lease, clock queryable, e-stop, feedback forwarding.
+//! - [`tasks`]: synthetic operator for the paper's 8 tasks (seeded, human-like).
+//! - [`replay`]: recording and replay of raw VR input.
+
+pub mod input;
+pub mod link;
+pub mod replay;
+pub mod rosbridge;
+pub mod tasks;
