@@ -1,0 +1,1 @@
+//! Tests of the kinematics module (see each test's doc for what it checks).
