@@ -15,11 +15,11 @@
     - position limits (rad): +-4.18879, +-2.58309, +-2.61799, +-3.49066, +-2.0944, +-3.49066;
     - velocity limits (rad/s): 2.16421, 2.16421, 2.16421, 3.4383, 6.21337, 6.28318;
     - acceleration limits (rad/s^2, MoveIt joint_limits, stored in the URDF 1.2
-      "acceleration" attribute): 6, 6, 6, 9, 18, 18;
+      "acceleration" attribute, hence version="1.2"): 6, 6, 6, 9, 18, 18;
     - effort is a placeholder (1), as in the source;
     - flange at zero pose: z = 0.254 + 0.410 + 0.500 + 0.125 = 1.289 m; default TCP = flange.
 -->
-<robot name="rv5as">
+<robot name="rv5as" version="1.2">
   <link name="base"/>
   <link name="shoulder"/>
   <link name="upper_arm"/>

@@ -147,7 +147,7 @@ impl Chain {
 
     /// Replaces each joint by its `±2πk` equivalent inside the limits that is nearest to
     /// `near`; joints with no equivalent inside are left as the value nearest to `near`.
-    fn wrap_into_limits(&self, q: &Joints, near: &Joints, margin: f64) -> Joints {
+    pub(super) fn wrap_into_limits(&self, q: &Joints, near: &Joints, margin: f64) -> Joints {
         let mut out = *q;
         for i in 0..DOF {
             let (lo, hi) = self.lo_hi(i, margin);
@@ -228,7 +228,7 @@ impl Chain {
     /// `q1 = atan2(y, x)` (+π for `r < 0`), `cos q3 = (r² + h² − a2² − d4²)/(2·a2·d4)`,
     /// `q2 = atan2(r, h) − atan2(d4 sin q3, a2 + d4 cos q3)`; then
     /// `Rz(q4)·Ry(q5)·Rz(q6) = (Rz(q1)·Ry(q2+q3))ᵀ·R_f` (ZYZ Euler angles).
-    fn analytic_candidates(
+    pub(super) fn analytic_candidates(
         w: &SphericalWrist,
         flange: &Isometry3<f64>,
         seed: &Joints,
