@@ -42,9 +42,9 @@ impl Chain {
     #[inline]
     pub fn fk_flange(&self, q: &Joints) -> Isometry3<f64> {
         let mut t = Isometry3::identity();
-        for i in 0..DOF {
-            t *= self.origins[i];
-            t.rotation *= UnitQuaternion::from_axis_angle(&self.axes[i], q[i]);
+        for ((origin, axis), &qi) in self.origins.iter().zip(&self.axes).zip(q) {
+            t *= *origin;
+            t.rotation *= UnitQuaternion::from_axis_angle(axis, qi);
         }
         t * self.tip
     }

@@ -9,6 +9,9 @@ use thiserror::Error;
 use super::fk::{DampingLaw, dls_solve, manipulability};
 use super::{Chain, DOF, Joints, SphericalWrist};
 
+/// Error norm (mixed m / rad) above which the IK uses the full damping law.
+const IK_DAMPING_ERROR_REF: f64 = 0.01;
+
 /// How [`Chain::ik`] treats joint limits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LimitPolicy {
@@ -203,7 +206,12 @@ impl Chain {
                 best.converged = true;
                 return best;
             }
-            let lambda = o.damping.lambda(manipulability(&j));
+            // Error-scaled damping: λ²_eff = λ²(w)·min(1, ‖e‖/E_REF). Far from the target this
+            // is the full adaptive damping (robust near singularities); close to it the step
+            // becomes the plain Gauss–Newton step, so convergence stays quadratic even where
+            // w < w₀ (small errors give small steps anyway, and `max_step_rad` caps the rest).
+            let scale_e = (e.norm() / IK_DAMPING_ERROR_REF).min(1.0);
+            let lambda = o.damping.lambda(manipulability(&j)) * scale_e.sqrt();
             let dq = dls_solve(&j, &e, lambda);
             let step = dq.amax();
             let scale = if step > o.max_step_rad {
@@ -382,37 +390,37 @@ impl Chain {
             return Ok(q);
         }
 
-        if opts.analytic_fallback {
-            if let Some(w) = &self.wrist {
-                let flange = target * self.tool.inverse();
-                let mut cands = [[0.0; DOF]; 8];
-                let n = Self::analytic_candidates(w, &flange, seed, &mut cands);
-                // Map into limits near the seed, then sort by distance to the seed.
-                let mut dist = [f64::INFINITY; 8];
-                for k in 0..n {
-                    cands[k] = self.wrap_into_limits(&cands[k], seed, margin);
-                    dist[k] = cands[k]
-                        .iter()
-                        .zip(seed.iter())
-                        .map(|(a, b)| (a - b) * (a - b))
-                        .sum();
+        if opts.analytic_fallback
+            && let Some(w) = &self.wrist
+        {
+            let flange = target * self.tool.inverse();
+            let mut cands = [[0.0; DOF]; 8];
+            let n = Self::analytic_candidates(w, &flange, seed, &mut cands);
+            // Map into limits near the seed, then sort by distance to the seed.
+            let mut dist = [f64::INFINITY; 8];
+            for k in 0..n {
+                cands[k] = self.wrap_into_limits(&cands[k], seed, margin);
+                dist[k] = cands[k]
+                    .iter()
+                    .zip(seed.iter())
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+            }
+            for a in 1..n {
+                let mut b = a;
+                while b > 0 && dist[b] < dist[b - 1] {
+                    dist.swap(b, b - 1);
+                    cands.swap(b, b - 1);
+                    b -= 1;
                 }
-                for a in 1..n {
-                    let mut b = a;
-                    while b > 0 && dist[b] < dist[b - 1] {
-                        dist.swap(b, b - 1);
-                        cands.swap(b, b - 1);
-                        b -= 1;
-                    }
+            }
+            for cand in cands.iter().take(n) {
+                if let Some(e) = self.limit_violation(cand, margin) {
+                    limit_err.get_or_insert(e);
+                    continue;
                 }
-                for cand in cands.iter().take(n) {
-                    if let Some(e) = self.limit_violation(cand, margin) {
-                        limit_err.get_or_insert(e);
-                        continue;
-                    }
-                    if let Some(q) = try_start(cand, &mut limit_err, &mut best_residual) {
-                        return Ok(q);
-                    }
+                if let Some(q) = try_start(cand, &mut limit_err, &mut best_residual) {
+                    return Ok(q);
                 }
             }
         }

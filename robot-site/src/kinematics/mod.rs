@@ -415,12 +415,11 @@ impl Chain {
             Vector3::y(),
             Vector3::z(),
         ];
-        for i in 0..DOF {
-            let o = &self.origins[i];
+        for ((o, axis), want) in self.origins.iter().zip(&self.axes).zip(&want) {
             if o.rotation.angle() > EPS
                 || o.translation.x.abs() > EPS
                 || o.translation.y.abs() > EPS
-                || (self.axes[i].into_inner() - want[i]).norm() > EPS
+                || (axis.into_inner() - want).norm() > EPS
             {
                 return None;
             }

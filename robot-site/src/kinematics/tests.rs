@@ -28,8 +28,8 @@ impl Rng {
     }
     fn joints_in(&mut self, l: &JointLimits) -> Joints {
         let mut q = [0.0; 6];
-        for i in 0..6 {
-            q[i] = self.uniform(l.lower_rad[i], l.upper_rad[i]);
+        for (v, (lo, hi)) in q.iter_mut().zip(l.lower_rad.iter().zip(&l.upper_rad)) {
+            *v = self.uniform(*lo, *hi);
         }
         q
     }
@@ -116,6 +116,7 @@ fn is_regular(chain: &Chain, q: &Joints) -> bool {
 // Description and construction
 
 #[test]
+#[allow(clippy::approx_constant)] // 6.28318 is the published J6 speed, not a stand-in for τ.
 fn embedded_asset_parses_with_the_published_table() {
     let c = rv5as();
     assert_eq!(c.name(), "rv5as");
@@ -548,7 +549,12 @@ fn ik_roundtrip_from_nearby_and_far_seeds() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(256))]
+    #![proptest_config(ProptestConfig {
+        cases: 512,
+        // Do not write regression files into the source tree (shared by several engineers).
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
 
     /// FK(IK(FK(q))) = FK(q) for regular q, with both limit policies and the fallback off
     /// for nearby seeds (the pure iteration must converge on its own).
