@@ -1,0 +1,215 @@
+//! Benchmarks of the `melfa` module (harness = false, std::time::Instant only).
+//!
+//! 1. Codec: `packet::encode` and `packet::decode` of one 196-byte packet against a 196-byte
+//!    copy baseline, in the same run (target < 200 ns each).
+//! 2. Send period at 3.5 ms: the driver streaming to the simulator on loopback, against a bare
+//!    `Instant` + `thread::sleep` sleep-until loop measured in the same run, both while a busy
+//!    thread spins (the other core busy). Reports p50/p99/max |interval − 3.5 ms| and counts
+//!    stalls (intervals longer than 5 ms, i.e. deviation ≥ 1.5 ms) separately.
+//!
+//! Run: `cargo bench -p teleop-robot-site --bench melfa -- [SECONDS]` (or `MELFA_BENCH_SECS`).
+//! Default 10 s per loop; use 60 s for numbers that go on the record.
+
+use std::hint::black_box;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use teleop_robot_site::melfa::driver::{Driver, DriverConfig, JointCommand};
+use teleop_robot_site::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
+use teleop_robot_site::melfa::sim::{SimServer, SimServerConfig};
+use teleop_robot_site::melfa::stats::{Histogram, HistogramSummary};
+
+const PERIOD_NS: u64 = 3_500_000;
+const STALL_DEV_NS: u64 = 1_500_000;
+
+fn sample_packet() -> Packet {
+    Packet {
+        command: Command::Move,
+        send_type: DataType::Joint,
+        recv_type: DataType::FbJoint,
+        dat: Payload::from_joint(&[0.1, 0.2, 1.5, 0.0, 1.5, 0.3, 0.0, 0.0]),
+        recv_type1: DataType::FbPose,
+        recv_type2: DataType::FJoint,
+        recv_type3: DataType::FbkCur,
+        c_count: 12345,
+        bit_top: 900,
+        bit_mask: 0xFF,
+        io_data: 2,
+        ..Packet::null()
+    }
+}
+
+fn time_ns_per_op(iters: u64, mut f: impl FnMut()) -> f64 {
+    // Warm-up, then the best of 5 runs (least disturbed by the busy machine).
+    for _ in 0..iters / 10 {
+        f();
+    }
+    (0..5)
+        .map(|_| {
+            let t0 = Instant::now();
+            for _ in 0..iters {
+                f();
+            }
+            t0.elapsed().as_nanos() as f64 / iters as f64
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn bench_codec() {
+    let iters = 2_000_000;
+    let p = sample_packet();
+    let mut buf = [0u8; PACKET_LEN];
+    packet::encode(&p, &mut buf);
+    let src = buf;
+    let mut dst = [0u8; PACKET_LEN];
+    let copy = time_ns_per_op(iters, || {
+        dst.copy_from_slice(black_box(&src));
+        black_box(&mut dst);
+    });
+    let enc = time_ns_per_op(iters, || {
+        packet::encode(black_box(&p), &mut buf);
+        black_box(&mut buf);
+    });
+    let dec = time_ns_per_op(iters, || {
+        let r = packet::decode(black_box(&src));
+        let _ = black_box(r);
+    });
+    println!("codec (best of 5 × {iters} iterations):");
+    println!("  baseline 196-byte copy  {copy:8.1} ns");
+    println!(
+        "  encode                  {enc:8.1} ns   ({:.1}× copy)  {}",
+        enc / copy,
+        verdict(enc)
+    );
+    println!(
+        "  decode                  {dec:8.1} ns   ({:.1}× copy)  {}",
+        dec / copy,
+        verdict(dec)
+    );
+}
+
+fn verdict(ns: f64) -> &'static str {
+    if ns < 200.0 {
+        "< 200 ns: ok"
+    } else {
+        "ABOVE the 200 ns target"
+    }
+}
+
+/// A naive real-time loop: `Instant` deadlines and `thread::sleep` for the remainder.
+fn bare_sleep_until(seconds: f64) -> (HistogramSummary, u64) {
+    let h = Histogram::new();
+    let period = Duration::from_nanos(PERIOD_NS);
+    let t_end = Instant::now() + Duration::from_secs_f64(seconds);
+    let mut deadline = Instant::now() + period;
+    let mut last: Option<Instant> = None;
+    while Instant::now() < t_end {
+        let now = Instant::now();
+        if deadline > now {
+            std::thread::sleep(deadline - now);
+        }
+        let t = Instant::now();
+        if let Some(prev) = last {
+            h.record((t - prev).as_nanos().abs_diff(u128::from(PERIOD_NS)) as u64);
+        }
+        last = Some(t);
+        deadline += period;
+    }
+    (h.summary(), h.count_at_least_ns(STALL_DEV_NS))
+}
+
+fn driver_against_sim(seconds: f64) -> Result<(HistogramSummary, u64, String), String> {
+    let sim = SimServer::spawn(SimServerConfig::loopback_ephemeral()).map_err(|e| e.to_string())?;
+    let mut cfg = DriverConfig::new(sim.local_addr());
+    cfg.r3_addr = sim.r3_addr();
+    cfg.link_lost_after = 1_000_000; // measure timing, never stop streaming
+    let drv = Driver::start(cfg).map_err(|e| e.to_string())?;
+    let q0 = drv.initial_q_rad();
+    // Warm-up, then measure.
+    std::thread::sleep(Duration::from_millis(500));
+    drv.clear_period_stats();
+    let t0 = Instant::now();
+    let mut seq = 0;
+    while t0.elapsed().as_secs_f64() < seconds {
+        seq += 1;
+        let t = t0.elapsed().as_secs_f64();
+        let q = std::array::from_fn(|i| q0[i] + 0.05 * (std::f64::consts::PI * t).sin());
+        drv.set_command(JointCommand {
+            q_rad: q,
+            hand_out: 0,
+            seq,
+        });
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let summary = drv.period_stats();
+    let stalls = drv.period_deviations_at_least_ns(STALL_DEV_NS);
+    let c = drv.counters();
+    let extra = format!(
+        "sent {} received {} missed {} late {} overruns {} (sim alarm: {:?})",
+        c.sent,
+        c.received,
+        c.missed,
+        c.late,
+        c.overruns,
+        sim.alarm()
+    );
+    drv.shutdown().map_err(|e| e.to_string())?;
+    Ok((summary, stalls, extra))
+}
+
+fn print_row(name: &str, s: &HistogramSummary, stalls: u64) {
+    println!(
+        "  {name:<28} n={:>6}  p50 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs  stalls(>5 ms) {}",
+        s.count,
+        s.p50_ns as f64 * 1e-3,
+        s.p99_ns as f64 * 1e-3,
+        s.max_ns as f64 * 1e-3,
+        stalls
+    );
+}
+
+fn main() {
+    let seconds: f64 = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .or_else(|| std::env::var("MELFA_BENCH_SECS").ok()?.parse().ok())
+        .unwrap_or(10.0);
+
+    let busy = Arc::new(AtomicBool::new(true));
+    let b = busy.clone();
+    let spinner = std::thread::Builder::new()
+        .name("bench-busy".into())
+        .spawn(move || {
+            let mut x = 0u64;
+            while b.load(Ordering::Relaxed) {
+                x = black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+        })
+        .ok();
+
+    bench_codec();
+
+    println!(
+        "\nsend period at 3.5 ms, {seconds} s each, with a busy spinning thread \
+         (|interval − 3.5 ms|):"
+    );
+    let (bare, bare_stalls) = bare_sleep_until(seconds);
+    print_row("bare sleep-until loop", &bare, bare_stalls);
+    match driver_against_sim(seconds) {
+        Ok((drv, drv_stalls, extra)) => {
+            print_row("driver → simulator", &drv, drv_stalls);
+            println!("  {extra}");
+            if bare.p99_ns > 0 {
+                println!(
+                    "  p99 ratio driver / bare = {:.2}",
+                    drv.p99_ns as f64 / bare.p99_ns as f64
+                );
+            }
+        }
+        Err(e) => println!("  driver run failed: {e}"),
+    }
+    busy.store(false, Ordering::Relaxed);
+    if let Some(s) = spinner {
+        let _ = s.join();
+    }
+}

@@ -1,0 +1,366 @@
+//! Driver ↔ simulator over real UDP on 127.0.0.1 (ephemeral ports): handshake, streaming, END,
+//! alarms reported with code and message, link loss, malformed datagrams, reset and resume, and
+//! the no-catch-up invariant after a driver-side stall. No wall-clock timing is asserted; waits
+//! are bounded polls that fail the test only if the condition never happens.
+
+use super::driver::{Driver, DriverConfig, DriverEvent, DriverHandle, JointCommand, LinkState};
+use super::packet::{self, PACKET_LEN};
+use super::sim::{
+    NetFaults, ProgramState, SimConfig, SimCore, SimHandle, SimServer, SimServerConfig, codes,
+};
+use std::net::UdpSocket;
+use std::time::{Duration, Instant};
+
+/// Poll `f` every millisecond until it returns `Some`, or panic after `limit`.
+fn wait_for<T>(what: &str, limit: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn start_pair(
+    sim_cfg: impl FnOnce(&mut SimServerConfig),
+    drv_cfg: impl FnOnce(&mut DriverConfig),
+) -> (SimHandle, DriverHandle) {
+    let mut sc = SimServerConfig::loopback_ephemeral();
+    sim_cfg(&mut sc);
+    let sim = SimServer::spawn(sc).unwrap();
+    let mut dc = DriverConfig::new(sim.local_addr());
+    dc.r3_addr = sim.r3_addr();
+    dc.ft_addr = sim.ft_addr();
+    drv_cfg(&mut dc);
+    let drv = Driver::start(dc).unwrap();
+    (sim, drv)
+}
+
+fn wait_event(drv: &DriverHandle, want: impl Fn(&DriverEvent) -> bool) -> DriverEvent {
+    wait_for("driver event", Duration::from_secs(5), || {
+        while let Some(e) = drv.pop_event() {
+            if want(&e) {
+                return Some(e);
+            }
+        }
+        None
+    })
+}
+
+#[test]
+fn handshake_stream_2000_cycles_and_end() {
+    // Generous link-loss threshold: this test is about streaming, not about the watchdog, and
+    // must not fail because a loaded CI machine paused a thread for 70 ms.
+    let (sim, drv) = start_pair(|_| {}, |d| d.link_lost_after = 400);
+    let q0 = drv.initial_q_rad();
+    let sim_q0 = sim.joints();
+    for i in 0..6 {
+        assert!(
+            (q0[i] - sim_q0[i]).abs() < 1e-5,
+            "seeded from encoder feedback"
+        );
+    }
+    let start_sent = drv.counters().sent;
+    let mut seq = 0;
+    // A slow sine on every joint, published from "outside" at ~1 kHz.
+    let t0 = Instant::now();
+    while drv.counters().sent < start_sent + 2000 {
+        let t = t0.elapsed().as_secs_f64();
+        seq += 1;
+        let q = std::array::from_fn(|i| q0[i] + 0.05 * (std::f64::consts::PI * t).sin());
+        drv.set_command(JointCommand {
+            q_rad: q,
+            hand_out: 0x02,
+            seq,
+        });
+        assert!(t0.elapsed() < Duration::from_secs(60), "streaming stalled");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert_eq!(sim.alarm(), None);
+    assert_eq!(drv.link_state(), LinkState::Streaming);
+    let c = drv.counters();
+    assert!(c.received >= c.sent * 9 / 10, "{c:?}");
+    assert_eq!(c.malformed, 0);
+    let fb = wait_for("feedback", Duration::from_secs(2), || drv.latest_feedback());
+    assert!(fb.pose.is_some() && fb.q_filtered_rad.is_some() && fb.current_pct.is_some());
+    // Encoder tracks the command within the servo lag (0.05 rad amplitude).
+    for i in 0..6 {
+        assert!(
+            (fb.q_rad[i] - fb.q_sent_rad[i]).abs() < 0.03,
+            "J{} {fb:?}",
+            i + 1
+        );
+    }
+    assert_eq!(fb.io_window, 0x02, "hand output read back");
+    assert_eq!(sim.with_core(|c| c.outputs(900)), 0x02);
+    let wrench = wait_for("wrench", Duration::from_secs(2), || {
+        drv.latest_feedback()?.wrench_tool
+    });
+    assert!(
+        wrench.iter().all(|v| v.is_finite() && v.abs() < 1.0),
+        "free space: noise only"
+    );
+    let period = drv.period_stats();
+    assert!(period.count >= 1999, "{period:?}");
+    assert!(period.p50_ns <= period.p99_ns && period.p99_ns <= period.max_ns.max(1));
+    let stats = sim.stats();
+    assert!(stats.moves >= 1900, "{stats:?}");
+    drv.shutdown().unwrap();
+    assert_eq!(sim.stats().ends, 1, "END sent on shutdown");
+    assert_eq!(sim.state(), ProgramState::Ended);
+}
+
+#[test]
+fn speed_exceed_is_reported_with_code_and_message_then_reset_and_resume() {
+    let (sim, drv) = start_pair(|_| {}, |d| d.clamp_steps = false);
+    let q0 = drv.initial_q_rad();
+    let mut q = q0;
+    q[0] += 1.2 * 2.16421 * 0.0035; // 20 % above J1's limit in one cycle
+    drv.set_command(JointCommand {
+        q_rad: q,
+        hand_out: 0,
+        seq: 1,
+    });
+    let ev = wait_event(&drv, |e| matches!(e, DriverEvent::Alarm(_)));
+    let DriverEvent::Alarm(alarm) = ev else {
+        unreachable!()
+    };
+    assert_eq!(alarm.code, codes::JOINT_SPEED_EXCEEDED);
+    assert!(
+        alarm.message.contains("J1") && alarm.message.contains("speed"),
+        "{alarm:?}"
+    );
+    assert_eq!(drv.link_state(), LinkState::Lost);
+    assert_eq!(sim.state(), ProgramState::Alarm);
+    // The alarm stopped the arm where it was.
+    let held = sim.joints();
+    assert!((held[0] - q0[0]).abs() < 1e-3);
+
+    // Reset over R3, repeat the handshake, resume with a fresh command.
+    drv.reset_controller().unwrap();
+    assert_eq!(sim.state(), ProgramState::Running);
+    drv.reconnect();
+    wait_event(&drv, |e| *e == DriverEvent::LinkRestored);
+    assert_eq!(drv.link_state(), LinkState::Streaming);
+    // The stale seq 1 is not resumed; a new small step is.
+    let mut q = sim.joints();
+    q[0] += 0.001;
+    drv.set_command(JointCommand {
+        q_rad: q,
+        hand_out: 0,
+        seq: 2,
+    });
+    wait_for("resumed motion", Duration::from_secs(5), || {
+        ((sim.with_core(|c| c.commanded())[0] - q[0]).abs() < 1e-6).then_some(())
+    });
+    assert_eq!(sim.alarm(), None);
+    let before = drv.counters().received;
+    wait_for("replies after resume", Duration::from_secs(5), || {
+        (drv.counters().received > before + 20).then_some(())
+    });
+}
+
+#[test]
+fn link_loss_is_detected_and_the_handshake_recovers_it() {
+    let (sim, drv) = start_pair(|_| {}, |_| {});
+    wait_for("streaming", Duration::from_secs(5), || {
+        (drv.counters().received > 10).then_some(())
+    });
+    sim.set_faults(NetFaults {
+        silent: true,
+        ..NetFaults::default()
+    });
+    let ev = wait_event(&drv, |e| matches!(e, DriverEvent::LinkLost { .. }));
+    assert_eq!(ev, DriverEvent::LinkLost { missed_cycles: 20 });
+    assert_eq!(drv.link_state(), LinkState::Lost);
+    // No controller alarm: the R3 query finds none, so no Alarm event follows.
+    assert!(std::iter::from_fn(|| drv.pop_event()).all(|e| !matches!(e, DriverEvent::Alarm(_))));
+    // While lost, nothing is streamed.
+    let sent = drv.counters().sent;
+    std::thread::sleep(Duration::from_millis(30));
+    assert_eq!(drv.counters().sent, sent);
+
+    // Reconnect while still silent fails; after the link is back it succeeds.
+    drv.reconnect();
+    wait_event(&drv, |e| matches!(e, DriverEvent::ReconnectFailed { .. }));
+    sim.set_faults(NetFaults::default());
+    drv.reconnect();
+    wait_event(&drv, |e| *e == DriverEvent::LinkRestored);
+    let received = drv.counters().received;
+    wait_for("replies after recovery", Duration::from_secs(5), || {
+        (drv.counters().received > received + 20).then_some(())
+    });
+    assert_eq!(drv.counters().link_losses, 1);
+}
+
+#[test]
+fn malformed_datagrams_are_ignored_on_both_sides() {
+    // Simulator side: garbage from a second socket gets no reply and changes nothing.
+    let (sim, drv) = start_pair(|s| s.allowed_peer_ip = None, |_| {});
+    let junk = UdpSocket::bind("127.0.0.1:0").unwrap();
+    junk.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    for len in [0usize, 10, 195, 197, 1000] {
+        junk.send_to(&vec![0x5Au8; len], sim.local_addr()).unwrap();
+    }
+    let mut bad = [0u8; PACKET_LEN];
+    packet::encode(&packet::Packet::null(), &mut bad);
+    bad[0] = 9; // unknown Command
+    junk.send_to(&bad, sim.local_addr()).unwrap();
+    wait_for("malformed counted", Duration::from_secs(5), || {
+        (sim.stats().malformed >= 5).then_some(())
+    });
+    let mut buf = [0u8; 512];
+    assert!(junk.recv_from(&mut buf).is_err(), "no reply to garbage");
+    assert_eq!(sim.alarm(), None);
+    let r = drv.counters().received;
+    wait_for("driver unaffected", Duration::from_secs(5), || {
+        (drv.counters().received > r + 10).then_some(())
+    });
+    drop(drv);
+
+    // Driver side: a fake controller that answers every other datagram with garbage.
+    let fake = UdpSocket::bind("127.0.0.1:0").unwrap();
+    fake.set_read_timeout(Some(Duration::from_millis(5)))
+        .unwrap();
+    let fake_addr = fake.local_addr().unwrap();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let peer = std::thread::Builder::new()
+        .name("fake-controller".into())
+        .spawn(move || {
+            let mut core = SimCore::new(SimConfig::default()).unwrap();
+            let t0 = Instant::now();
+            let mut buf = [0u8; 512];
+            let mut k = 0u64;
+            while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
+                let Ok((n, from)) = fake.recv_from(&mut buf) else {
+                    continue;
+                };
+                let now = t0.elapsed().as_nanos() as u64;
+                let Some(reply) = core.handle(&buf[..n], now) else {
+                    continue;
+                };
+                k += 1;
+                // The handshake (first datagram) gets a valid reply; then alternate.
+                if k == 1 || k % 2 == 0 {
+                    fake.send_to(&reply, from).unwrap();
+                } else {
+                    let mut garbage = reply;
+                    garbage[0] = 0x77;
+                    fake.send_to(&garbage, from).unwrap();
+                    fake.send_to(&reply[..100], from).unwrap();
+                }
+            }
+        })
+        .unwrap();
+    let mut dc = DriverConfig::new(fake_addr);
+    dc.r3_addr = None;
+    dc.link_lost_after = 400;
+    let drv = Driver::start(dc).unwrap();
+    wait_for("garbage counted", Duration::from_secs(5), || {
+        let c = drv.counters();
+        (c.malformed >= 20 && c.received >= 20).then_some(())
+    });
+    assert_eq!(drv.link_state(), LinkState::Streaming);
+    drv.shutdown().unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    peer.join().unwrap();
+}
+
+#[test]
+fn a_driver_stall_never_becomes_a_catch_up_jump() {
+    // Acceleration check off: this test drives J1 at the clamp speed from rest on purpose.
+    let (sim, drv) = start_pair(
+        |s| s.sim.acc_limit_rad_s2 = None,
+        |d| d.link_lost_after = 400,
+    );
+    let max_step = drv.config().max_step_rad;
+    let q0 = drv.initial_q_rad();
+    let mut target = q0;
+    target[0] += 2.0; // far away: every cycle is clamped
+    drv.set_command(JointCommand {
+        q_rad: target,
+        hand_out: 0,
+        seq: 1,
+    });
+    wait_for("motion", Duration::from_secs(5), || {
+        (sim.with_core(|c| c.commanded())[0] > q0[0] + 20.0 * max_step[0]).then_some(())
+    });
+    let overruns = drv.counters().overruns;
+    drv.inject_stall(Duration::from_millis(50));
+    wait_for("stall seen", Duration::from_secs(5), || {
+        (drv.counters().overruns > overruns).then_some(())
+    });
+    let moved_at_stall = sim.with_core(|c| c.commanded())[0];
+    wait_for("motion after the stall", Duration::from_secs(5), || {
+        (sim.with_core(|c| c.commanded())[0] > moved_at_stall + 20.0 * max_step[0]).then_some(())
+    });
+    let stats = sim.stats();
+    assert!(
+        stats.max_move_gap_ns >= 40_000_000,
+        "the simulator saw the 50 ms gap: {stats:?}"
+    );
+    // f32 wire rounding of two values near 1.5 rad is below 2.5e-7 rad.
+    assert!(
+        stats.max_increment_rad[0] <= max_step[0] + 1e-6,
+        "increment {} > clamp {}",
+        stats.max_increment_rad[0],
+        max_step[0]
+    );
+    assert_eq!(sim.alarm(), None);
+    drop(drv);
+}
+
+#[test]
+fn replies_are_only_sent_to_the_allowed_pc() {
+    let mut sc = SimServerConfig::loopback_ephemeral();
+    sc.allowed_peer_ip = Some("10.255.255.1".parse().unwrap());
+    let sim = SimServer::spawn(sc).unwrap();
+    let mut dc = DriverConfig::new(sim.local_addr());
+    dc.r3_addr = None;
+    dc.handshake_retries = 3;
+    dc.handshake_timeout = Duration::from_millis(5);
+    assert!(Driver::start(dc).is_err());
+    assert!(sim.counters().rejected_peer >= 3);
+    assert_eq!(sim.counters().replies_sent, 0);
+}
+
+#[test]
+fn mxt_timeout_alarm_reaches_the_driver() {
+    let (sim, drv) = start_pair(|s| s.sim.mxttout_ms = 40, |_| {});
+    wait_for("streaming", Duration::from_secs(5), || {
+        (drv.counters().received > 5).then_some(())
+    });
+    // The driver stalls for longer than MXTTOUT: the controller times out and stops.
+    drv.inject_stall(Duration::from_millis(80));
+    let ev = wait_event(&drv, |e| matches!(e, DriverEvent::Alarm(_)));
+    assert_eq!(ev, DriverEvent::Alarm(sim.alarm().unwrap()));
+    assert_eq!(sim.alarm().map(|a| a.code), Some(codes::MXT_TIMEOUT));
+}
+
+#[test]
+fn reordered_and_dropped_replies_are_survived() {
+    let (sim, drv) = start_pair(
+        |s| {
+            s.faults = NetFaults {
+                drop_probability: 0.2,
+                reorder: true,
+                jitter: Duration::from_micros(500),
+                seed: 3,
+                ..NetFaults::default()
+            }
+        },
+        |d| d.link_lost_after = 400,
+    );
+    let r = drv.counters().received;
+    wait_for("replies", Duration::from_secs(10), || {
+        (drv.counters().received > r + 100).then_some(())
+    });
+    let c = drv.counters();
+    assert!(c.missed > 0, "drops are visible as missed cycles: {c:?}");
+    assert!(sim.counters().dropped_by_fault > 0);
+    assert_eq!(drv.link_state(), LinkState::Streaming);
+}

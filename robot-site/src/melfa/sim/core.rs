@@ -1,0 +1,951 @@
+//! The pure controller model: one [`SimCore`] per simulated CR800-D.
+//!
+//! Owns: the Mxt program state machine, the Mxt filter, the servo dynamics, the fault model, the
+//! IO bit space and the F/T contact state. Time comes only from the `now_ns` arguments; the
+//! core advances in fixed controller cycles (`tick` integrates as many whole cycles as elapsed).
+//! Must never read a clock, sleep, or do I/O.
+//!
+//! Per datagram ([`SimCore::handle`]): integrate up to `now_ns`, decode (malformed → counted, no
+//! reply), apply NULL / MOVE / END, apply the IO write, fill the requested monitor slots.
+//! After an alarm, an END or a stop, the Mxt program is not running: the core neither moves nor
+//! replies (a stopped MELFA-BASIC program does not serve the UDP port), until
+//! [`SimCore::reset`] (or [`SimCore::reset_alarm`] + [`SimCore::restart`]).
+
+use super::contact::wrench_tool;
+use super::{CCountMode, SimConfig, SimError, codes};
+use crate::kinematics::Chain;
+use crate::melfa::Alarm;
+use crate::melfa::packet::{self, Command, DataType, IoType, PACKET_LEN, Packet, Payload, PoseMm};
+use nalgebra::{Isometry3, Vector6};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Servo integration substeps per controller cycle.
+const SUBSTEPS: usize = 4;
+/// IO bit space: 16-bit `BitTop` plus a 16-bit window.
+const IO_WORDS: usize = (65_536 + 16) / 64 + 1;
+/// Tolerance for an echoed additional-axis value (rad or mm).
+const ADDITIONAL_AXIS_TOL: f64 = 1e-3;
+
+/// State of the simulated Mxt program.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProgramState {
+    /// `Mxt` is executing: packets are served.
+    Running,
+    /// The PC sent END: `Mxt` returned, the program finished.
+    Ended,
+    /// An alarm stopped the program.
+    Alarm,
+    /// The alarm was reset but the program has not been restarted.
+    Stopped,
+}
+
+/// Counters and extremes observed by the core since construction (or [`SimCore::clear_stats`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SimStats {
+    /// Datagrams handed to [`SimCore::handle`].
+    pub datagrams: u64,
+    /// Datagrams that failed to decode (no reply).
+    pub malformed: u64,
+    /// Valid datagrams received while the program was not running (no reply).
+    pub ignored: u64,
+    /// Replies produced.
+    pub replies: u64,
+    /// MOVE packets accepted.
+    pub moves: u64,
+    /// NULL packets.
+    pub nulls: u64,
+    /// END packets.
+    pub ends: u64,
+    /// Largest |increment| between consecutive accepted MOVE commands, per joint (rad).
+    pub max_increment_rad: [f64; 6],
+    /// Largest gap between consecutive MOVE packets (ns).
+    pub max_move_gap_ns: u64,
+    /// Alarms raised.
+    pub alarms: u64,
+}
+
+/// The simulated controller. See the module documentation.
+#[derive(Debug)]
+pub struct SimCore {
+    cfg: SimConfig,
+    chain: Chain,
+    cycle_ns: u64,
+    dt_s: f64,
+    /// Time of the last integrated cycle boundary; `None` until the first call.
+    t_ns: Option<u64>,
+    state: ProgramState,
+    alarm: Option<Alarm>,
+    /// Latched raw command (the newest accepted MOVE).
+    cmd_q: [f64; 6],
+    /// Output of the Mxt filter.
+    filt_q: [f64; 6],
+    filt_v: [f64; 6],
+    filt_a: [f64; 6],
+    /// Servo (encoder) state.
+    q: [f64; 6],
+    qd: [f64; 6],
+    qdd: [f64; 6],
+    extra_q: [f64; 2],
+    last_packet_ns: u64,
+    packet_this_cycle: bool,
+    t_count: u16,
+    own_ccount: u32,
+    outputs: Box<[u64]>,
+    inputs: Box<[u64]>,
+    wrench: [f64; 6],
+    contact_tau_nm: [f64; 6],
+    rng: ChaCha8Rng,
+    last_move_ns: Option<u64>,
+    stats: SimStats,
+}
+
+fn get_window(bits: &[u64], top: u16) -> u16 {
+    let mut v = 0u16;
+    for i in 0..16 {
+        let b = usize::from(top) + i;
+        if (bits[b / 64] >> (b % 64)) & 1 == 1 {
+            v |= 1 << i;
+        }
+    }
+    v
+}
+
+fn write_window(bits: &mut [u64], top: u16, mask: u16, data: u16) {
+    for i in 0..16 {
+        if (mask >> i) & 1 == 0 {
+            continue;
+        }
+        let b = usize::from(top) + i;
+        if (data >> i) & 1 == 1 {
+            bits[b / 64] |= 1 << (b % 64);
+        } else {
+            bits[b / 64] &= !(1 << (b % 64));
+        }
+    }
+}
+
+impl SimCore {
+    /// Build a simulator; the program starts running at the first `handle`/`tick` time.
+    pub fn new(cfg: SimConfig) -> Result<SimCore, SimError> {
+        cfg.validate()?;
+        let mut chain = Chain::rv5as()?;
+        chain.set_tool(cfg.tool)?;
+        let cycle_ns = u64::try_from(cfg.cycle.as_nanos()).unwrap_or(u64::MAX);
+        let q0 = cfg.initial_q_rad;
+        let extra = cfg.additional_axes.map(|a| a.unwrap_or(0.0));
+        let mut core = SimCore {
+            rng: ChaCha8Rng::seed_from_u64(cfg.contact.seed),
+            dt_s: cfg.cycle.as_secs_f64(),
+            cfg,
+            chain,
+            cycle_ns,
+            t_ns: None,
+            state: ProgramState::Running,
+            alarm: None,
+            cmd_q: q0,
+            filt_q: q0,
+            filt_v: [0.0; 6],
+            filt_a: [0.0; 6],
+            q: q0,
+            qd: [0.0; 6],
+            qdd: [0.0; 6],
+            extra_q: extra,
+            last_packet_ns: 0,
+            packet_this_cycle: false,
+            t_count: 0,
+            own_ccount: 0,
+            outputs: vec![0u64; IO_WORDS].into_boxed_slice(),
+            inputs: vec![0u64; IO_WORDS].into_boxed_slice(),
+            wrench: [0.0; 6],
+            contact_tau_nm: [0.0; 6],
+            last_move_ns: None,
+            stats: SimStats::default(),
+        };
+        core.update_contact();
+        Ok(core)
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// Controller cycle in ns.
+    pub fn cycle_ns(&self) -> u64 {
+        self.cycle_ns
+    }
+
+    /// Simulated time of the last integrated cycle boundary (ns), if started.
+    pub fn time_ns(&self) -> Option<u64> {
+        self.t_ns
+    }
+
+    /// Advance the model to `now_ns` in whole controller cycles. Earlier times are ignored.
+    pub fn tick(&mut self, now_ns: u64) {
+        let Some(mut t) = self.t_ns else {
+            self.t_ns = Some(now_ns);
+            self.last_packet_ns = now_ns;
+            return;
+        };
+        while now_ns >= t.saturating_add(self.cycle_ns) {
+            t += self.cycle_ns;
+            self.step(t);
+        }
+        self.t_ns = Some(t);
+    }
+
+    /// Handle one datagram received at `now_ns`; returns the reply, or `None` when the datagram
+    /// is malformed or the program is not running.
+    pub fn handle(&mut self, datagram: &[u8], now_ns: u64) -> Option<[u8; PACKET_LEN]> {
+        self.tick(now_ns);
+        self.stats.datagrams += 1;
+        let Ok(p) = packet::decode(datagram) else {
+            self.stats.malformed += 1;
+            return None;
+        };
+        if self.state != ProgramState::Running {
+            self.stats.ignored += 1;
+            return None;
+        }
+        self.last_packet_ns = now_ns;
+        self.packet_this_cycle = true;
+        match p.command {
+            Command::Null => self.stats.nulls += 1,
+            Command::Move => {
+                self.apply_move(&p, now_ns);
+                if self.state != ProgramState::Running {
+                    return None;
+                }
+            }
+            Command::End => {
+                self.stats.ends += 1;
+                self.state = ProgramState::Ended;
+            }
+        }
+        if p.send_io_type == IoType::Out {
+            write_window(&mut self.outputs, p.bit_top, p.bit_mask, p.io_data);
+        }
+        let reply = self.reply_to(&p);
+        let mut buf = [0u8; PACKET_LEN];
+        packet::encode(&reply, &mut buf);
+        self.stats.replies += 1;
+        Some(buf)
+    }
+
+    fn apply_move(&mut self, p: &Packet, now_ns: u64) {
+        if p.send_type != DataType::Joint {
+            self.raise(
+                codes::BAD_COMMAND,
+                format!(
+                    "MOVE with SendType {} in joint mode (Mxt 1,1): command type mismatch",
+                    p.send_type.code()
+                ),
+            );
+            return;
+        }
+        let j = p.dat.joint();
+        if j.iter().any(|v| !v.is_finite()) {
+            self.raise(
+                codes::BAD_COMMAND,
+                "MOVE with a non-finite joint value".into(),
+            );
+            return;
+        }
+        let new_q: [f64; 6] = std::array::from_fn(|i| f64::from(j[i]));
+        let l = self.cfg.limits;
+        for i in 0..6 {
+            if new_q[i] < l.lower_rad[i] || new_q[i] > l.upper_rad[i] {
+                self.raise(
+                    codes::JOINT_LIMIT,
+                    format!(
+                        "J{} command {:.5} rad outside the limits [{:.5}, {:.5}] rad",
+                        i + 1,
+                        new_q[i],
+                        l.lower_rad[i],
+                        l.upper_rad[i]
+                    ),
+                );
+                return;
+            }
+        }
+        for i in 0..6 {
+            let step = (new_q[i] - self.cmd_q[i]).abs();
+            let max = l.max_vel_rad_s[i] * self.dt_s;
+            if step > max {
+                self.raise(
+                    codes::JOINT_SPEED_EXCEEDED,
+                    format!(
+                        "J{} joint speed exceeded: commanded step {:.6} rad in one {:.3} ms cycle \
+                         ({:.3} rad/s) above the limit {:.3} rad/s",
+                        i + 1,
+                        step,
+                        self.dt_s * 1e3,
+                        step / self.dt_s,
+                        l.max_vel_rad_s[i]
+                    ),
+                );
+                return;
+            }
+        }
+        for k in 0..2 {
+            if self.cfg.additional_axes[k].is_some()
+                && (f64::from(j[6 + k]) - self.extra_q[k]).abs() > ADDITIONAL_AXIS_TOL
+            {
+                self.raise(
+                    codes::ADDITIONAL_AXIS,
+                    format!(
+                        "J{} (additional axis) commanded {:.4}, current {:.4}: \
+                         echo the real value of every existing axis",
+                        7 + k,
+                        j[6 + k],
+                        self.extra_q[k]
+                    ),
+                );
+                return;
+            }
+        }
+        for (i, m) in self.stats.max_increment_rad.iter_mut().enumerate() {
+            *m = m.max((new_q[i] - self.cmd_q[i]).abs());
+        }
+        if let Some(prev) = self.last_move_ns {
+            self.stats.max_move_gap_ns =
+                self.stats.max_move_gap_ns.max(now_ns.saturating_sub(prev));
+        }
+        self.last_move_ns = Some(now_ns);
+        self.stats.moves += 1;
+        self.cmd_q = new_q;
+    }
+
+    /// One controller cycle ending at `t_ns`.
+    fn step(&mut self, t_ns: u64) {
+        if self.state == ProgramState::Running {
+            if self.cfg.mxttout_ms >= 0 {
+                if !self.packet_this_cycle {
+                    self.t_count = self.t_count.wrapping_add(1);
+                }
+                let timeout_ns = (self.cfg.mxttout_ms as u64).saturating_mul(1_000_000);
+                let silent_ns = t_ns.saturating_sub(self.last_packet_ns);
+                if silent_ns > timeout_ns {
+                    self.raise(
+                        codes::MXT_TIMEOUT,
+                        format!(
+                            "Network communication error: no Mxt packet for {:.1} ms (MXTTOUT = {} ms)",
+                            silent_ns as f64 * 1e-6,
+                            self.cfg.mxttout_ms
+                        ),
+                    );
+                }
+            }
+            self.packet_this_cycle = false;
+        }
+        let dt = self.dt_s;
+        if self.state == ProgramState::Running {
+            let alpha = if self.cfg.filter_ms > 0.0 {
+                1.0 - (-dt / (self.cfg.filter_ms * 1e-3)).exp()
+            } else {
+                1.0
+            };
+            let mut exceeded = None;
+            for i in 0..6 {
+                let prev = self.filt_q[i];
+                self.filt_q[i] += alpha * (self.cmd_q[i] - prev);
+                let v = (self.filt_q[i] - prev) / dt;
+                self.filt_a[i] = (v - self.filt_v[i]) / dt;
+                self.filt_v[i] = v;
+                if let Some(lim) = self.cfg.acc_limit_rad_s2 {
+                    if self.filt_a[i].abs() > lim[i] && exceeded.is_none() {
+                        exceeded = Some((i, self.filt_a[i], lim[i]));
+                    }
+                }
+            }
+            if let Some((i, a, lim)) = exceeded {
+                self.raise(
+                    codes::JOINT_ACCEL_EXCEEDED,
+                    format!(
+                        "J{} acceleration {:.1} rad/s² after the Mxt filter above the limit {:.1} rad/s²",
+                        i + 1,
+                        a.abs(),
+                        lim
+                    ),
+                );
+            }
+        }
+        let h = dt / SUBSTEPS as f64;
+        for i in 0..6 {
+            let w = self.cfg.servo.natural_freq_rad_s[i];
+            let z = self.cfg.servo.damping[i];
+            for _ in 0..SUBSTEPS {
+                let a = w * w * (self.filt_q[i] - self.q[i]) - 2.0 * z * w * self.qd[i];
+                self.qd[i] += a * h;
+                self.q[i] += self.qd[i] * h;
+                self.qdd[i] = a;
+            }
+        }
+        self.update_contact();
+    }
+
+    fn update_contact(&mut self) {
+        let (tool, jac) = self.chain.fk_and_jacobian(&self.q);
+        let flange = self.chain.fk_flange(&self.q);
+        let (w, f_base) = wrench_tool(
+            &self.cfg.world,
+            &self.cfg.contact,
+            &tool,
+            &flange,
+            &mut self.rng,
+        );
+        self.wrench = w;
+        let f = Vector6::new(f_base.x, f_base.y, f_base.z, 0.0, 0.0, 0.0);
+        let tau = jac.transpose() * f;
+        self.contact_tau_nm = std::array::from_fn(|i| tau[i]);
+    }
+
+    fn raise(&mut self, code: u32, message: String) {
+        self.stats.alarms += 1;
+        self.alarm = Some(Alarm { code, message });
+        self.state = ProgramState::Alarm;
+        // The servo brakes where it is: no more motion until reset.
+        self.cmd_q = self.q;
+        self.filt_q = self.q;
+        self.filt_v = [0.0; 6];
+        self.filt_a = [0.0; 6];
+        self.qd = [0.0; 6];
+    }
+
+    fn pose_of(&self, q: &[f64; 6]) -> PoseMm {
+        let iso: Isometry3<f64> = self.chain.fk_tool(q);
+        let (a, b, c) = iso.rotation.euler_angles();
+        let t = iso.translation.vector;
+        PoseMm {
+            xyz_mm: [(t.x * 1e3) as f32, (t.y * 1e3) as f32, (t.z * 1e3) as f32],
+            abc_rad: [a as f32, b as f32, c as f32],
+            l: [self.extra_q[0] as f32, self.extra_q[1] as f32],
+            sflg1: 0,
+            sflg2: 0,
+        }
+    }
+
+    fn joints8(&self, q: &[f64; 6]) -> [f32; 8] {
+        std::array::from_fn(|i| {
+            if i < 6 {
+                q[i] as f32
+            } else {
+                self.extra_q[i - 6] as f32
+            }
+        })
+    }
+
+    fn pulses(&self, q: &[f64; 6]) -> [i32; 8] {
+        std::array::from_fn(|i| {
+            if i < 6 {
+                (q[i] * self.cfg.pulses_per_rad[i])
+                    .round()
+                    .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32
+            } else {
+                0
+            }
+        })
+    }
+
+    fn currents(&self, acc: &[f64; 6], with_contact: bool) -> [i32; 8] {
+        std::array::from_fn(|i| {
+            if i >= 6 {
+                return 0;
+            }
+            let mut pct = 100.0 * acc[i] / self.cfg.current_acc_at_100pct_rad_s2[i];
+            if with_contact {
+                pct += 100.0 * self.contact_tau_nm[i] / self.cfg.current_torque_at_100pct_nm[i];
+            }
+            pct.round().clamp(-1000.0, 1000.0) as i32
+        })
+    }
+
+    /// The monitor data of type `kind` at the present state.
+    pub fn monitor(&self, kind: DataType) -> Payload {
+        match kind {
+            DataType::Null => Payload::ZERO,
+            DataType::Joint => Payload::from_joint(&self.joints8(&self.cmd_q)),
+            DataType::FJoint => Payload::from_joint(&self.joints8(&self.filt_q)),
+            DataType::FbJoint => Payload::from_joint(&self.joints8(&self.q)),
+            DataType::Pose => Payload::from_pose(&self.pose_of(&self.cmd_q)),
+            DataType::FPose => Payload::from_pose(&self.pose_of(&self.filt_q)),
+            DataType::FbPose => Payload::from_pose(&self.pose_of(&self.q)),
+            DataType::Pulse => Payload::from_integers(&self.pulses(&self.cmd_q)),
+            DataType::FPulse => Payload::from_integers(&self.pulses(&self.filt_q)),
+            DataType::FbPulse => Payload::from_integers(&self.pulses(&self.q)),
+            DataType::CmdCur => Payload::from_integers(&self.currents(&self.filt_a, false)),
+            DataType::FbkCur => Payload::from_integers(&self.currents(&self.qdd, true)),
+        }
+    }
+
+    fn reply_to(&mut self, p: &Packet) -> Packet {
+        self.own_ccount = self.own_ccount.wrapping_add(1);
+        let io_data = match p.recv_io_type {
+            IoType::Null => 0,
+            IoType::Out => get_window(&self.outputs, p.bit_top),
+            IoType::In => get_window(&self.inputs, p.bit_top),
+        };
+        Packet {
+            command: p.command,
+            send_type: p.recv_type,
+            recv_type: p.recv_type,
+            dat: self.monitor(p.recv_type),
+            send_io_type: p.recv_io_type,
+            recv_io_type: p.recv_io_type,
+            bit_top: p.bit_top,
+            bit_mask: 0,
+            io_data,
+            t_count: self.t_count,
+            c_count: match self.cfg.ccount {
+                CCountMode::Echo => p.c_count,
+                CCountMode::Own => self.own_ccount,
+            },
+            recv_type1: p.recv_type1,
+            dat1: self.monitor(p.recv_type1),
+            recv_type2: p.recv_type2,
+            dat2: self.monitor(p.recv_type2),
+            recv_type3: p.recv_type3,
+            dat3: self.monitor(p.recv_type3),
+        }
+    }
+
+    /// Encoder joint positions (rad).
+    pub fn joints(&self) -> [f64; 6] {
+        self.q
+    }
+
+    /// Encoder joint velocities (rad/s).
+    pub fn joint_velocities(&self) -> [f64; 6] {
+        self.qd
+    }
+
+    /// The latched raw command (rad).
+    pub fn commanded(&self) -> [f64; 6] {
+        self.cmd_q
+    }
+
+    /// The command after the Mxt filter (rad).
+    pub fn filtered(&self) -> [f64; 6] {
+        self.filt_q
+    }
+
+    /// The active alarm, if any.
+    pub fn alarm(&self) -> Option<Alarm> {
+        self.alarm.clone()
+    }
+
+    /// Program state.
+    pub fn state(&self) -> ProgramState {
+        self.state
+    }
+
+    /// Contact wrench at the wrist sensor in the tool frame `[fx, fy, fz, tx, ty, tz]`
+    /// (N, N·m), with sensor noise, as of the last cycle.
+    pub fn wrench_tool(&self) -> [f64; 6] {
+        self.wrench
+    }
+
+    /// Counters and extremes.
+    pub fn stats(&self) -> SimStats {
+        self.stats
+    }
+
+    /// Forget counters and extremes.
+    pub fn clear_stats(&mut self) {
+        self.stats = SimStats::default();
+    }
+
+    /// `TCount`: cycles without a packet while `MXTTOUT` ≠ −1 (wraps).
+    pub fn t_count(&self) -> u16 {
+        self.t_count
+    }
+
+    /// Output bits `[bit_top, bit_top + 16)`.
+    pub fn outputs(&self, bit_top: u16) -> u16 {
+        get_window(&self.outputs, bit_top)
+    }
+
+    /// Set input bits `[bit_top, bit_top + 16)` (test stimulus).
+    pub fn set_inputs(&mut self, bit_top: u16, value: u16) {
+        write_window(&mut self.inputs, bit_top, 0xFFFF, value);
+    }
+
+    /// Raise an alarm now (fault injection).
+    pub fn inject_alarm(&mut self, code: u32, message: &str) {
+        self.raise(code, message.to_owned());
+    }
+
+    /// Change `MXTTOUT` (ms, −1 = none).
+    pub fn set_mxttout_ms(&mut self, mxttout_ms: i64) {
+        self.cfg.mxttout_ms = mxttout_ms.max(-1);
+    }
+
+    /// Change the acceleration limit of the filtered command (`None` = unchecked).
+    pub fn set_acc_limit_rad_s2(&mut self, limit: Option<[f64; 6]>) {
+        self.cfg.acc_limit_rad_s2 = limit;
+    }
+
+    /// Change the Mxt filter time (ms, clamped to ≥ 0).
+    pub fn set_filter_ms(&mut self, filter_ms: f64) {
+        if filter_ms.is_finite() {
+            self.cfg.filter_ms = filter_ms.max(0.0);
+        }
+    }
+
+    /// Replace the contact world.
+    pub fn set_world(&mut self, world: super::World) {
+        self.cfg.world = world;
+        self.update_contact();
+    }
+
+    /// Clear the alarm (R3 `RSTALRM`). The program stays stopped until [`SimCore::restart`].
+    pub fn reset_alarm(&mut self) {
+        if self.state == ProgramState::Alarm {
+            self.state = ProgramState::Stopped;
+        }
+        self.alarm = None;
+    }
+
+    /// Stop the program (R3 `STOP`).
+    pub fn stop_program(&mut self) {
+        if self.state == ProgramState::Running || self.state == ProgramState::Ended {
+            self.state = ProgramState::Stopped;
+        }
+    }
+
+    /// Start the Mxt program again (R3 `RUN`). Refused (returns `false`) while an alarm is
+    /// active. The command is re-seeded from the encoder position; the `MXTTOUT` clock and
+    /// `TCount` restart.
+    pub fn restart(&mut self) -> bool {
+        if self.alarm.is_some() {
+            return false;
+        }
+        self.state = ProgramState::Running;
+        self.cmd_q = self.q;
+        self.filt_q = self.q;
+        self.filt_v = [0.0; 6];
+        self.filt_a = [0.0; 6];
+        self.t_count = 0;
+        self.packet_this_cycle = false;
+        self.last_move_ns = None;
+        if let Some(t) = self.t_ns {
+            self.last_packet_ns = t;
+        }
+        true
+    }
+
+    /// Reset the alarm and restart the program (the in-process equivalent of
+    /// `RSTALRM` + `RUN`).
+    pub fn reset(&mut self) {
+        self.reset_alarm();
+        self.restart();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The fault model, timeouts, servo lag, IO window and malformed input of the pure core.
+    use super::*;
+    use crate::melfa::packet::{PACKET_LEN, Payload};
+
+    const CYCLE_NS: u64 = 3_500_000;
+
+    fn core_with(f: impl FnOnce(&mut SimConfig)) -> SimCore {
+        let mut cfg = SimConfig::default();
+        f(&mut cfg);
+        SimCore::new(cfg).unwrap()
+    }
+
+    fn request(command: Command, q: &[f64; 6], c_count: u32) -> [u8; PACKET_LEN] {
+        let j: [f32; 8] = std::array::from_fn(|i| if i < 6 { q[i] as f32 } else { 0.0 });
+        let p = Packet {
+            command,
+            send_type: if command == Command::Move {
+                DataType::Joint
+            } else {
+                DataType::Null
+            },
+            recv_type: DataType::FbJoint,
+            dat: Payload::from_joint(&j),
+            c_count,
+            recv_type1: DataType::FbPose,
+            recv_type2: DataType::FJoint,
+            recv_type3: DataType::FbkCur,
+            ..Packet::null()
+        };
+        let mut buf = [0u8; PACKET_LEN];
+        packet::encode(&p, &mut buf);
+        buf
+    }
+
+    fn fb_joints(reply: &[u8]) -> [f64; 6] {
+        let p = packet::decode(reply).unwrap();
+        p.monitor(DataType::FbJoint).unwrap().joint6_rad()
+    }
+
+    /// Stream MOVEs to `target` growing `step_rad` per cycle on joint `joint`; returns the
+    /// alarm if any.
+    fn ramp(core: &mut SimCore, joint: usize, step_rad: f64, cycles: u64) -> Option<Alarm> {
+        let mut t = 0;
+        let mut q = core.joints();
+        core.handle(&request(Command::Null, &q, 0), t)?;
+        for k in 0..cycles {
+            t += CYCLE_NS;
+            q[joint] += step_rad;
+            if core
+                .handle(&request(Command::Move, &q, k as u32), t)
+                .is_none()
+            {
+                return core.alarm();
+            }
+        }
+        core.alarm()
+    }
+
+    #[test]
+    fn null_handshake_reports_the_encoder_position_and_echoes_ccount() {
+        let mut core = core_with(|_| {});
+        let q0 = core.joints();
+        let reply = core.handle(&request(Command::Null, &q0, 77), 0).unwrap();
+        let p = packet::decode(&reply).unwrap();
+        assert_eq!(p.c_count, 77);
+        assert_eq!(p.recv_type, DataType::FbJoint);
+        assert_eq!(p.send_type, DataType::FbJoint);
+        assert_eq!(p.recv_type1, DataType::FbPose);
+        for i in 0..6 {
+            assert!((fb_joints(&reply)[i] - q0[i]).abs() < 1e-6);
+        }
+        // FB_POSE is the tool pose by FK, in mm.
+        let pose = p.monitor(DataType::FbPose).unwrap().pose().to_si();
+        let chain = Chain::rv5as().unwrap();
+        let iso = chain.fk_tool(&q0);
+        for i in 0..3 {
+            assert!((pose.p_m[i] - iso.translation.vector[i]).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn speed_exceed_alarms_just_above_the_threshold_and_not_below() {
+        let limit_step = RV_VEL_J2 * CYCLE_NS as f64 * 1e-9;
+        let mut below = core_with(|c| c.acc_limit_rad_s2 = None);
+        assert_eq!(ramp(&mut below, 1, limit_step * 0.995, 50), None);
+        assert_eq!(below.state(), ProgramState::Running);
+
+        let mut above = core_with(|c| c.acc_limit_rad_s2 = None);
+        let alarm = ramp(&mut above, 1, limit_step * 1.005, 50).unwrap();
+        assert_eq!(alarm.code, codes::JOINT_SPEED_EXCEEDED);
+        assert!(alarm.message.contains("J2"), "{}", alarm.message);
+        assert_eq!(above.state(), ProgramState::Alarm);
+        // Stopped program: no reply, no motion.
+        let q = above.joints();
+        assert!(
+            above
+                .handle(&request(Command::Null, &q, 1), 1_000_000_000)
+                .is_none()
+        );
+        for i in 0..6 {
+            assert!((above.joints()[i] - q[i]).abs() < 1e-12);
+        }
+    }
+
+    const RV_VEL_J2: f64 = 2.16421;
+
+    #[test]
+    fn acceleration_limit_trips_on_a_velocity_step_through_the_filter() {
+        // A 1 rad/s velocity step through a 10 ms first-order filter peaks near 100 rad/s² at
+        // the filter output, above the default 60 rad/s² limit for J2 …
+        let step = 1.0 * CYCLE_NS as f64 * 1e-9;
+        let mut core = core_with(|_| {});
+        let alarm = ramp(&mut core, 1, step, 20).unwrap();
+        assert_eq!(alarm.code, codes::JOINT_ACCEL_EXCEEDED);
+        // … while a 0.3 rad/s step stays below it.
+        let mut core = core_with(|_| {});
+        assert_eq!(ramp(&mut core, 1, 0.3 * CYCLE_NS as f64 * 1e-9, 100), None);
+        // And a longer filter smooths the 1 rad/s step below the limit (the #27 advice).
+        let mut core = core_with(|c| c.filter_ms = 100.0);
+        assert_eq!(ramp(&mut core, 1, step, 100), None);
+    }
+
+    #[test]
+    fn joint_limit_alarms() {
+        let mut core = core_with(|c| c.initial_q_rad[4] = 2.09);
+        let alarm = ramp(&mut core, 4, 0.002, 10).unwrap();
+        assert_eq!(alarm.code, codes::JOINT_LIMIT);
+        assert!(alarm.message.contains("J5"));
+    }
+
+    #[test]
+    fn mxttout_raises_after_the_timeout_and_minus_one_holds_forever() {
+        let mut core = core_with(|c| c.mxttout_ms = 100);
+        let q = core.joints();
+        core.handle(&request(Command::Null, &q, 0), 0).unwrap();
+        core.tick(90_000_000);
+        assert_eq!(core.alarm(), None);
+        assert!(core.t_count() > 20, "TCount counts silent cycles");
+        core.tick(110_000_000);
+        assert_eq!(core.alarm().map(|a| a.code), Some(codes::MXT_TIMEOUT));
+
+        let mut hold = core_with(|c| c.mxttout_ms = -1);
+        let mut q = hold.joints();
+        hold.handle(&request(Command::Null, &q, 0), 0).unwrap();
+        q[0] += 0.005;
+        hold.handle(&request(Command::Move, &q, 1), CYCLE_NS)
+            .unwrap();
+        hold.tick(60_000_000_000); // a minute of silence
+        assert_eq!(hold.alarm(), None);
+        assert_eq!(hold.t_count(), 0);
+        assert!(
+            (hold.joints()[0] - q[0]).abs() < 1e-6,
+            "servo holds the last command"
+        );
+        assert!(
+            hold.handle(&request(Command::Null, &q, 2), 60_000_000_001)
+                .is_some()
+        );
+    }
+
+    #[test]
+    fn mxttout_counts_from_program_start() {
+        let mut core = core_with(|c| c.mxttout_ms = 50);
+        core.tick(0);
+        core.tick(60_000_000);
+        assert_eq!(core.alarm().map(|a| a.code), Some(codes::MXT_TIMEOUT));
+    }
+
+    #[test]
+    fn servo_lag_for_a_step_is_tens_of_ms() {
+        // A small step (within one cycle's speed limit) on J1 and J6; time to 50 %.
+        let mut core = core_with(|c| c.acc_limit_rad_s2 = None);
+        let mut q = core.joints();
+        let q0 = q;
+        core.handle(&request(Command::Null, &q, 0), 0).unwrap();
+        q[0] += 0.005;
+        q[5] += 0.005;
+        core.handle(&request(Command::Move, &q, 1), 1).unwrap();
+        let mut t50 = [None; 6];
+        let mut t = 1;
+        while t < 500_000_000 {
+            t += CYCLE_NS;
+            core.handle(&request(Command::Null, &q, 2), t).unwrap();
+            for j in [0, 5] {
+                if t50[j].is_none() && core.joints()[j] - q0[j] >= 0.0025 {
+                    t50[j] = Some(t);
+                }
+            }
+        }
+        let ms = |j: usize| t50[j].unwrap() as f64 * 1e-6;
+        assert!((30.0..=90.0).contains(&ms(0)), "J1 50 % after {} ms", ms(0));
+        assert!((15.0..=60.0).contains(&ms(5)), "J6 50 % after {} ms", ms(5));
+        assert!(ms(5) < ms(0), "the wrist is faster than the base");
+        // Settles onto the command without overshoot (critical damping).
+        assert!((core.joints()[0] - q[0]).abs() < 1e-5);
+        assert!(core.joints()[0] <= q[0] + 1e-7);
+    }
+
+    #[test]
+    fn malformed_datagrams_get_no_reply_and_are_counted() {
+        let mut core = core_with(|_| {});
+        assert!(core.handle(&[0u8; 10], 0).is_none());
+        let mut bad = request(Command::Null, &core.joints(), 0);
+        bad[0] = 7; // unknown Command
+        assert!(core.handle(&bad, 1).is_none());
+        assert!(core.handle(&[0u8; PACKET_LEN + 1], 2).is_none());
+        assert_eq!(core.stats().malformed, 3);
+        assert_eq!(
+            core.state(),
+            ProgramState::Running,
+            "garbage does not stop the program"
+        );
+        assert!(
+            core.handle(&request(Command::Null, &core.joints(), 0), 3)
+                .is_some()
+        );
+    }
+
+    #[test]
+    fn end_stops_the_program_and_reset_restarts_it() {
+        let mut core = core_with(|_| {});
+        let q = core.joints();
+        assert!(core.handle(&request(Command::End, &q, 0), 0).is_some());
+        assert_eq!(core.state(), ProgramState::Ended);
+        assert!(core.handle(&request(Command::Null, &q, 1), 1).is_none());
+        core.reset();
+        assert_eq!(core.state(), ProgramState::Running);
+        assert!(core.handle(&request(Command::Null, &q, 2), 2).is_some());
+    }
+
+    #[test]
+    fn restart_is_refused_while_an_alarm_is_active() {
+        let mut core = core_with(|_| {});
+        core.tick(0);
+        core.inject_alarm(codes::INJECTED, "test");
+        assert!(!core.restart());
+        assert_eq!(core.state(), ProgramState::Alarm);
+        core.reset_alarm();
+        assert_eq!(core.state(), ProgramState::Stopped);
+        assert!(core.restart());
+        assert_eq!(core.alarm(), None);
+    }
+
+    #[test]
+    fn io_window_writes_through_the_mask_and_reads_back() {
+        let mut core = core_with(|_| {});
+        core.set_inputs(16, 0xA5A5);
+        let q = core.joints();
+        let mut p = packet::decode(&request(Command::Null, &q, 0)).unwrap();
+        p.send_io_type = IoType::Out;
+        p.recv_io_type = IoType::Out;
+        p.bit_top = 900;
+        p.bit_mask = 0x00FF;
+        p.io_data = 0xFF02;
+        let mut buf = [0u8; PACKET_LEN];
+        packet::encode(&p, &mut buf);
+        let r = packet::decode(&core.handle(&buf, 0).unwrap()).unwrap();
+        assert_eq!(r.io_data, 0x0002, "bits outside the mask are not written");
+        assert_eq!(core.outputs(900), 0x0002);
+        p.send_io_type = IoType::Null;
+        p.recv_io_type = IoType::In;
+        p.bit_top = 16;
+        packet::encode(&p, &mut buf);
+        let r = packet::decode(&core.handle(&buf, 1).unwrap()).unwrap();
+        assert_eq!(r.io_data, 0xA5A5);
+    }
+
+    #[test]
+    fn additional_axis_must_be_echoed() {
+        let mut core = core_with(|c| c.additional_axes = [Some(0.3), None]);
+        let q = core.joints();
+        core.handle(&request(Command::Null, &q, 0), 0).unwrap();
+        // `request` sends 0 for j7: the RV-7FL failure of melfa.md §4.
+        assert!(
+            core.handle(&request(Command::Move, &q, 1), CYCLE_NS)
+                .is_none()
+        );
+        assert_eq!(core.alarm().map(|a| a.code), Some(codes::ADDITIONAL_AXIS));
+    }
+
+    #[test]
+    fn contact_with_the_table_shows_in_the_wrench() {
+        let mut core = core_with(|c| {
+            c.contact.force_noise_n = 0.0;
+            c.contact.torque_noise_nm = 0.0;
+        });
+        core.tick(0);
+        assert_eq!(core.wrench_tool(), [0.0; 6]);
+        let tool_z = Chain::rv5as()
+            .unwrap()
+            .fk_tool(&core.joints())
+            .translation
+            .vector
+            .z;
+        core.set_world(crate::melfa::sim::World {
+            table_z_m: Some(tool_z + 0.01),
+            boxes: vec![],
+        });
+        let w = core.wrench_tool();
+        let f = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        let k = core.config().contact.effective_stiffness_n_m();
+        assert!((f - 0.01 * k).abs() < 1e-6, "{f}");
+    }
+}

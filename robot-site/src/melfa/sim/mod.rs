@@ -1,0 +1,241 @@
+//! Controller simulator speaking the Mxt UDP protocol (reference/melfa.md §8).
+//!
+//! - [`SimCore`] (`core.rs`): the pure model — Mxt filter, heavy-arm servo dynamics, fault model,
+//!   IO window, F/T contact. Time is injected (`now_ns` arguments); it never reads a clock or
+//!   touches a socket, so the offline evaluator runs it faster than real time.
+//! - [`contact`]: the world and the wrench formula.
+//! - [`SimServer`] (`server.rs`): a thin server around a shared core — the Mxt UDP port, the R3
+//!   TCP text port for state/reset, and a UDP F/T monitor port — with network fault injection.
+//!
+//! Must never: send unsolicited Mxt datagrams, reply to a datagram that is not exactly one valid
+//! packet, or move after an alarm until reset.
+
+pub mod contact;
+pub mod core;
+pub mod server;
+
+pub use contact::{Aabb, ContactParams, World};
+pub use core::{ProgramState, SimCore, SimStats};
+pub use server::{NetFaults, SimCounters, SimHandle, SimServer, SimServerConfig};
+
+use crate::kinematics::{JointLimits, KinematicsError};
+use nalgebra::Isometry3;
+use std::time::Duration;
+
+/// Alarm numbers raised by the simulator.
+///
+/// The real controller's numbers for these conditions are **not confirmed** (melfa.md §9); only
+/// L6130 "Network communication error" is attested in Mxt use, and it is used here for the Mxt
+/// timeout (an inference: it was seen when packets did not get through). The 9xxx numbers are
+/// simulator-assigned; match on the constants, never on the digits.
+pub mod codes {
+    /// Commanded per-packet joint increment above the joint speed limit × cycle.
+    pub const JOINT_SPEED_EXCEEDED: u32 = 9010;
+    /// Joint acceleration of the filtered command above the configured limit.
+    pub const JOINT_ACCEL_EXCEEDED: u32 = 9020;
+    /// Commanded joint position outside the software limits.
+    pub const JOINT_LIMIT: u32 = 9030;
+    /// An additional axis that exists was commanded with a value other than its current one.
+    pub const ADDITIONAL_AXIS: u32 = 9040;
+    /// MOVE with a `SendType` that does not match the Mxt mode, or non-finite values.
+    pub const BAD_COMMAND: u32 = 9050;
+    /// No packet within `MXTTOUT` (L6130, see the module note).
+    pub const MXT_TIMEOUT: u32 = 6130;
+    /// Raised on request by a test ([`super::SimCore::inject_alarm`]).
+    pub const INJECTED: u32 = 9099;
+}
+
+/// How the reply's `CCount` is filled (which one the real controller does is unconfirmed, §9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CCountMode {
+    /// Echo the PC's counter.
+    #[default]
+    Echo,
+    /// The controller's own reply counter.
+    Own,
+}
+
+/// Second-order servo model per joint: `q̈ = ωn²(r − q) − 2ζωn q̇`, `r` the filtered command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServoParams {
+    /// Natural frequency ωn (rad/s) per joint.
+    pub natural_freq_rad_s: [f64; 6],
+    /// Damping ratio ζ per joint.
+    pub damping: [f64; 6],
+}
+
+impl Default for ServoParams {
+    /// Critically damped (no overshoot: a precision position servo), ωn = 35 rad/s for the
+    /// heavy base axes J1–J3, 45 for J4, 60 for the wrist. A critically damped loop follows a
+    /// ramp with a lag of 2/ωn: 57 ms at the base axes and 33–44 ms at the wrist, plus the
+    /// Mxt filter time — "tens of ms", the latency of heavy industrial arms the paper
+    /// describes. A step reaches 50 % after ≈1.68/ωn ≈ 48 ms (+ filter) at J1–J3.
+    fn default() -> Self {
+        ServoParams {
+            natural_freq_rad_s: [35.0, 35.0, 35.0, 45.0, 60.0, 60.0],
+            damping: [1.0; 6],
+        }
+    }
+}
+
+/// Configuration of [`SimCore`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    /// Controller cycle (3.5 ms for CR800-D).
+    pub cycle: Duration,
+    /// Mxt filter time (ms), the third argument of `Mxt`; modelled as a first-order low-pass
+    /// with time constant `filter_ms`; 0 = no filter.
+    pub filter_ms: f64,
+    /// Servo dynamics.
+    pub servo: ServoParams,
+    /// Joint position and speed limits (speed limit × cycle is the per-packet increment limit).
+    pub limits: JointLimits,
+    /// Acceleration limit of the *filtered* command (rad/s²); `None` disables the check.
+    pub acc_limit_rad_s2: Option<[f64; 6]>,
+    /// `MXTTOUT` in ms: −1 = hold the last command forever; otherwise alarm after that many ms
+    /// without a packet, counted from the program start.
+    pub mxttout_ms: i64,
+    /// Joint position at power-up (rad).
+    pub initial_q_rad: [f64; 6],
+    /// Additional axes j7/j8: `Some(position)` when the axis exists.
+    pub additional_axes: [Option<f64>; 2],
+    /// How `CCount` is filled in replies.
+    pub ccount: CCountMode,
+    /// Encoder pulses per joint radian for the PULSE views (simulator value, not the real one).
+    pub pulses_per_rad: [f64; 6],
+    /// Joint acceleration (rad/s²) that reads as 100 % current.
+    pub current_acc_at_100pct_rad_s2: [f64; 6],
+    /// Joint torque (N·m) from contact that reads as 100 % current.
+    pub current_torque_at_100pct_nm: [f64; 6],
+    /// Tool (TCP) offset from the flange.
+    pub tool: Isometry3<f64>,
+    /// The environment for the F/T model.
+    pub world: World,
+    /// Contact stiffness and noise.
+    pub contact: ContactParams,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        let l = crate::melfa::RV5AS_LIMITS;
+        SimConfig {
+            cycle: Duration::from_nanos(crate::melfa::CYCLE_CR800_NS),
+            filter_ms: 10.0,
+            servo: ServoParams::default(),
+            limits: l,
+            // Ten times the MoveIt planning accelerations: the controller's own limit is
+            // unpublished; this passes any trajectory planned within the MoveIt limits with a
+            // wide margin and trips on velocity steps (a 0.6 rad/s step through a 10 ms filter
+            // peaks at 60 rad/s²).
+            acc_limit_rad_s2: Some(l.max_acc_rad_s2.map(|a| 10.0 * a)),
+            mxttout_ms: -1,
+            // The home pose used by the official driver's simulation (melfa.md §5.1).
+            initial_q_rad: [0.0, 0.0, 1.571, 0.0, 1.571, 0.0],
+            additional_axes: [None, None],
+            ccount: CCountMode::Echo,
+            pulses_per_rad: [1.0e6; 6],
+            current_acc_at_100pct_rad_s2: [20.0, 20.0, 20.0, 30.0, 60.0, 60.0],
+            current_torque_at_100pct_nm: [60.0, 60.0, 30.0, 10.0, 10.0, 5.0],
+            tool: Isometry3::identity(),
+            world: World::default(),
+            contact: ContactParams::default(),
+        }
+    }
+}
+
+/// Errors of the simulator (configuration and server start-up; never per datagram).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimError {
+    /// A configuration value is out of range.
+    #[error("invalid simulator configuration: {field}: {reason}")]
+    Config {
+        /// Field name.
+        field: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The kinematic model could not be built.
+    #[error("simulator kinematics: {0}")]
+    Kinematics(#[from] KinematicsError),
+    /// A socket could not be opened.
+    #[error("simulator {what} socket on {addr}: {source}")]
+    Io {
+        /// Which socket.
+        what: &'static str,
+        /// Address.
+        addr: String,
+        /// OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A server thread could not be spawned.
+    #[error("simulator thread {name}: {source}")]
+    Spawn {
+        /// Thread name.
+        name: &'static str,
+        /// OS error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl SimConfig {
+    /// Check ranges; the only place simulator configuration is validated.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let bad = |field, reason: &str| {
+            Err(SimError::Config {
+                field,
+                reason: reason.to_owned(),
+            })
+        };
+        if self.cycle < Duration::from_micros(500) || self.cycle > Duration::from_millis(100) {
+            return bad("cycle", "must be within 0.5..=100 ms");
+        }
+        if !(self.filter_ms.is_finite() && (0.0..=10_000.0).contains(&self.filter_ms)) {
+            return bad("filter_ms", "must be finite and within 0..=10000 ms");
+        }
+        for i in 0..6 {
+            let (w, z) = (self.servo.natural_freq_rad_s[i], self.servo.damping[i]);
+            if !(w.is_finite() && w > 0.0 && z.is_finite() && z > 0.0) {
+                return bad(
+                    "servo",
+                    "natural frequency and damping must be finite and > 0",
+                );
+            }
+            // Semi-implicit Euler on 4 substeps is stable for ωn·h < 2.
+            if w * self.cycle.as_secs_f64() / 4.0 >= 1.0 {
+                return bad("servo", "natural frequency too high for the cycle");
+            }
+            let l = &self.limits;
+            if !(l.lower_rad[i] < l.upper_rad[i] && l.max_vel_rad_s[i] > 0.0) {
+                return bad("limits", "need lower < upper and a positive speed limit");
+            }
+            let q0 = self.initial_q_rad[i];
+            if !(q0.is_finite() && q0 >= l.lower_rad[i] && q0 <= l.upper_rad[i]) {
+                return bad(
+                    "initial_q_rad",
+                    "must be finite and within the joint limits",
+                );
+            }
+            if let Some(a) = self.acc_limit_rad_s2 {
+                if !(a[i].is_finite() && a[i] > 0.0) {
+                    return bad("acc_limit_rad_s2", "must be finite and > 0");
+                }
+            }
+            if !(self.pulses_per_rad[i].is_finite() && self.pulses_per_rad[i] > 0.0) {
+                return bad("pulses_per_rad", "must be finite and > 0");
+            }
+        }
+        if self.mxttout_ms < -1 {
+            return bad("mxttout_ms", "must be -1 (no timeout) or >= 0 ms");
+        }
+        let c = &self.contact;
+        if !(c.env_stiffness_n_m >= 0.0 && c.robot_stiffness_n_m >= 0.0)
+            || !(c.force_noise_n >= 0.0 && c.torque_noise_nm >= 0.0)
+        {
+            return bad("contact", "stiffness and noise must be >= 0");
+        }
+        Ok(())
+    }
+}
