@@ -12,6 +12,9 @@ use super::{Chain, DOF, Joints, SphericalWrist};
 /// Error norm (mixed m / rad) above which the IK uses the full damping law.
 const IK_DAMPING_ERROR_REF: f64 = 0.01;
 
+/// Seed error norm (mixed m / rad) above which the closed-form candidates are tried first.
+const FAR_SEED_ERROR: f64 = 0.2;
+
 /// How [`Chain::ik`] treats joint limits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LimitPolicy {
@@ -325,7 +328,9 @@ impl Chain {
     ///    solution, a few mm away, so this converges in 2–4 iterations).
     /// 3. If that fails and `opts.analytic_fallback` is set and the chain has an in-line
     ///    spherical wrist, restarts from each closed-form solution (mapped by ±2π into the
-    ///    limits, nearest to the seed first) and polishes it with the same iteration.
+    ///    limits, nearest to the seed first) and polishes it with the same iteration. When the
+    ///    seed's pose error exceeds 0.2 (m + rad norm), these candidates are tried before the
+    ///    seed itself.
     ///
     /// The returned joints satisfy `‖p_err‖ ≤ tol_m`, `‖r_err‖ ≤ tol_rad` and the limits (with
     /// margin). Errors: [`IkError::OutOfLimits`] if solutions exist only outside the limits,
@@ -386,7 +391,12 @@ impl Chain {
             None
         };
 
-        if let Some(q) = try_start(seed, &mut limit_err, &mut best_residual) {
+        // A seed far from the target (not the teleop case) would spend the whole iteration
+        // budget wandering: start from the closed-form candidates instead, seed last.
+        let seed_err = pose_error(&target, &self.fk_tool(seed)).norm();
+        let analytic_first =
+            opts.analytic_fallback && self.wrist.is_some() && seed_err > FAR_SEED_ERROR;
+        if !analytic_first && let Some(q) = try_start(seed, &mut limit_err, &mut best_residual) {
             return Ok(q);
         }
 
@@ -425,6 +435,9 @@ impl Chain {
             }
         }
 
+        if analytic_first && let Some(q) = try_start(seed, &mut limit_err, &mut best_residual) {
+            return Ok(q);
+        }
         if let Some(e) = limit_err {
             return Err(e);
         }
