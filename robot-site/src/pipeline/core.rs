@@ -1,0 +1,661 @@
+//! The pipeline core: intake → supervisor → target → filter → safety → IK → joint command.
+//!
+//! Owns: the site state machine (DESIGN §6.1), the anchor, the last command sent and its two
+//! previous increments, the counters, and the per-cycle flow. One [`Pipeline`] per arm.
+//! Must never: allocate, log, lock, or read a clock in [`Pipeline::offer`] or [`Pipeline::step`]
+//! (time is the `now_ns` argument, site monotonic clock), and never emit an increment larger
+//! than one nominal cycle allows, whatever the time between calls.
+//!
+//! Per step:
+//! 1. `(FK, J)` at the last command sent (`q_sent`) — "commanded pose" and Jacobian.
+//! 2. The newest accepted command (if any) drives the state machine: clutch-in of a new epoch
+//!    captures the anchor from the **measured** pose (`FK(measured_q)`), the filter continues from
+//!    the last command sent (pose and velocity), so resuming never jumps; clutch-out → holding.
+//! 3. Watchdogs (engaged only): `|F| > max_force` → hold; `now − last_accept ≥ hold_after` → hold.
+//! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
+//!    desired tool pose → box → IK: `q_raw = q_sent + J⁺_λ·(x_des ⊖ FK(q_sent))` (damped least
+//!    squares, λ growing as `|det J|` falls; one step for `paper`/`smooth`, whose per-cycle moves
+//!    are sub-millimetre, up to four for `none`). Holding / e-stop / after a hold: the
+//!    jerk-limited joint [`Brake`], then rest.
+//! 5. Safety layer (joint clamps) relative to `q_sent`; if it changed anything the filter is
+//!    re-synced to what was really sent.
+
+use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
+use teleop_protocol::Valid;
+use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
+use teleop_protocol::pose::apply_delta;
+
+use super::config::{ConfigError, PipelineConfig};
+use super::filter::{FilterCtx, MotionFilter, NoneFilter, twist_between};
+use super::intake::{Intake, OpKey, Reject, s_to_ns};
+use super::latency::MIN_SCALE;
+use super::paper::PaperFilter;
+use super::safety::{Clamps, clamp_joints, clamp_workspace, damping_law};
+use super::smooth::SmoothFilter;
+use super::supervisor::{Brake, EventCode, FaultReason, HoldReason, PipelineEvent};
+use crate::kinematics::{Chain, DampingLaw, Joints, dls_solve, manipulability};
+
+/// DLS iterations per cycle for the `none` filter (its target may be far away).
+const NONE_IK_ITERATIONS: usize = 4;
+
+/// What [`Pipeline::offer`] accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Accepted {
+    /// The command opens a clutch epoch the pipeline has not seen from this operator.
+    pub new_epoch: bool,
+    /// The command's clutch flag.
+    pub engaged: bool,
+}
+
+/// Monotonic counters (never reset except by a new [`Pipeline`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PipelineCounters {
+    /// Steps run.
+    pub steps: u64,
+    /// Commands accepted.
+    pub accepted: u64,
+    /// Rejected: duplicate or out-of-order seq.
+    pub duplicate: u64,
+    /// Rejected: stale.
+    pub stale: u64,
+    /// Rejected: stamped in the future.
+    pub from_future: u64,
+    /// Rejected: old or ended epoch.
+    pub epoch: u64,
+    /// Rejected: another operator driving, inhibited (fault/e-stop) or not seeded.
+    pub inhibited: u64,
+    /// Holds by a watchdog (timeout, force, latency, liveliness, lease).
+    pub watchdog_holds: u64,
+    /// Holds by clutch-out or an external request.
+    pub other_holds: u64,
+    /// Faults entered.
+    pub faults: u64,
+    /// E-stops entered.
+    pub estops: u64,
+    /// Cycles in which the workspace box clamped the target or the command.
+    pub clamp_workspace: u64,
+    /// Cycles in which a joint-limit margin slowed a joint.
+    pub clamp_joint_limit: u64,
+    /// Cycles in which the joint speed cap acted.
+    pub clamp_velocity: u64,
+    /// Cycles in which the joint acceleration cap acted.
+    pub clamp_acceleration: u64,
+    /// Cycles with singularity damping (`|det J|` below the threshold).
+    pub damped: u64,
+    /// Cycles in which the filter's own speed limit (Cartesian or configuration-aware) acted.
+    pub filter_saturated: u64,
+}
+
+/// The result of one control cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutput {
+    /// Joint command to send this cycle, rad.
+    pub q_cmd: Joints,
+    /// State after this step.
+    pub state: SiteState,
+    /// The operator's target `anchor ∘ delta` (while engaged).
+    pub target: Option<Isometry3<f64>>,
+    /// Tool pose of `q_cmd`, `FK(q_cmd)`.
+    pub commanded: Isometry3<f64>,
+    /// Latest gripper command, 0 open … 1 closed (`None` until one arrives).
+    pub gripper: Option<f64>,
+    /// The transition or trip of this step, if any.
+    pub event: Option<PipelineEvent>,
+    /// Which safety clamps acted.
+    pub clamps: Clamps,
+    /// The filter's own speed limit acted.
+    pub filter_saturated: bool,
+    /// `|det J|` at the previous command (singularity indicator).
+    pub manipulability: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    op: OpKey,
+    epoch: u64,
+    engaged: bool,
+    delta: Delta,
+    gripper: Option<f64>,
+    t_ns: u64,
+}
+
+#[derive(Debug, Clone)]
+enum Filter {
+    Paper(PaperFilter),
+    Smooth(SmoothFilter),
+    None(NoneFilter),
+}
+
+impl Filter {
+    fn get(&mut self) -> &mut dyn MotionFilter {
+        match self {
+            Filter::Paper(f) => f,
+            Filter::Smooth(f) => f,
+            Filter::None(f) => f,
+        }
+    }
+}
+
+/// The pipeline. See the module documentation.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    cfg: PipelineConfig,
+    chain: Chain,
+    intake: Intake,
+    filter: Filter,
+    damping: DampingLaw,
+    hold_after_ns: u64,
+    state: SiteState,
+    seeded: bool,
+    reseed: bool,
+    q_sent: Joints,
+    d_prev: Joints,
+    d_prev2: Joints,
+    anchor: Option<Isometry3<f64>>,
+    target: Option<Isometry3<f64>>,
+    active_op: Option<OpKey>,
+    epoch: u64,
+    epoch_ended: bool,
+    last_accept_ns: u64,
+    pending: Option<Pending>,
+    brake: Option<Brake>,
+    gripper: Option<f64>,
+    counters: PipelineCounters,
+}
+
+impl Pipeline {
+    /// Validates `cfg` and builds an unseeded pipeline (call [`Pipeline::seed`] with the first
+    /// encoder feedback before anything else).
+    pub fn new(cfg: PipelineConfig, chain: Chain) -> Result<Pipeline, ConfigError> {
+        cfg.validate()?;
+        let filter = match cfg.filter {
+            FilterKind::Paper => Filter::Paper(PaperFilter::new(&cfg.paper, cfg.cycle_s)),
+            FilterKind::Smooth => Filter::Smooth(SmoothFilter::new(&cfg.smooth)),
+            FilterKind::None => Filter::None(NoneFilter::default()),
+        };
+        Ok(Pipeline {
+            intake: Intake::new(&cfg.intake),
+            damping: damping_law(&cfg.safety),
+            hold_after_ns: s_to_ns(cfg.watchdog.hold_after_s) as u64,
+            filter,
+            chain,
+            cfg,
+            state: SiteState::Idle,
+            seeded: false,
+            reseed: false,
+            q_sent: [0.0; 6],
+            d_prev: [0.0; 6],
+            d_prev2: [0.0; 6],
+            anchor: None,
+            target: None,
+            active_op: None,
+            epoch: 0,
+            epoch_ended: true,
+            last_accept_ns: 0,
+            pending: None,
+            brake: None,
+            gripper: None,
+            counters: PipelineCounters::default(),
+        })
+    }
+
+    /// Starts (or restarts) from encoder feedback: command = `measured_q`, at rest, `idle`
+    /// (unless in `fault` / `estop`, which only [`Pipeline::reset`] leaves).
+    pub fn seed(&mut self, measured_q: &Joints) {
+        self.q_sent = *measured_q;
+        self.d_prev = [0.0; 6];
+        self.d_prev2 = [0.0; 6];
+        self.anchor = None;
+        self.target = None;
+        self.brake = None;
+        self.pending = None;
+        self.epoch_ended = true;
+        self.seeded = true;
+        self.reseed = false;
+        if !matches!(self.state, SiteState::Fault | SiteState::Estop) {
+            self.state = SiteState::Idle;
+        }
+    }
+
+    /// Intake of one validated command. `age_ns` is its age on the site clock (after the clock
+    /// offset), `now_ns` the site monotonic time. Newest accepted command wins at the next step.
+    pub fn offer(
+        &mut self,
+        cmd: &Valid<DeltaCommand>,
+        age_ns: i64,
+        now_ns: u64,
+    ) -> Result<Accepted, Reject> {
+        let r = self.gate(cmd, age_ns);
+        match &r {
+            Ok(_) => {
+                self.counters.accepted += 1;
+                self.intake.record(&cmd.op, cmd.seq, now_ns);
+                self.last_accept_ns = now_ns;
+                self.pending = Some(Pending {
+                    op: OpKey::new(&cmd.op),
+                    epoch: cmd.epoch,
+                    engaged: cmd.engaged,
+                    delta: cmd.delta,
+                    gripper: cmd.gripper,
+                    t_ns: cmd.t_ns,
+                });
+            }
+            Err(e) => {
+                let c = &mut self.counters;
+                match e {
+                    Reject::Duplicate { .. } => c.duplicate += 1,
+                    Reject::Stale { .. } => c.stale += 1,
+                    Reject::FromFuture { .. } => c.from_future += 1,
+                    Reject::OldEpoch { .. } | Reject::EpochEnded { .. } => c.epoch += 1,
+                    Reject::Busy | Reject::Inhibited | Reject::NotSeeded => c.inhibited += 1,
+                }
+            }
+        }
+        r
+    }
+
+    fn gate(&self, cmd: &DeltaCommand, age_ns: i64) -> Result<Accepted, Reject> {
+        if !self.seeded {
+            return Err(Reject::NotSeeded);
+        }
+        if matches!(self.state, SiteState::Fault | SiteState::Estop) {
+            return Err(Reject::Inhibited);
+        }
+        self.intake.check_seq(&cmd.op, cmd.seq)?;
+        self.intake.check_age(age_ns)?;
+        let key = OpKey::new(&cmd.op);
+        let same_op = self.active_op == Some(key);
+        if !same_op {
+            if self.active_op.is_some()
+                && matches!(self.state, SiteState::Engaged | SiteState::Holding)
+            {
+                return Err(Reject::Busy);
+            }
+            return Ok(Accepted {
+                new_epoch: true,
+                engaged: cmd.engaged,
+            });
+        }
+        if cmd.epoch < self.epoch {
+            return Err(Reject::OldEpoch {
+                epoch: cmd.epoch,
+                current: self.epoch,
+            });
+        }
+        if cmd.epoch == self.epoch && self.epoch_ended && cmd.engaged {
+            return Err(Reject::EpochEnded { epoch: cmd.epoch });
+        }
+        Ok(Accepted {
+            new_epoch: cmd.epoch > self.epoch,
+            engaged: cmd.engaged,
+        })
+    }
+
+    /// Forgets an operator's sequence counter (its session ended: liveliness or lease lost).
+    pub fn forget_operator(&mut self, op: &str) {
+        self.intake.forget(op);
+    }
+
+    /// External hold (liveliness lost, latency too high, lease lost, …). Only acts while
+    /// engaged; returns the event if it did.
+    pub fn hold(&mut self, reason: HoldReason, now_ns: u64) -> Option<PipelineEvent> {
+        if self.state != SiteState::Engaged {
+            return None;
+        }
+        self.enter_hold(reason, now_ns)
+    }
+
+    fn enter_hold(&mut self, reason: HoldReason, now_ns: u64) -> Option<PipelineEvent> {
+        self.state = SiteState::Holding;
+        self.epoch_ended = true;
+        self.target = None;
+        self.start_brake();
+        match reason {
+            HoldReason::ClutchOut | HoldReason::External => self.counters.other_holds += 1,
+            _ => self.counters.watchdog_holds += 1,
+        }
+        Some(self.event(EventCode::Hold(reason), now_ns))
+    }
+
+    fn start_brake(&mut self) {
+        let w = &self.cfg.watchdog;
+        self.brake = Some(Brake::start(
+            &self.d_prev,
+            &self.d_prev2,
+            self.chain.limits(),
+            w.brake_acc_frac,
+            w.brake_ramp_s,
+            self.cfg.cycle_s,
+        ));
+    }
+
+    /// Controller alarm, link loss, bad feedback: `fault` until [`Pipeline::reset`]. No motion is
+    /// commanded in `fault` (the controller has stopped); the reset re-seeds from the encoders.
+    pub fn fault(&mut self, reason: FaultReason, now_ns: u64) -> Option<PipelineEvent> {
+        if self.state == SiteState::Fault {
+            return None;
+        }
+        self.state = SiteState::Fault;
+        self.epoch_ended = true;
+        self.target = None;
+        self.brake = None;
+        self.counters.faults += 1;
+        Some(self.event(EventCode::Fault(reason), now_ns))
+    }
+
+    /// Emergency stop: brake to rest within the joint limits, then stay until reset.
+    pub fn estop(&mut self, now_ns: u64) -> Option<PipelineEvent> {
+        if matches!(self.state, SiteState::Estop | SiteState::Fault) {
+            return None;
+        }
+        if self.brake.is_none() || self.state == SiteState::Engaged {
+            self.start_brake();
+        }
+        self.state = SiteState::Estop;
+        self.epoch_ended = true;
+        self.target = None;
+        self.counters.estops += 1;
+        Some(self.event(EventCode::Estop, now_ns))
+    }
+
+    /// Clears `fault` / `estop` → `idle`. After a fault the next step re-seeds the command from
+    /// the measured joints (the controller braked where it was); after an e-stop the command
+    /// continues from the last one sent. A new clutch epoch is needed to drive again.
+    pub fn reset(&mut self, now_ns: u64) -> Option<PipelineEvent> {
+        match self.state {
+            SiteState::Fault => self.reseed = true,
+            SiteState::Estop => {}
+            _ => return None,
+        }
+        self.state = SiteState::Idle;
+        Some(self.event(EventCode::Reset, now_ns))
+    }
+
+    fn event(&self, code: EventCode, t_ns: u64) -> PipelineEvent {
+        PipelineEvent {
+            code,
+            state: self.state,
+            t_ns,
+        }
+    }
+
+    /// Current state.
+    pub fn state(&self) -> SiteState {
+        self.state
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> &PipelineCounters {
+        &self.counters
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.cfg
+    }
+
+    /// The kinematic chain in use.
+    pub fn chain(&self) -> &Chain {
+        &self.chain
+    }
+
+    /// The last joint command produced, rad.
+    pub fn q_sent(&self) -> &Joints {
+        &self.q_sent
+    }
+
+    /// The anchor of the current epoch (measured tool pose at clutch-in).
+    pub fn anchor(&self) -> Option<&Isometry3<f64>> {
+        self.anchor.as_ref()
+    }
+
+    /// Samples held back by the `smooth` filter's glitch gate.
+    pub fn glitches(&self) -> u64 {
+        match &self.filter {
+            Filter::Smooth(f) => f.glitches(),
+            _ => 0,
+        }
+    }
+
+    /// One control cycle at site time `now_ns` with the freshest encoder joints `measured_q`,
+    /// the tool wrench `[Fx, Fy, Fz, Tx, Ty, Tz]` (N, N·m) and the latency speed scale
+    /// (`[0, 1]`; non-finite → 0.25).
+    pub fn step(
+        &mut self,
+        now_ns: u64,
+        measured_q: &Joints,
+        wrench_tool: &[f64; 6],
+        speed_scale: f64,
+    ) -> StepOutput {
+        self.counters.steps += 1;
+        let mut event = None;
+        if !measured_q.iter().all(|v| v.is_finite()) {
+            event = self.fault(FaultReason::BadFeedback, now_ns);
+        } else if !self.seeded || self.reseed {
+            self.seed(measured_q);
+        }
+        let speed_scale = if speed_scale.is_finite() {
+            speed_scale.clamp(0.0, 1.0)
+        } else {
+            MIN_SCALE
+        };
+        let dt = self.cfg.cycle_s;
+        let (fk_cmd, jac) = self.chain.fk_and_jacobian(&self.q_sent);
+        let w = manipulability(&jac);
+        let lambda = self.damping.lambda(w);
+        if w < self.damping.manipulability_threshold {
+            self.counters.damped += 1;
+        }
+
+        // 2. The newest command drives the state machine.
+        let mut new_target = None;
+        if let Some(c) = self.pending.take() {
+            if event.is_none() {
+                let (ev, tgt) = self.process(&c, measured_q, &fk_cmd, &jac, now_ns);
+                event = ev;
+                new_target = tgt;
+            }
+        }
+
+        // 3. Watchdogs.
+        if self.state == SiteState::Engaged && event.is_none() {
+            let f = Vector3::new(wrench_tool[0], wrench_tool[1], wrench_tool[2]).norm();
+            if !(f <= self.cfg.watchdog.max_force_n) {
+                event = self.enter_hold(HoldReason::ForceLimit, now_ns);
+            } else if now_ns.saturating_sub(self.last_accept_ns) >= self.hold_after_ns {
+                event = self.enter_hold(HoldReason::CommandTimeout, now_ns);
+            }
+        }
+
+        // 4. Desired joints.
+        let mut clamps = Clamps::default();
+        let mut saturated = false;
+        let q_raw = match self.state {
+            SiteState::Engaged => {
+                let ctx = FilterCtx {
+                    dt_s: dt,
+                    commanded: &fk_cmd,
+                    jacobian: &jac,
+                    max_vel_rad_s: &self.chain.limits().max_vel_rad_s,
+                    measured_q,
+                    chain: &self.chain,
+                    speed_scale,
+                    damping: lambda,
+                };
+                let f = self.filter.get();
+                if let Some((t, t_ns)) = new_target {
+                    f.on_target(&t, t_ns, now_ns, &ctx);
+                }
+                let mut x_des = f.update(&ctx);
+                saturated = f.saturated();
+                if self.cfg.safety.enabled {
+                    if let Some(b) = &self.cfg.safety.workspace {
+                        let mut p = x_des.translation.vector;
+                        if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
+                            x_des.translation.vector = p;
+                            clamps.workspace = true;
+                        }
+                    }
+                }
+                self.ik(&x_des, &fk_cmd, &jac, lambda)
+            }
+            SiteState::Fault => self.q_sent,
+            _ => {
+                let d = self.brake.as_mut().map_or([0.0; 6], Brake::next);
+                if self.state == SiteState::Holding
+                    && event.is_none()
+                    && self.brake.as_ref().is_none_or(Brake::at_rest)
+                {
+                    self.state = SiteState::Stopped;
+                    event = Some(self.event(EventCode::Stopped, now_ns));
+                }
+                std::array::from_fn(|i| self.q_sent[i] + d[i])
+            }
+        };
+
+        // 5. Safety.
+        let q_cmd = if self.cfg.safety.enabled && self.state != SiteState::Fault {
+            clamp_joints(
+                &self.q_sent,
+                &self.d_prev,
+                &q_raw,
+                self.chain.limits(),
+                &self.cfg.safety,
+                dt,
+                &mut clamps,
+            )
+        } else {
+            q_raw
+        };
+        let commanded = self.chain.fk_tool(&q_cmd);
+        let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
+        if self.state == SiteState::Engaged && (clamps.any() || q_cmd != q_raw) {
+            let twist = jac * Vector6::from(d) / dt;
+            self.filter.get().resync(&commanded, &twist);
+        }
+        self.count(&clamps, saturated);
+        self.d_prev2 = self.d_prev;
+        self.d_prev = d;
+        self.q_sent = q_cmd;
+        StepOutput {
+            q_cmd,
+            state: self.state,
+            target: if self.state == SiteState::Engaged {
+                self.target
+            } else {
+                None
+            },
+            commanded,
+            gripper: self.gripper,
+            event,
+            clamps,
+            filter_saturated: saturated,
+            manipulability: w,
+        }
+    }
+
+    fn count(&mut self, c: &Clamps, saturated: bool) {
+        let k = &mut self.counters;
+        k.clamp_workspace += u64::from(c.workspace);
+        k.clamp_joint_limit += u64::from(c.joint_limit);
+        k.clamp_velocity += u64::from(c.velocity);
+        k.clamp_acceleration += u64::from(c.acceleration);
+        k.filter_saturated += u64::from(saturated);
+    }
+
+    /// Damped-least-squares IK from the last command toward `x_des`.
+    fn ik(
+        &self,
+        x_des: &Isometry3<f64>,
+        fk_cmd: &Isometry3<f64>,
+        jac: &Matrix6<f64>,
+        lambda: f64,
+    ) -> Joints {
+        let step = |q: &Joints, fk: &Isometry3<f64>, j: &Matrix6<f64>, l: f64| -> Joints {
+            let dq = dls_solve(j, &twist_between(x_des, fk), l);
+            std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
+        };
+        let mut q = step(&self.q_sent, fk_cmd, jac, lambda);
+        if matches!(self.filter, Filter::None(_)) {
+            for _ in 1..NONE_IK_ITERATIONS {
+                let (fk, j) = self.chain.fk_and_jacobian(&q);
+                q = step(&q, &fk, &j, self.damping.lambda(manipulability(&j)));
+            }
+        }
+        q
+    }
+
+    /// Applies one accepted command to the state machine; returns the event and, if the command
+    /// carries a target for this epoch, `(target, sender stamp)`.
+    fn process(
+        &mut self,
+        c: &Pending,
+        measured_q: &Joints,
+        fk_cmd: &Isometry3<f64>,
+        jac: &Matrix6<f64>,
+        now_ns: u64,
+    ) -> (Option<PipelineEvent>, Option<(Isometry3<f64>, u64)>) {
+        let same_op = self.active_op == Some(c.op);
+        let mut event = None;
+        match self.state {
+            SiteState::Engaged => {
+                if !same_op {
+                    return (None, None);
+                }
+                if !c.engaged {
+                    return (self.enter_hold(HoldReason::ClutchOut, now_ns), None);
+                }
+                if c.epoch > self.epoch {
+                    self.begin_epoch(c, measured_q, fk_cmd, jac);
+                    event = Some(self.event(EventCode::Reanchored, now_ns));
+                } else if c.epoch < self.epoch {
+                    return (None, None);
+                }
+            }
+            SiteState::Idle | SiteState::Stopped | SiteState::Holding => {
+                let new_epoch = !same_op || c.epoch > self.epoch || !self.epoch_ended;
+                if !(c.engaged && new_epoch) {
+                    return (None, None);
+                }
+                self.begin_epoch(c, measured_q, fk_cmd, jac);
+                self.state = SiteState::Engaged;
+                event = Some(self.event(EventCode::Engaged, now_ns));
+            }
+            SiteState::Fault | SiteState::Estop => return (None, None),
+        }
+        if let Some(g) = c.gripper {
+            self.gripper = Some(g);
+        }
+        let Some(anchor) = self.anchor else {
+            return (event, None);
+        };
+        let mut t = apply_delta(&anchor, &c.delta);
+        if self.cfg.safety.enabled {
+            if let Some(b) = &self.cfg.safety.workspace {
+                let mut p = t.translation.vector;
+                if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
+                    t.translation.vector = p;
+                    self.counters.clamp_workspace += 1;
+                }
+            }
+        }
+        self.target = Some(t);
+        (event, Some((t, c.t_ns)))
+    }
+
+    fn begin_epoch(
+        &mut self,
+        c: &Pending,
+        measured_q: &Joints,
+        fk_cmd: &Isometry3<f64>,
+        jac: &Matrix6<f64>,
+    ) {
+        self.active_op = Some(c.op);
+        self.epoch = c.epoch;
+        self.epoch_ended = false;
+        self.anchor = Some(self.chain.fk_tool(measured_q));
+        self.brake = None;
+        let twist = jac * Vector6::from(self.d_prev) / self.cfg.cycle_s;
+        self.filter.get().begin(fk_cmd, &twist);
+    }
+}

@@ -1,0 +1,296 @@
+//! Command intake gates: per-operator sequence gate and stale gate, with typed rejects.
+//!
+//! Owns: the per-operator "last accepted `seq`" table (a fixed array of [`MAX_OPERATORS`] slots
+//! holding the operator id inline, least-recently-used eviction) and the age checks.
+//! Must never: allocate, read a clock (the caller passes `age_ns`, already on the site clock after
+//! the clock-offset correction, and `now_ns`), or trust the sender's stamp for a timeout.
+//! State-dependent rejects (epoch rules, fault/e-stop) are decided by the pipeline core, which
+//! owns the state machine; they are listed here so every reject has one stable code.
+
+use teleop_protocol::ids::MAX_ID_LEN;
+
+use super::config::IntakeConfig;
+
+/// Operators remembered by the sequence gate (older ones are evicted, LRU).
+pub const MAX_OPERATORS: usize = 8;
+
+/// Why a command was dropped. [`Reject::code`] is stable (logs, counters, `/site/rejects`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Reject {
+    /// `seq` not above the last accepted one from this operator (duplicate or reordered).
+    #[error("duplicate or out-of-order seq {seq} (last accepted {last})")]
+    Duplicate {
+        /// The command's seq.
+        seq: u64,
+        /// Last accepted seq.
+        last: u64,
+    },
+    /// Older than `max_age` on the site clock.
+    #[error("stale: age {age_ns} ns above the limit {max_ns} ns")]
+    Stale {
+        /// Age on the site clock, ns.
+        age_ns: i64,
+        /// The limit, ns.
+        max_ns: i64,
+    },
+    /// Stamped in the site's future beyond the tolerance (clock offset estimate broken).
+    #[error("stamped {ahead_ns} ns in the future (tolerance {max_ns} ns)")]
+    FromFuture {
+        /// How far ahead, ns.
+        ahead_ns: i64,
+        /// The tolerance, ns.
+        max_ns: i64,
+    },
+    /// `epoch` below the operator's current clutch epoch.
+    #[error("epoch {epoch} is older than the current epoch {current}")]
+    OldEpoch {
+        /// The command's epoch.
+        epoch: u64,
+        /// Current epoch.
+        current: u64,
+    },
+    /// An engaged command for a clutch epoch that already ended (hold, clutch-out): re-clutch.
+    #[error("epoch {epoch} has ended (hold or clutch-out); a new clutch epoch is needed")]
+    EpochEnded {
+        /// The ended epoch.
+        epoch: u64,
+    },
+    /// Another operator is driving (engaged or holding); the lease should prevent this.
+    #[error("another operator is driving the arm")]
+    Busy,
+    /// The pipeline is in `fault` or `estop`; commands are ignored until reset.
+    #[error("commands are inhibited until reset")]
+    Inhibited,
+    /// The pipeline has not been seeded from the measured joints yet.
+    #[error("pipeline not seeded from encoder feedback")]
+    NotSeeded,
+}
+
+impl Reject {
+    /// Stable machine-readable code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Reject::Duplicate { .. } => "duplicate",
+            Reject::Stale { .. } => "stale",
+            Reject::FromFuture { .. } => "from_future",
+            Reject::OldEpoch { .. } => "old_epoch",
+            Reject::EpochEnded { .. } => "epoch_ended",
+            Reject::Busy => "busy",
+            Reject::Inhibited => "inhibited",
+            Reject::NotSeeded => "not_seeded",
+        }
+    }
+}
+
+/// Fixed-capacity operator id (no allocation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct OpKey {
+    bytes: [u8; MAX_ID_LEN],
+    len: u8,
+}
+
+impl OpKey {
+    /// Ids longer than [`MAX_ID_LEN`] are truncated (validated ids never are).
+    pub(crate) fn new(id: &str) -> OpKey {
+        let b = id.as_bytes();
+        let n = b.len().min(MAX_ID_LEN);
+        let mut bytes = [0u8; MAX_ID_LEN];
+        bytes[..n].copy_from_slice(&b[..n]);
+        OpKey {
+            bytes,
+            len: n as u8,
+        }
+    }
+
+    fn matches(&self, id: &str) -> bool {
+        let b = id.as_bytes();
+        b.len().min(MAX_ID_LEN) == usize::from(self.len)
+            && self.bytes[..usize::from(self.len)] == b[..usize::from(self.len)]
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    key: OpKey,
+    last_seq: u64,
+    used_ns: u64,
+}
+
+/// The sequence and age gates.
+#[derive(Debug, Clone)]
+pub struct Intake {
+    slots: [Option<Slot>; MAX_OPERATORS],
+    max_age_ns: i64,
+    max_future_ns: i64,
+}
+
+/// Seconds → ns, saturating.
+pub(crate) fn s_to_ns(s: f64) -> i64 {
+    (s * 1e9).round().clamp(0.0, i64::MAX as f64) as i64
+}
+
+impl Intake {
+    /// Gates with the configured limits.
+    pub fn new(cfg: &IntakeConfig) -> Intake {
+        Intake {
+            slots: [None; MAX_OPERATORS],
+            max_age_ns: s_to_ns(cfg.max_age_s),
+            max_future_ns: s_to_ns(cfg.max_future_s),
+        }
+    }
+
+    /// Age gate only: `Stale` iff `age_ns > max_age`, `FromFuture` iff `-age_ns > max_future`.
+    pub fn check_age(&self, age_ns: i64) -> Result<(), Reject> {
+        if age_ns > self.max_age_ns {
+            return Err(Reject::Stale {
+                age_ns,
+                max_ns: self.max_age_ns,
+            });
+        }
+        if age_ns < -self.max_future_ns {
+            return Err(Reject::FromFuture {
+                ahead_ns: age_ns.saturating_neg(),
+                max_ns: self.max_future_ns,
+            });
+        }
+        Ok(())
+    }
+
+    /// Sequence gate only (does not record): `Duplicate` iff `seq ≤` the last accepted seq.
+    pub fn check_seq(&self, op: &str, seq: u64) -> Result<(), Reject> {
+        match self.find(op) {
+            Some(i) => match &self.slots[i] {
+                Some(s) if seq <= s.last_seq => Err(Reject::Duplicate {
+                    seq,
+                    last: s.last_seq,
+                }),
+                _ => Ok(()),
+            },
+            None => Ok(()),
+        }
+    }
+
+    /// Records an accepted `seq` for `op` (call only after every other gate passed).
+    pub fn record(&mut self, op: &str, seq: u64, now_ns: u64) {
+        if let Some(i) = self.find(op) {
+            if let Some(s) = &mut self.slots[i] {
+                s.last_seq = seq;
+                s.used_ns = now_ns;
+            }
+            return;
+        }
+        let slot = Slot {
+            key: OpKey::new(op),
+            last_seq: seq,
+            used_ns: now_ns,
+        };
+        let idx = match self.slots.iter().position(Option::is_none) {
+            Some(i) => i,
+            None => {
+                let mut oldest = 0;
+                for (i, s) in self.slots.iter().enumerate() {
+                    let (a, b) = (
+                        s.map_or(0, |s| s.used_ns),
+                        self.slots[oldest].map_or(0, |s| s.used_ns),
+                    );
+                    if a < b {
+                        oldest = i;
+                    }
+                }
+                oldest
+            }
+        };
+        self.slots[idx] = Some(slot);
+    }
+
+    /// Forgets an operator (new session: its `seq` may restart). Called by the site when the
+    /// operator's liveliness token or lease goes away.
+    pub fn forget(&mut self, op: &str) {
+        if let Some(i) = self.find(op) {
+            self.slots[i] = None;
+        }
+    }
+
+    fn find(&self, op: &str) -> Option<usize> {
+        self.slots
+            .iter()
+            .position(|s| s.as_ref().is_some_and(|s| s.key.matches(op)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn intake() -> Intake {
+        Intake::new(&IntakeConfig::default())
+    }
+
+    #[test]
+    fn duplicates_and_reorders_are_dropped_per_operator() {
+        let mut g = intake();
+        assert_eq!(g.check_seq("alice", 5), Ok(()));
+        g.record("alice", 5, 0);
+        assert_eq!(
+            g.check_seq("alice", 5),
+            Err(Reject::Duplicate { seq: 5, last: 5 })
+        );
+        assert_eq!(
+            g.check_seq("alice", 4),
+            Err(Reject::Duplicate { seq: 4, last: 5 })
+        );
+        assert_eq!(g.check_seq("alice", 6), Ok(()));
+        // Another operator has its own counter.
+        assert_eq!(g.check_seq("bob", 1), Ok(()));
+        g.forget("alice");
+        assert_eq!(g.check_seq("alice", 1), Ok(()));
+    }
+
+    #[test]
+    fn stale_at_threshold_not_before() {
+        let g = intake();
+        let max = 150_000_000;
+        assert_eq!(g.check_age(0), Ok(()));
+        assert_eq!(g.check_age(max - 1), Ok(()));
+        assert_eq!(g.check_age(max), Ok(()));
+        assert_eq!(
+            g.check_age(max + 1),
+            Err(Reject::Stale {
+                age_ns: max + 1,
+                max_ns: max
+            })
+        );
+        assert_eq!(g.check_age(-100_000_000), Ok(()));
+        assert!(matches!(
+            g.check_age(-100_000_001),
+            Err(Reject::FromFuture { .. })
+        ));
+    }
+
+    #[test]
+    fn lru_eviction_keeps_the_table_bounded() {
+        let mut g = intake();
+        let names = ["a", "b", "c", "d", "e", "f", "g", "h", "i"];
+        for (t, n) in names.iter().enumerate() {
+            g.record(n, 10, t as u64);
+        }
+        // "a" (oldest) was evicted; "i" and "b" are remembered.
+        assert_eq!(g.check_seq("a", 1), Ok(()));
+        assert!(g.check_seq("b", 1).is_err());
+        assert!(g.check_seq("i", 1).is_err());
+    }
+
+    #[test]
+    fn codes_are_stable() {
+        assert_eq!(
+            Reject::Stale {
+                age_ns: 1,
+                max_ns: 0
+            }
+            .code(),
+            "stale"
+        );
+        assert_eq!(Reject::Duplicate { seq: 1, last: 1 }.code(), "duplicate");
+        assert_eq!(Reject::EpochEnded { epoch: 1 }.code(), "epoch_ended");
+    }
+}

@@ -1,0 +1,508 @@
+//! `smooth` (the default): noise filter, glitch gate, deadband with hysteresis, feed-forward plus
+//! proportional-then-saturated velocity law, configuration-aware speed limit and jerk-limited
+//! online trajectory generation at the controller rate.
+//!
+//! Owns: [`OneEuro3`] / [`OneEuroRot`], the glitch gate, and the internal Cartesian reference
+//! `(p, v, a)` / `(q, ω, α)` that is commanded every cycle.
+//! Must never: feed the measured pose back into the velocity law, allocate, log or read a clock.
+//!
+//! # What "current" is
+//! The error is `e = target ⊖ reference`, where the **reference is the filter's own commanded
+//! state** (the OTG position), not the measured pose. The RV-5AS servo follows with tens of ms of
+//! lag (sim: 2/ωn ≈ 57 ms at J1–J3 plus the 10 ms Mxt filter); closing a gain-8 s⁻¹ law around
+//! that lag, as Algorithm 1 does with its bang-bang law, makes the command overshoot and hunt.
+//! Against the internal reference the loop is purely numerical and cannot oscillate; the servo's
+//! lag is then a plain delay of the executed path behind the commanded one. The measured pose is
+//! used once per clutch epoch (the anchor, in the core) and the reference is re-synced to the
+//! command actually sent whenever the safety layer changed it, so it cannot wind up.
+//!
+//! # Stages, per operator sample (rate f)
+//! 1. Glitch gate: a sample more than `glitch_jump_m + 1 m/s·Tₑ` (or `glitch_jump_rad + π rad/s·Tₑ`)
+//!    from the previous accepted sample is held back; if the new place persists for
+//!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
+//!    a tracking glitch and never reaches the arm.
+//! 2. One Euro (Casiez 2012) on position (one cutoff from the speed norm) and on orientation in
+//!    the tangent space: `α(f_c) = 1/(1 + 1/(2π f_c Tₑ))`, `d̂ ← α(d_c)·(x − x̂)/Tₑ + (1−α(d_c))·d̂`,
+//!    `f_c = f_min + β‖d̂‖`, `x̂ ← x̂ + α(f_c)·(x − x̂)`. `Tₑ` is the spacing of the sender's stamps
+//!    (clamped to [1, 100] ms): only a spacing, never compared with site time.
+//! 3. Feed-forward velocity `v_ff`: finite difference of `x̂`, low-passed at `ff_cutoff_hz`.
+//!
+//! # Stages, per controller cycle (rate f′, T = cycle)
+//! 4. Target extrapolated along `v_ff` by the time since the sample (≤ `extrapolate_max_s`), so
+//!    the 90 Hz staircase never reaches the velocity law.
+//! 5. Deadband with hysteresis on `e`: radius `on` while idle, `off` while moving; idle again
+//!    once `‖e‖ ≤ off` and the target is still. Velocity law
+//!    `v* = g·v_ff + ê · min(K‖e‖₋, √(a_max‖e‖₋))`, `‖e‖₋ = max(0, ‖e‖ − radius)`,
+//!    `g = smoothstep(‖v_ff‖/v_still − 1)`: proportional for small errors, saturated (and never
+//!    faster than it can brake at a_max/2) for large ones; `‖v*‖ ≤ v_max·scale`.
+//! 6. Configuration-aware limit: `q̇* = J⁺[v*; ω*]` (DLS) and
+//!    `k = min(1, minᵢ f_j·q̇_max,i / |q̇*ᵢ|)`, `[v*; ω*] ← k·[v*; ω*]`: the largest twist along the
+//!    commanded direction that keeps every joint under `f_j` of its speed limit *at this
+//!    configuration* — the problem the paper describes and leaves open.
+//! 7. Jerk-limited OTG tracking `v*` (own code; a velocity-target tracker is all this needs and
+//!    is O(1) with no failure modes, unlike a full state-to-state solver):
+//!    `a* = (Δv/‖Δv‖)·min(a_max, √(2 j_max‖Δv‖), ‖Δv‖/(2T))`, `a ← a + clamp(a* − a, j_max T)`,
+//!    `v ← v + aT`, `p ← p + vT` (same for `ω`, `α`, `q ← exp(ωT)·q`). The `√` term starts
+//!    easing the acceleration out early enough that the velocity does not overshoot `v*`.
+//!    Defaults: `v_max` 0.25 m/s, `a_max` 1.5 m/s², `j_max` 20 m/s³; 1 rad/s, 4 rad/s², 60 rad/s³.
+//! 8. Servo-lag lead: the pose sent is `(p + L·v, exp(L_r·ω)·q)`. A critically damped position
+//!    servo follows a ramp `L = 2/ωn` (+ the Mxt filter time) behind; leading the command by
+//!    `L·v` cancels that lag to first order, so the *executed* path tracks the reference instead
+//!    of trailing it by `v·L` (≈ 10 mm at 0.15 m/s). Because `v` comes from the jerk-limited OTG,
+//!    the lead adds at most `L·j_max` (≈ 1.3 m/s²) of commanded acceleration. Defaults match the
+//!    simulator (67 ms / 43 ms); 0 disables it. The feed-forward of stage 5 is weighted down
+//!    when the error is large (steps: the proportional law alone cannot overshoot) and when the
+//!    reference is already past the target along `v_ff`.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
+use teleop_protocol::pose::{quat_to_rotvec, rotvec_to_quat};
+
+use super::config::SmoothConfig;
+use super::filter::{FilterCtx, MotionFilter};
+use crate::kinematics::dls_solve;
+
+/// One Euro smoothing factor `α = 1 / (1 + τ/Tₑ)`, `τ = 1/(2π f_c)`.
+#[inline]
+pub fn euro_alpha(cutoff_hz: f64, te_s: f64) -> f64 {
+    let tau = 1.0 / (2.0 * std::f64::consts::PI * cutoff_hz);
+    1.0 / (1.0 + tau / te_s)
+}
+
+/// One Euro filter on a 3-vector with one cutoff driven by the speed norm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OneEuro3 {
+    x_hat: Vector3<f64>,
+    dx_hat: Vector3<f64>,
+    init: bool,
+}
+
+impl Default for OneEuro3 {
+    fn default() -> Self {
+        OneEuro3 {
+            x_hat: Vector3::zeros(),
+            dx_hat: Vector3::zeros(),
+            init: false,
+        }
+    }
+}
+
+impl OneEuro3 {
+    /// Filters sample `x` taken `te_s` after the previous one; the first sample passes through.
+    pub fn update(
+        &mut self,
+        x: &Vector3<f64>,
+        te_s: f64,
+        mincutoff_hz: f64,
+        beta: f64,
+        dcutoff_hz: f64,
+    ) -> Vector3<f64> {
+        if !self.init {
+            self.x_hat = *x;
+            self.dx_hat = Vector3::zeros();
+            self.init = true;
+            return *x;
+        }
+        let d = (x - self.x_hat) / te_s;
+        let ad = euro_alpha(dcutoff_hz, te_s);
+        self.dx_hat = d * ad + self.dx_hat * (1.0 - ad);
+        let a = euro_alpha(mincutoff_hz + beta * self.dx_hat.norm(), te_s);
+        self.x_hat += (x - self.x_hat) * a;
+        self.x_hat
+    }
+}
+
+/// One Euro filter on an orientation, in the tangent space at the estimate:
+/// `r = log(q·q̂⁻¹)`, `d = r/Tₑ`, `q̂ ← exp(α·r)·q̂`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OneEuroRot {
+    q_hat: UnitQuaternion<f64>,
+    dr_hat: Vector3<f64>,
+    init: bool,
+}
+
+impl Default for OneEuroRot {
+    fn default() -> Self {
+        OneEuroRot {
+            q_hat: UnitQuaternion::identity(),
+            dr_hat: Vector3::zeros(),
+            init: false,
+        }
+    }
+}
+
+impl OneEuroRot {
+    /// Filters orientation sample `q`; the first sample passes through.
+    pub fn update(
+        &mut self,
+        q: &UnitQuaternion<f64>,
+        te_s: f64,
+        mincutoff_hz: f64,
+        beta: f64,
+        dcutoff_hz: f64,
+    ) -> UnitQuaternion<f64> {
+        if !self.init {
+            self.q_hat = *q;
+            self.dr_hat = Vector3::zeros();
+            self.init = true;
+            return *q;
+        }
+        let r = quat_to_rotvec(&(q * self.q_hat.inverse()));
+        let ad = euro_alpha(dcutoff_hz, te_s);
+        self.dr_hat = (r / te_s) * ad + self.dr_hat * (1.0 - ad);
+        let a = euro_alpha(mincutoff_hz + beta * self.dr_hat.norm(), te_s);
+        self.q_hat = rotvec_to_quat(&(r * a)) * self.q_hat;
+        self.q_hat
+    }
+}
+
+/// Jerk-limited tracking of a velocity target by a `(v, a)` state (one 3-D channel); returns
+/// the new velocity. See stage 7 of the module docs.
+#[inline]
+fn track_velocity(
+    v: &mut Vector3<f64>,
+    a: &mut Vector3<f64>,
+    v_target: &Vector3<f64>,
+    a_max: f64,
+    j_max: f64,
+    dt_s: f64,
+) {
+    let dv = v_target - *v;
+    let n = dv.norm();
+    let a_want = if n > 0.0 {
+        dv * (a_max.min((2.0 * j_max * n).sqrt()).min(n / (2.0 * dt_s)) / n)
+    } else {
+        Vector3::zeros()
+    };
+    let mut da = a_want - *a;
+    let dn = da.norm();
+    let dj = j_max * dt_s;
+    if dn > dj {
+        da *= dj / dn;
+    }
+    *a += da;
+    let an = a.norm();
+    if an > a_max {
+        *a *= a_max / an;
+    }
+    *v += *a * dt_s;
+}
+
+/// Feed-forward fades out between these position errors, m.
+const FF_FADE_M: (f64, f64) = (0.004, 0.012);
+/// … and orientation errors, rad.
+const FF_FADE_RAD: (f64, f64) = (0.05, 0.15);
+/// Feed-forward is gone once the reference is this far ahead of the target along it, m.
+const FF_AHEAD_M: f64 = 0.002;
+/// … rad.
+const FF_AHEAD_RAD: f64 = 0.02;
+
+/// Weight of the feed-forward `v_ff` given the error `e` to the (unextrapolated) filtered
+/// target: `(1 − smoothstep((‖e‖ − lo)/(hi − lo))) · clamp(1 − ahead/ahead_max, 0, 1)` with
+/// `ahead = −e·v̂_ff` (how far the reference already is past the target along `v_ff`).
+#[inline]
+fn ff_weight(e: &Vector3<f64>, v_ff: &Vector3<f64>, fade: (f64, f64), ahead_max: f64) -> f64 {
+    let g_err = 1.0 - smoothstep((e.norm() - fade.0) / (fade.1 - fade.0));
+    let vn = v_ff.norm();
+    let g_ahead = if vn > 0.0 {
+        (1.0 + e.dot(v_ff) / (vn * ahead_max)).clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    g_err * g_ahead
+}
+
+/// `smoothstep` on `[0, 1]`.
+#[inline]
+fn smoothstep(x: f64) -> f64 {
+    let t = x.clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// `ê · max(0, ‖e‖ − radius)`.
+#[inline]
+fn shrink(e: &Vector3<f64>, radius: f64) -> (Vector3<f64>, f64) {
+    let n = e.norm();
+    if n <= radius || n == 0.0 {
+        (Vector3::zeros(), 0.0)
+    } else {
+        (e * ((n - radius) / n), n - radius)
+    }
+}
+
+/// The smooth filter. See the module documentation.
+#[derive(Debug, Clone)]
+pub struct SmoothFilter {
+    cfg: SmoothConfig,
+    // Target conditioning.
+    euro_p: OneEuro3,
+    euro_r: OneEuroRot,
+    raw_last: Option<Isometry3<f64>>,
+    glitch_pose: Option<(Isometry3<f64>, u64)>,
+    last_sample_t_ns: Option<u64>,
+    target: Option<Isometry3<f64>>,
+    v_ff: Vector3<f64>,
+    w_ff: Vector3<f64>,
+    cycles_since_sample: u32,
+    active: bool,
+    // Reference (OTG) state.
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    a: Vector3<f64>,
+    q: UnitQuaternion<f64>,
+    w: Vector3<f64>,
+    alpha: Vector3<f64>,
+    saturated: bool,
+    glitches: u64,
+}
+
+impl SmoothFilter {
+    /// A filter at rest at the identity (call [`MotionFilter::begin`] before use).
+    pub fn new(cfg: &SmoothConfig) -> SmoothFilter {
+        SmoothFilter {
+            cfg: cfg.clone(),
+            euro_p: OneEuro3::default(),
+            euro_r: OneEuroRot::default(),
+            raw_last: None,
+            glitch_pose: None,
+            last_sample_t_ns: None,
+            target: None,
+            v_ff: Vector3::zeros(),
+            w_ff: Vector3::zeros(),
+            cycles_since_sample: 0,
+            active: false,
+            p: Vector3::zeros(),
+            v: Vector3::zeros(),
+            a: Vector3::zeros(),
+            q: UnitQuaternion::identity(),
+            w: Vector3::zeros(),
+            alpha: Vector3::zeros(),
+            saturated: false,
+            glitches: 0,
+        }
+    }
+
+    /// Samples held back by the glitch gate since construction.
+    pub fn glitches(&self) -> u64 {
+        self.glitches
+    }
+
+    /// The filtered (One Euro) target, if any.
+    pub fn filtered_target(&self) -> Option<Isometry3<f64>> {
+        self.target
+    }
+
+    /// The glitch gate: `true` if `raw` may pass.
+    fn gate(&mut self, raw: &Isometry3<f64>, te_s: f64, now_ns: u64) -> bool {
+        let Some(last) = self.raw_last else {
+            return true;
+        };
+        let far = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
+            let dp = (a.translation.vector - b.translation.vector).norm();
+            let dr = a.rotation.angle_to(&b.rotation);
+            dp > self.cfg.glitch_jump_m + 1.0 * te_s
+                || dr > self.cfg.glitch_jump_rad + std::f64::consts::PI * te_s
+        };
+        if !far(raw, &last) {
+            self.glitch_pose = None;
+            return true;
+        }
+        let confirm_ns = (self.cfg.glitch_confirm_s * 1e9) as u64;
+        match self.glitch_pose {
+            Some((g, since)) if !far(raw, &g) => {
+                if now_ns.saturating_sub(since) >= confirm_ns {
+                    self.glitch_pose = None;
+                    true
+                } else {
+                    self.glitch_pose = Some((*raw, since));
+                    self.glitches += 1;
+                    false
+                }
+            }
+            _ => {
+                self.glitch_pose = Some((*raw, now_ns));
+                self.glitches += 1;
+                confirm_ns == 0
+            }
+        }
+    }
+}
+
+impl MotionFilter for SmoothFilter {
+    fn begin(&mut self, commanded: &Isometry3<f64>, twist_per_s: &Vector6<f64>) {
+        let cfg = self.cfg.clone();
+        *self = SmoothFilter::new(&cfg);
+        self.resync(commanded, twist_per_s);
+    }
+
+    fn on_target(
+        &mut self,
+        target: &Isometry3<f64>,
+        sample_t_ns: u64,
+        now_ns: u64,
+        ctx: &FilterCtx<'_>,
+    ) {
+        let fallback_s = (f64::from(self.cycles_since_sample.max(1)) * ctx.dt_s).clamp(1e-3, 0.1);
+        let te_s = match self.last_sample_t_ns {
+            Some(prev) if sample_t_ns > prev => {
+                ((sample_t_ns - prev) as f64 * 1e-9).clamp(1e-3, 0.1)
+            }
+            _ => fallback_s,
+        };
+        if !self.gate(target, te_s, now_ns) {
+            return;
+        }
+        self.raw_last = Some(*target);
+        self.last_sample_t_ns = Some(sample_t_ns);
+        let c = &self.cfg;
+        let p = self.euro_p.update(
+            &target.translation.vector,
+            te_s,
+            c.euro_mincutoff_pos_hz,
+            c.euro_beta_pos_s_per_m,
+            c.euro_dcutoff_hz,
+        );
+        let q = self.euro_r.update(
+            &target.rotation,
+            te_s,
+            c.euro_mincutoff_rot_hz,
+            c.euro_beta_rot_s_per_rad,
+            c.euro_dcutoff_hz,
+        );
+        if let Some(prev) = self.target {
+            let a = euro_alpha(c.ff_cutoff_hz, te_s);
+            let v = (p - prev.translation.vector) / te_s;
+            let w = quat_to_rotvec(&(q * prev.rotation.inverse())) / te_s;
+            self.v_ff += (v - self.v_ff) * a;
+            self.w_ff += (w - self.w_ff) * a;
+        }
+        self.target = Some(Isometry3::from_parts(Translation3::from(p), q));
+        self.cycles_since_sample = 0;
+    }
+
+    fn update(&mut self, ctx: &FilterCtx<'_>) -> Isometry3<f64> {
+        let c = &self.cfg;
+        let dt = ctx.dt_s;
+        self.cycles_since_sample = self.cycles_since_sample.saturating_add(1);
+        let (mut v_des, mut w_des) = (Vector3::zeros(), Vector3::zeros());
+        if let Some(t) = &self.target {
+            let t_ex = (f64::from(self.cycles_since_sample) * dt).min(c.extrapolate_max_s);
+            let tgt_p = t.translation.vector + self.v_ff * t_ex;
+            let tgt_q = rotvec_to_quat(&(self.w_ff * t_ex)) * t.rotation;
+            let e_p = tgt_p - self.p;
+            let e_r = quat_to_rotvec(&(tgt_q * self.q.inverse()));
+            let still =
+                self.v_ff.norm() < c.still_speed_m_s && self.w_ff.norm() < c.still_speed_rad_s;
+            if !self.active && (e_p.norm() > c.deadband_on_m || e_r.norm() > c.deadband_on_rad) {
+                self.active = true;
+            } else if self.active
+                && still
+                && e_p.norm() <= c.deadband_off_m
+                && e_r.norm() <= c.deadband_off_rad
+            {
+                self.active = false;
+            }
+            let (rp, rr) = if self.active {
+                (c.deadband_off_m, c.deadband_off_rad)
+            } else {
+                (c.deadband_on_m, c.deadband_on_rad)
+            };
+            let (sp, np) = shrink(&e_p, rp);
+            let (sr, nr) = shrink(&e_r, rr);
+            let gain = |k: f64, acc: f64, n: f64| {
+                if n > 0.0 {
+                    (k * n).min((acc * n).sqrt()) / n
+                } else {
+                    0.0
+                }
+            };
+            // Feed-forward weight: fades in above the still speed, fades out when the error is
+            // large (a step or a catch-up: the proportional law alone cannot overshoot) and when
+            // the reference is already ahead of the filtered target along the feed-forward.
+            let e_p0 = t.translation.vector - self.p;
+            let e_r0 = quat_to_rotvec(&(t.rotation * self.q.inverse()));
+            let gp = smoothstep(self.v_ff.norm() / c.still_speed_m_s - 1.0)
+                * ff_weight(&e_p0, &self.v_ff, FF_FADE_M, FF_AHEAD_M);
+            let gr = smoothstep(self.w_ff.norm() / c.still_speed_rad_s - 1.0)
+                * ff_weight(&e_r0, &self.w_ff, FF_FADE_RAD, FF_AHEAD_RAD);
+            v_des = self.v_ff * gp + sp * gain(c.k_pos_per_s, c.a_max_m_s2, np);
+            w_des = self.w_ff * gr + sr * gain(c.k_rot_per_s, c.alpha_max_rad_s2, nr);
+        }
+        // Saturate to the (latency-scaled) Cartesian limits.
+        let scale = ctx.speed_scale.clamp(0.0, 1.0);
+        let vmax = c.v_max_m_s * scale;
+        let wmax = c.w_max_rad_s * scale;
+        let mut sat = false;
+        if v_des.norm() > vmax {
+            v_des *= vmax / v_des.norm();
+            sat = true;
+        }
+        if w_des.norm() > wmax {
+            w_des *= wmax / w_des.norm();
+            sat = true;
+        }
+        // Configuration-aware limit along the commanded direction.
+        let twist = Vector6::new(v_des.x, v_des.y, v_des.z, w_des.x, w_des.y, w_des.z);
+        if twist.norm() > 0.0 {
+            let qd = dls_solve(ctx.jacobian, &twist, ctx.damping);
+            let mut k: f64 = 1.0;
+            for i in 0..6 {
+                let lim = c.joint_speed_frac * ctx.max_vel_rad_s[i];
+                if qd[i].abs() > lim {
+                    k = k.min(lim / qd[i].abs());
+                }
+            }
+            if k < 1.0 {
+                v_des *= k;
+                w_des *= k;
+                sat = true;
+            }
+        }
+        self.saturated = sat;
+        // Jerk-limited OTG.
+        track_velocity(
+            &mut self.v,
+            &mut self.a,
+            &v_des,
+            c.a_max_m_s2,
+            c.j_max_m_s3,
+            dt,
+        );
+        track_velocity(
+            &mut self.w,
+            &mut self.alpha,
+            &w_des,
+            c.alpha_max_rad_s2,
+            c.j_rot_max_rad_s3,
+            dt,
+        );
+        self.p += self.v * dt;
+        self.q = rotvec_to_quat(&(self.w * dt)) * self.q;
+        // Servo-lag lead (stage 8): send `p + L·v`, `exp(L_r·ω)·q`.
+        Isometry3::from_parts(
+            Translation3::from(self.p + self.v * c.servo_lag_pos_s),
+            rotvec_to_quat(&(self.w * c.servo_lag_rot_s)) * self.q,
+        )
+    }
+
+    fn resync(&mut self, sent: &Isometry3<f64>, twist_per_s: &Vector6<f64>) {
+        let v = Vector3::new(twist_per_s[0], twist_per_s[1], twist_per_s[2]);
+        let w = Vector3::new(twist_per_s[3], twist_per_s[4], twist_per_s[5]);
+        // The pose sent includes the lead; the reference is behind it by `L·v`.
+        self.p = sent.translation.vector - v * self.cfg.servo_lag_pos_s;
+        self.q = rotvec_to_quat(&(-w * self.cfg.servo_lag_rot_s)) * sent.rotation;
+        // Keep the acceleration only if the velocity is continuous (a clamp that barely changed
+        // the command); otherwise restart the acceleration from zero.
+        if (v - self.v).norm() > 1e-3 {
+            self.a = Vector3::zeros();
+        }
+        if (w - self.w).norm() > 1e-2 {
+            self.alpha = Vector3::zeros();
+        }
+        self.v = v;
+        self.w = w;
+    }
+
+    fn saturated(&self) -> bool {
+        self.saturated
+    }
+}

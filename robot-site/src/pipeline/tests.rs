@@ -1,0 +1,603 @@
+//! Pipeline-level tests on the injected clock: intake through the core, watchdogs, epochs,
+//! safety over time, smooth-filter behaviour, and a lockstep closed loop with the simulator.
+
+use nalgebra::{Isometry3, Vector3};
+use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
+use teleop_protocol::{Valid, Validate};
+
+use super::*;
+use crate::kinematics::{Chain, Joints};
+use crate::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
+use crate::melfa::sim::{SimConfig, SimCore};
+
+const DT_NS: u64 = 3_500_000;
+const DT: f64 = 0.0035;
+const HOME: Joints = [0.0, 0.0, 1.571, 0.0, 1.571, 0.0];
+const NO_WRENCH: [f64; 6] = [0.0; 6];
+
+fn chain() -> Chain {
+    Chain::rv5as().unwrap()
+}
+
+fn pipeline(filter: FilterKind) -> Pipeline {
+    let cfg = PipelineConfig {
+        filter,
+        ..PipelineConfig::default()
+    };
+    let mut p = Pipeline::new(cfg, chain()).unwrap();
+    p.seed(&HOME);
+    p
+}
+
+fn cmd(seq: u64, epoch: u64, engaged: bool, p: [f64; 3]) -> Valid<DeltaCommand> {
+    DeltaCommand {
+        op: "alice".into(),
+        seq,
+        t_ns: 1_000_000_000 + seq * 11_111_111,
+        epoch,
+        engaged,
+        delta: Delta { p, r: [0.0; 3] },
+        gripper: None,
+    }
+    .validate()
+    .unwrap()
+}
+
+/// First-order servo-lag stand-in: `q_meas += (q_cmd − q_meas)·T/τ`, τ = 50 ms.
+fn lag(meas: &mut Joints, q_cmd: &Joints) {
+    for i in 0..6 {
+        meas[i] += (q_cmd[i] - meas[i]) * (DT / 0.05);
+    }
+}
+
+fn pos(i: &Isometry3<f64>) -> Vector3<f64> {
+    i.translation.vector
+}
+
+fn assert_within_limits(prev2: &Joints, prev: &Joints, q: &Joints, acc_frac: f64, what: &str) {
+    let l = chain().limits().to_owned();
+    for i in 0..6 {
+        let d = q[i] - prev[i];
+        let d_before = prev[i] - prev2[i];
+        assert!(
+            d.abs() <= 0.9 * l.max_vel_rad_s[i] * DT * (1.0 + 1e-9),
+            "{what}: J{} increment {d} above 90 % of the speed limit",
+            i + 1
+        );
+        let a = (d - d_before) / (DT * DT);
+        assert!(
+            a.abs() <= acc_frac * l.max_acc_rad_s2[i] * (1.0 + 1e-6),
+            "{what}: J{} acceleration {a} rad/s² above {acc_frac} × limit",
+            i + 1
+        );
+    }
+}
+
+// ---------------------------------------------------------------- intake through the core
+
+#[test]
+fn offer_gates_seq_age_and_seeding() {
+    let mut p = Pipeline::new(PipelineConfig::default(), chain()).unwrap();
+    assert_eq!(
+        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0),
+        Err(Reject::NotSeeded)
+    );
+    p.seed(&HOME);
+    assert!(p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).is_ok());
+    assert!(matches!(
+        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0),
+        Err(Reject::Duplicate { .. })
+    ));
+    assert!(matches!(
+        p.offer(&cmd(0, 1, true, [0.0; 3]), 0, 0),
+        Err(Reject::Duplicate { .. })
+    ));
+    assert!(p.offer(&cmd(3, 1, true, [0.0; 3]), 0, 0).is_ok());
+    // Out of order after 3: dropped.
+    assert!(matches!(
+        p.offer(&cmd(2, 1, true, [0.0; 3]), 0, 0),
+        Err(Reject::Duplicate { .. })
+    ));
+    // Stale at > 150 ms, not at 150 ms.
+    assert!(matches!(
+        p.offer(&cmd(4, 1, true, [0.0; 3]), 150_000_001, 0),
+        Err(Reject::Stale { .. })
+    ));
+    assert!(p.offer(&cmd(5, 1, true, [0.0; 3]), 150_000_000, 0).is_ok());
+    let c = p.counters();
+    assert_eq!(
+        (c.accepted, c.duplicate, c.stale, c.inhibited),
+        (3, 3, 1, 1)
+    );
+}
+
+// ---------------------------------------------------------------- watchdogs
+
+#[test]
+fn command_timeout_trips_at_hold_after_and_not_before() {
+    for filter in [FilterKind::Paper, FilterKind::Smooth, FilterKind::None] {
+        let mut p = pipeline(filter);
+        let t0 = 10_000_000_000;
+        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, t0).unwrap();
+        let out = p.step(t0, &HOME, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
+        let mut t = t0;
+        while t + DT_NS < t0 + 100_000_000 {
+            t += DT_NS;
+            let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
+            assert_eq!(
+                out.state,
+                SiteState::Engaged,
+                "{filter:?} held early at {}",
+                t - t0
+            );
+            assert!(out.event.is_none());
+        }
+        // 1 ns before the limit: still engaged; at the limit: holding.
+        let out = p.step(t0 + 99_999_999, &HOME, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        let out = p.step(t0 + 100_000_000, &HOME, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Holding, "{filter:?}");
+        let ev = out.event.unwrap();
+        assert_eq!(ev.code.as_str(), "command_timeout");
+        assert_eq!(ev.state, SiteState::Holding);
+        assert_eq!(p.counters().watchdog_holds, 1);
+    }
+}
+
+/// Drives toward a target 0.3 m away along +x at full speed, then cuts the stream.
+fn drive_then_cut(filter: FilterKind) -> (Pipeline, Joints, Joints, Joints, u64) {
+    let mut p = pipeline(filter);
+    let mut meas = HOME;
+    let mut t = 1_000_000_000;
+    let (mut prev2, mut prev) = (HOME, HOME);
+    let mut seq = 0;
+    for k in 0..200 {
+        if k % 3 == 0 {
+            seq += 1;
+            // The delta ramps at 0.3 m/s: faster than any filter limit.
+            let x = (0.3 * (k as f64) * DT).min(0.3);
+            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+        }
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "driving");
+        prev2 = prev;
+        prev = out.q_cmd;
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    (p, meas, prev2, prev, t)
+}
+
+#[test]
+fn holding_decelerates_within_velocity_and_acceleration_limits_then_stops() {
+    for filter in [FilterKind::Paper, FilterKind::Smooth, FilterKind::None] {
+        let (mut p, mut meas, mut prev2, mut prev, mut t) = drive_then_cut(filter);
+        let speed_before: f64 = (0..6).map(|i| (prev[i] - prev2[i]).abs()).sum();
+        assert!(speed_before > 1e-4, "{filter:?}: the arm should be moving");
+        let mut held = false;
+        let mut stopped_at = None;
+        for _ in 0..600 {
+            let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+            if out.state == SiteState::Holding {
+                held = true;
+                // Braking: 0.8 × acc limit by default, and never above 0.9 after the safety layer.
+                assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "holding");
+            }
+            if let Some(e) = out.event {
+                if e.code == EventCode::Stopped {
+                    stopped_at = Some(out.q_cmd);
+                }
+            }
+            if let Some(q) = stopped_at {
+                assert_eq!(out.q_cmd, q, "{filter:?}: moved after stopping");
+            }
+            prev2 = prev;
+            prev = out.q_cmd;
+            lag(&mut meas, &out.q_cmd);
+            t += DT_NS;
+        }
+        assert!(held, "{filter:?}");
+        assert!(stopped_at.is_some(), "{filter:?}: never stopped");
+        assert_eq!(p.state(), SiteState::Stopped);
+    }
+}
+
+#[test]
+fn new_epoch_after_stop_continues_from_the_last_command() {
+    let (mut p, mut meas, _, _, mut t) = drive_then_cut(FilterKind::Smooth);
+    while p.state() != SiteState::Stopped {
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    // Still lagging a little behind the command; the old epoch cannot resume.
+    let last = *p.q_sent();
+    assert_eq!(
+        p.offer(&cmd(1000, 1, true, [0.0; 3]), 0, t),
+        Err(Reject::EpochEnded { epoch: 1 })
+    );
+    assert!(p.offer(&cmd(1001, 2, true, [0.0; 3]), 0, t).is_ok());
+    let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+    assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
+    assert_eq!(out.state, SiteState::Engaged);
+    // The anchor is the measured pose, the command continues from the last one sent.
+    let anchor = *p.anchor().unwrap();
+    assert!((pos(&anchor) - pos(&chain().fk_tool(&meas))).norm() < 1e-12);
+    // The first cycles start from rest under the jerk limit: a few µrad, growing smoothly
+    // (a jump to the measured pose would be ~1e-3 rad in one cycle).
+    for i in 0..6 {
+        let d = out.q_cmd[i] - last[i];
+        assert!(d.abs() < 1e-4, "J{} jumped {d}", i + 1);
+    }
+    let mut prev = out.q_cmd;
+    for k in 0..10u64 {
+        p.offer(&cmd(1002 + k, 2, true, [0.0; 3]), 0, t).unwrap();
+        t += DT_NS;
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        for i in 0..6 {
+            assert!(
+                (out.q_cmd[i] - prev[i]).abs() < 2e-4,
+                "J{} jumped at cycle {k}",
+                i + 1
+            );
+        }
+        prev = out.q_cmd;
+        lag(&mut meas, &out.q_cmd);
+    }
+}
+
+#[test]
+fn clutch_out_force_and_external_holds() {
+    // Clutch-out.
+    let mut p = pipeline(FilterKind::Smooth);
+    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.step(0, &HOME, &NO_WRENCH, 1.0);
+    p.offer(&cmd(2, 1, false, [0.0; 3]), 0, DT_NS).unwrap();
+    let out = p.step(DT_NS, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(out.event.map(|e| e.code.as_str()), Some("clutch_out"));
+    assert_eq!(out.state, SiteState::Holding);
+
+    // Force: 59 N is fine, 61 N holds.
+    let mut p = pipeline(FilterKind::Smooth);
+    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.step(0, &HOME, &NO_WRENCH, 1.0);
+    let out = p.step(DT_NS, &HOME, &[0.0, 59.0, 0.0, 0.0, 0.0, 0.0], 1.0);
+    assert_eq!(out.state, SiteState::Engaged);
+    let out = p.step(2 * DT_NS, &HOME, &[0.0, 61.0, 0.0, 0.0, 0.0, 0.0], 1.0);
+    assert_eq!(out.state, SiteState::Holding);
+    assert_eq!(out.event.map(|e| e.code.as_str()), Some("force_limit"));
+
+    // Latency too high (from the site's latency watchdog).
+    let mut p = pipeline(FilterKind::Smooth);
+    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.step(0, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(speed_scale(Some(0.6)), LatencyAction::Hold);
+    let ev = p.hold(HoldReason::LatencyHigh, DT_NS).unwrap();
+    assert_eq!(
+        (ev.code.as_str(), ev.state),
+        ("latency_high", SiteState::Holding)
+    );
+    assert_eq!(
+        p.hold(HoldReason::LivelinessLost, DT_NS),
+        None,
+        "already holding"
+    );
+}
+
+#[test]
+fn fault_inhibits_and_reset_reseeds_from_measured() {
+    let mut p = pipeline(FilterKind::Paper);
+    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.step(0, &HOME, &NO_WRENCH, 1.0);
+    let ev = p
+        .fault(FaultReason::ControllerAlarm { number: 9010 }, 1)
+        .unwrap();
+    assert_eq!(
+        (ev.code.as_str(), ev.state),
+        ("controller_alarm", SiteState::Fault)
+    );
+    assert_eq!(
+        p.offer(&cmd(2, 1, true, [0.0; 3]), 0, 2),
+        Err(Reject::Inhibited)
+    );
+    let out = p.step(DT_NS, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(out.q_cmd, HOME);
+    assert_eq!(out.state, SiteState::Fault);
+    let ev = p.reset(2 * DT_NS).unwrap();
+    assert_eq!(ev.state, SiteState::Idle);
+    let elsewhere = [0.1, 0.0, 1.5, 0.0, 1.571, 0.0];
+    let out = p.step(3 * DT_NS, &elsewhere, &NO_WRENCH, 1.0);
+    assert_eq!(out.q_cmd, elsewhere, "reset re-seeds from the encoders");
+    assert_eq!(out.state, SiteState::Idle);
+    // Non-finite feedback is a fault, never a command.
+    let out = p.step(4 * DT_NS, &[f64::NAN; 6], &NO_WRENCH, 1.0);
+    assert_eq!(out.state, SiteState::Fault);
+    assert_eq!(out.q_cmd, elsewhere);
+}
+
+// ---------------------------------------------------------------- safety over time
+
+#[test]
+fn huge_target_step_is_capped_every_cycle() {
+    let mut p = pipeline(FilterKind::None);
+    let (mut prev2, mut prev) = (HOME, HOME);
+    let mut t = 0;
+    for k in 0..300u64 {
+        if k % 3 == 0 {
+            p.offer(&cmd(k + 1, 1, true, [0.3, 0.2, -0.2]), 0, t)
+                .unwrap();
+        }
+        let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "none + safety");
+        prev2 = prev;
+        prev = out.q_cmd;
+        t += DT_NS;
+    }
+    assert!(p.counters().clamp_velocity > 0);
+    assert!(p.counters().clamp_acceleration > 0);
+}
+
+#[test]
+fn a_stalled_cycle_is_not_a_catch_up_jump() {
+    for filter in [FilterKind::Paper, FilterKind::Smooth, FilterKind::None] {
+        let mut p = pipeline(filter);
+        let mut t = 0;
+        let mut seq = 0;
+        let mut max_inc: f64 = 0.0;
+        let (mut prev2, mut prev) = (HOME, HOME);
+        for k in 0..400u64 {
+            if k % 3 == 0 {
+                seq += 1;
+                let x = 0.1 * (k as f64 * DT);
+                p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+            }
+            let out = p.step(t, &prev, &NO_WRENCH, 1.0);
+            let inc = (0..6)
+                .map(|i| (out.q_cmd[i] - prev[i]).abs())
+                .fold(0.0, f64::max);
+            if k > 300 {
+                max_inc = max_inc.max(inc);
+            }
+            prev2 = prev;
+            prev = out.q_cmd;
+            t += DT_NS;
+        }
+        // 50 ms without a step (the target kept moving meanwhile), then one step.
+        t += 50_000_000;
+        seq += 1;
+        let x = 0.1 * ((400.0 * DT) + 0.05);
+        p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+        let out = p.step(t, &prev, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        // Speed and acceleration caps hold across the gap (relative to the last command sent).
+        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "after the gap");
+        let inc = (0..6)
+            .map(|i| (out.q_cmd[i] - prev[i]).abs())
+            .fold(0.0, f64::max);
+        if filter != FilterKind::None {
+            assert!(
+                inc <= max_inc * 1.05 + 1e-6,
+                "{filter:?}: increment after the gap {inc} vs {max_inc} before"
+            );
+        }
+    }
+}
+
+// ---------------------------------------------------------------- smooth filter behaviour
+
+/// Runs the smooth pipeline with a first-order servo lag; `target(t_s)` gives the delta.
+fn run_smooth(
+    seconds: f64,
+    lead: bool,
+    target: impl Fn(f64) -> [f64; 3],
+) -> Vec<(f64, Vector3<f64>)> {
+    let mut cfg = PipelineConfig::default();
+    if !lead {
+        cfg.smooth.servo_lag_pos_s = 0.0;
+        cfg.smooth.servo_lag_rot_s = 0.0;
+    }
+    let mut p = Pipeline::new(cfg, chain()).unwrap();
+    p.seed(&HOME);
+    let mut meas = HOME;
+    let mut out_log = Vec::new();
+    let steps = (seconds / DT) as u64;
+    let mut seq = 0;
+    for k in 0..steps {
+        let t_ns = k * DT_NS;
+        let t_s = k as f64 * DT;
+        // Operator samples at 90 Hz (every 11.1 ms).
+        if k == 0 || (t_ns / 11_111_111) != ((t_ns - DT_NS) / 11_111_111) {
+            seq += 1;
+            let c = DeltaCommand {
+                op: "alice".into(),
+                seq,
+                t_ns: 5_000_000_000 + t_ns,
+                epoch: 1,
+                engaged: true,
+                delta: Delta {
+                    p: target(t_s),
+                    r: [0.0; 3],
+                },
+                gripper: None,
+            }
+            .validate()
+            .unwrap();
+            p.offer(&c, 0, t_ns).unwrap();
+        }
+        let out = p.step(t_ns, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged);
+        lag(&mut meas, &out.q_cmd);
+        out_log.push((t_s, pos(&out.commanded)));
+    }
+    out_log
+}
+
+#[test]
+fn smooth_tracks_a_step_without_overshoot() {
+    let x0 = pos(&chain().fk_tool(&HOME));
+    // Without the servo-lag lead the commanded pose is the filter's reference itself.
+    let log = run_smooth(2.0, false, |t| {
+        if t < 0.1 { [0.0; 3] } else { [0.02, 0.0, 0.0] }
+    });
+    let max_x = log.iter().map(|(_, p)| p.x - x0.x).fold(f64::MIN, f64::max);
+    assert!(max_x <= 0.02 + 0.0005, "overshoot {max_x}");
+    let (_, last) = log.last().unwrap();
+    assert!(((last.x - x0.x) - 0.02).abs() < 0.0005, "{}", last.x - x0.x);
+    assert!((last.y - x0.y).abs() < 1e-4 && (last.z - x0.z).abs() < 1e-4);
+    // Within 2 mm after 0.6 s (bounded velocity and acceleration, no crawl).
+    let at = log.iter().find(|(t, _)| *t >= 0.7).unwrap().1;
+    assert!(((at.x - x0.x) - 0.02).abs() < 0.002, "{}", at.x - x0.x);
+}
+
+#[test]
+fn smooth_suppresses_tremor() {
+    let x0 = pos(&chain().fk_tool(&HOME));
+    // 10 Hz, 1 mm amplitude (2 mm peak to peak) in x and z.
+    let w = 2.0 * std::f64::consts::PI * 10.0;
+    let log = run_smooth(3.0, true, |t| {
+        [0.001 * (w * t).sin(), 0.0, 0.001 * (w * t).cos()]
+    });
+    let tail = &log[log.len() / 3..];
+    let span = |f: &dyn Fn(&Vector3<f64>) -> f64| {
+        let lo = tail.iter().map(|(_, p)| f(p)).fold(f64::MAX, f64::min);
+        let hi = tail.iter().map(|(_, p)| f(p)).fold(f64::MIN, f64::max);
+        hi - lo
+    };
+    let sx = span(&|p| p.x - x0.x);
+    let sz = span(&|p| p.z - x0.z);
+    assert!(
+        sx < 0.2e-3 && sz < 0.2e-3,
+        "commanded peak-to-peak {sx} / {sz} m for 2 mm input"
+    );
+}
+
+#[test]
+fn smooth_ignores_a_tracking_glitch() {
+    let x0 = pos(&chain().fk_tool(&HOME));
+    // One 10 cm outlier sample at t = 0.5 s, otherwise still.
+    let log = run_smooth(1.5, true, |t| {
+        if (0.5..0.511).contains(&t) {
+            [0.1, 0.0, 0.0]
+        } else {
+            [0.0; 3]
+        }
+    });
+    let dev = log.iter().map(|(_, p)| (p - x0).norm()).fold(0.0, f64::max);
+    assert!(dev < 1e-3, "glitch moved the arm by {dev} m");
+}
+
+// ---------------------------------------------------------------- closed loop with the simulator
+
+/// A synthetic operator: minimum-jerk moves between waypoints with 9 Hz tremor and 0.2 mm
+/// tracker noise (deterministic), as a delta from the anchor.
+fn operator_delta(t: f64) -> [f64; 3] {
+    let way = [
+        [0.0, 0.0, 0.0],
+        [0.08, 0.03, -0.04],
+        [0.08, -0.06, -0.02],
+        [0.0, -0.03, 0.03],
+        [0.05, 0.05, 0.0],
+        [0.0, 0.0, 0.0],
+    ];
+    let seg = 1.2;
+    let k = ((t / seg) as usize).min(way.len() - 2);
+    let s = ((t - k as f64 * seg) / seg).clamp(0.0, 1.0);
+    let mj = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
+    let w = 2.0 * std::f64::consts::PI * 9.0;
+    let noise = |i: u64| ((i as f64 * 12.9898).sin() * 43_758.547).fract() - 0.5;
+    let n = (t * 90.0) as u64;
+    std::array::from_fn(|i| {
+        way[k][i]
+            + (way[k + 1][i] - way[k][i]) * mj
+            + 0.0005 * (w * t + i as f64).sin()
+            + 0.0004 * noise(n * 3 + i as u64)
+    })
+}
+
+fn move_packet(q: &Joints) -> [u8; PACKET_LEN] {
+    let j: [f32; 8] = std::array::from_fn(|i| if i < 6 { q[i] as f32 } else { 0.0 });
+    let p = Packet {
+        command: Command::Move,
+        send_type: DataType::Joint,
+        recv_type: DataType::Joint,
+        dat: Payload::from_joint(&j),
+        ..Packet::null()
+    };
+    let mut buf = [0u8; PACKET_LEN];
+    packet::encode(&p, &mut buf);
+    buf
+}
+
+/// RMS of target vs measured tool position (m) and the simulator's alarm count.
+fn closed_loop(filter: FilterKind) -> (f64, u64) {
+    let mut sim = SimCore::new(SimConfig::default()).unwrap();
+    let mut p = pipeline(filter);
+    let ch = chain();
+    let mut t = 1_000_000_000;
+    sim.tick(t);
+    p.seed(&sim.joints());
+    let mut seq = 0;
+    let (mut sum, mut n) = (0.0, 0usize);
+    let total = (7.0 / DT) as u64;
+    for k in 0..total {
+        let ts = k as f64 * DT;
+        if k == 0 || (k * DT_NS / 11_111_111) != ((k - 1) * DT_NS / 11_111_111) {
+            seq += 1;
+            let c = DeltaCommand {
+                op: "alice".into(),
+                seq,
+                t_ns: t,
+                epoch: 1,
+                engaged: true,
+                delta: Delta {
+                    p: operator_delta(ts),
+                    r: [0.0; 3],
+                },
+                gripper: None,
+            }
+            .validate()
+            .unwrap();
+            p.offer(&c, 0, t).unwrap();
+        }
+        let meas = sim.joints();
+        let out = p.step(t, &meas, &sim.wrench_tool(), 1.0);
+        if sim.handle(&move_packet(&out.q_cmd), t).is_none() {
+            break;
+        }
+        if let Some(target) = out.target {
+            if ts > 0.5 {
+                sum += (pos(&target) - pos(&ch.fk_tool(&sim.joints()))).norm_squared();
+                n += 1;
+            }
+        }
+        t += DT_NS;
+        sim.tick(t);
+    }
+    ((sum / n.max(1) as f64).sqrt(), sim.stats().alarms)
+}
+
+#[test]
+fn lockstep_with_the_simulator_smooth_beats_paper() {
+    let (rms_smooth, alarms_smooth) = closed_loop(FilterKind::Smooth);
+    let (rms_paper, alarms_paper) = closed_loop(FilterKind::Paper);
+    assert_eq!(alarms_smooth, 0, "smooth faulted the simulator");
+    assert_eq!(
+        alarms_paper, 0,
+        "paper faulted the simulator (safety layer on)"
+    );
+    eprintln!(
+        "closed loop RMS: smooth {:.2} mm, paper {:.2} mm",
+        rms_smooth * 1e3,
+        rms_paper * 1e3
+    );
+    assert!(
+        rms_smooth <= 0.5 * rms_paper,
+        "RMS smooth {:.2} mm vs paper {:.2} mm",
+        rms_smooth * 1e3,
+        rms_paper * 1e3
+    );
+}
