@@ -5,11 +5,17 @@
 //! - [`kinematics`]: RV-5AS chain from URDF; FK, Jacobian, IK (fixed-size, no allocation per call).
 //! - [`metrics`]: the paper's table and smoothness metrics from recordings; plots.
 //! - [`pipeline`]: pure step functions with an injected clock: intake, target, filters, safety.
+//! - [`record`]: MCAP recorder fed by a bounded, never-blocking queue.
+//! - [`site`]: Zenoh wiring, lease, clock sync, feedback, status, events.
 //!
 //! Invariant: the controller exchange runs on its own named thread and never awaits, blocks on a
 //! lock, allocates or logs per cycle.
 
+pub mod cli;
+pub mod config;
 pub mod kinematics;
 pub mod melfa;
 pub mod metrics;
 pub mod pipeline;
+pub mod record;
+pub mod site;

@@ -1,1 +1,134 @@
-//! Shared fixtures for the end-to-end tests (see tests/tests/*.rs).
+//! Shared fixtures for the end-to-end tests (tests/tests/*.rs): free loopback ports, Zenoh
+//! sessions with explicit endpoints and multicast off, a scripted operator, and the Python
+//! interpreter of the test venv.
+
+use std::time::Duration;
+
+use teleop_protocol::messages::*;
+use teleop_protocol::time::unix_now_ns;
+use teleop_protocol::{CellId, Keys, OperatorId, decode, encode};
+use zenoh::bytes::Encoding;
+use zenoh::qos::{CongestionControl, Priority};
+
+/// A free TCP port on 127.0.0.1 (bound, read, released).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap_or(17447)
+}
+
+/// A client-ish peer session connecting to `endpoint`, multicast off.
+pub async fn session_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    c.insert_json5("mode", r#""peer""#).map_err(e)?;
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(e)?;
+    c.insert_json5("listen/endpoints", "[]").map_err(e)?;
+    c.insert_json5("connect/endpoints", &serde_json::json!([endpoint]).to_string())
+        .map_err(e)?;
+    zenoh::open(c).await.map_err(e)
+}
+
+/// The Python interpreter of the test venv (`TELEOP_PYTHON`, set by scripts/test).
+pub fn python() -> Option<String> {
+    std::env::var("TELEOP_PYTHON").ok()
+}
+
+/// A scripted operator: liveliness token, clock queryable, lease, command publisher.
+pub struct ScriptedOperator {
+    /// Operator id.
+    pub op: OperatorId,
+    /// Keys.
+    pub keys: Keys,
+    /// Session.
+    pub session: zenoh::Session,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    _token: zenoh::liveliness::LivelinessToken,
+    _clock: zenoh::query::Queryable<()>,
+    /// Next sequence number.
+    pub seq: u64,
+}
+
+impl ScriptedOperator {
+    /// Connects as `op` to cell `cell` via `endpoint`.
+    pub async fn connect(endpoint: &str, cell: &str, op: &str) -> anyhow::Result<Self> {
+        let session = session_to(endpoint).await?;
+        let keys = Keys::new(&CellId::new(cell)?);
+        let op = OperatorId::new(op)?;
+        let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
+        let token = session
+            .liveliness()
+            .declare_token(keys.alive_operator(&op))
+            .await
+            .map_err(e)?;
+        let clock = session
+            .declare_queryable(keys.clock(&op))
+            .callback(|q| {
+                let body = encode(&ClockReply {
+                    t_ns: unix_now_ns(),
+                })
+                .unwrap_or_default();
+                use zenoh::Wait;
+                let _ = q.reply(q.key_expr().clone(), body).wait();
+            })
+            .await
+            .map_err(e)?;
+        let publisher = session
+            .declare_publisher(keys.cmd(&op))
+            .priority(Priority::InteractiveHigh)
+            .express(true)
+            .congestion_control(CongestionControl::Drop)
+            .encoding(Encoding::APPLICATION_JSON)
+            .await
+            .map_err(e)?;
+        Ok(Self {
+            op,
+            keys,
+            session,
+            publisher,
+            _token: token,
+            _clock: clock,
+            seq: 0,
+        })
+    }
+
+    /// Sends a lease request and returns the reply.
+    pub async fn lease(&self, action: teleop_protocol::keys::LeaseAction) -> anyhow::Result<LeaseReply> {
+        let replies = self
+            .session
+            .get(self.keys.lease_selector(&self.op, action))
+            .timeout(Duration::from_secs(3))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let reply = replies.recv_async().await?;
+        let sample = reply
+            .result()
+            .map_err(|e| anyhow::anyhow!("lease error reply: {e:?}"))?;
+        Ok(decode(&sample.payload().to_bytes())?)
+    }
+
+    /// Publishes one command with the next seq.
+    pub async fn send(&mut self, epoch: u64, engaged: bool, delta: Delta, gripper: Option<f64>) -> anyhow::Result<()> {
+        self.seq += 1;
+        let c = DeltaCommand {
+            op: self.op.to_string(),
+            seq: self.seq,
+            t_ns: unix_now_ns(),
+            epoch,
+            engaged,
+            delta,
+            gripper,
+        };
+        self.send_raw(&encode(&c)?).await
+    }
+
+    /// Publishes raw bytes on this operator's cmd key.
+    pub async fn send_raw(&self, bytes: &[u8]) -> anyhow::Result<()> {
+        self.publisher
+            .put(bytes.to_vec())
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))
+    }
+}

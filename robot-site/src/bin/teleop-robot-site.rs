@@ -1,1 +1,211 @@
-fn main() {}
+//! `teleop-robot-site`: parse the command line, load the configuration, set up logging, call the
+//! library. Every subcommand's logic lives in the library.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use teleop_protocol::messages::FilterKind;
+use teleop_robot_site::cli;
+use teleop_robot_site::config::{ControllerChoice, SiteConfig, ZenohMode};
+
+#[derive(Parser, Debug)]
+#[command(name = "teleop-robot-site", version, about = "Teleop cell-PC agent: drives a MELFA arm (or the embedded simulator) from operators on Zenoh")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(clap::Args, Debug, Clone, Default)]
+struct RunArgs {
+    /// TOML configuration file.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Robot cell id (key expressions `teleop/{cell}/…`).
+    #[arg(long, global = true)]
+    cell: Option<String>,
+    /// Real MELFA controller address (Mxt UDP), e.g. 192.168.0.20:10000.
+    #[arg(long, conflicts_with = "sim")]
+    robot: Option<std::net::SocketAddr>,
+    /// Use the embedded controller simulator (the default without --robot).
+    #[arg(long)]
+    sim: bool,
+    /// Motion filter.
+    #[arg(long)]
+    filter: Option<FilterKind>,
+    /// Record every channel to this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Zenoh listen endpoint (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh connect endpoint (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Zenoh session mode.
+    #[arg(long)]
+    mode: Option<ZenohMode>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run the site (the default).
+    Run,
+    /// Standalone controller simulator speaking the Mxt UDP protocol.
+    Sim {
+        /// Mxt UDP bind address.
+        #[arg(long, default_value = "127.0.0.1:10000")]
+        bind: std::net::SocketAddr,
+        /// Controller cycle, ms.
+        #[arg(long, default_value_t = 3.5)]
+        cycle_ms: f64,
+        /// R3 text-protocol TCP bind address (reset, error text).
+        #[arg(long, default_value = "127.0.0.1:10001")]
+        r3: std::net::SocketAddr,
+        /// Only this PC IP is served (the controller program's Open "ENET:…").
+        #[arg(long)]
+        allow: Option<std::net::IpAddr>,
+    },
+    /// Site + simulator + synthetic operator over Zenoh on loopback; prints the paper's table.
+    Demo {
+        /// Task name or `all`.
+        #[arg(long, default_value = "peg-in-hole")]
+        task: String,
+        /// Output directory for recordings and plots.
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
+        /// Seed of the synthetic operator.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Stop each task after this many seconds (for quick runs).
+        #[arg(long)]
+        max_s: Option<f64>,
+    },
+    /// Offline lockstep evaluation, faster than real time.
+    Eval {
+        /// Comma-separated task names or `all`.
+        #[arg(long, default_value = "all")]
+        tasks: String,
+        /// Seeds per task.
+        #[arg(long, default_value_t = 5)]
+        seeds: u64,
+        /// Comma-separated: none, paper, paper+safety, smooth.
+        #[arg(long, default_value = "none,paper,paper+safety,smooth")]
+        filters: String,
+        /// Print JSON instead of tables.
+        #[arg(long)]
+        json: bool,
+        /// Stop each run after this many seconds.
+        #[arg(long)]
+        max_s: Option<f64>,
+    },
+    /// The paper's table (and more) from a recording.
+    Metrics {
+        /// MCAP recording.
+        file: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Write plots (SVG and PNG) here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+    /// Print the effective configuration as TOML-equivalent JSON and exit.
+    PrintConfig,
+    /// Preflight checklist.
+    Check,
+}
+
+fn load(args: &RunArgs) -> anyhow::Result<SiteConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => SiteConfig::load(p)?,
+        None => SiteConfig::defaults()?,
+    };
+    if let Some(c) = &args.cell {
+        cfg.cell = c.parse().with_context(|| format!("--cell {c:?}"))?;
+    }
+    if let Some(r) = args.robot {
+        cfg.controller.kind = ControllerChoice::Melfa;
+        cfg.controller.robot = Some(r);
+    }
+    if args.sim {
+        cfg.controller.kind = ControllerChoice::Sim;
+    }
+    if let Some(f) = args.filter {
+        if f == FilterKind::None && cfg.controller.kind == ControllerChoice::Melfa {
+            anyhow::bail!("--filter none is for evaluation only and refused with a real controller");
+        }
+        cfg.pipeline.filter = f;
+    }
+    if let Some(r) = &args.record {
+        cfg.record = Some(r.clone());
+    }
+    if !args.listen.is_empty() {
+        cfg.zenoh.listen = args.listen.clone();
+    }
+    if !args.connect.is_empty() {
+        cfg.zenoh.connect = args.connect.clone();
+    }
+    if let Some(m) = args.mode {
+        cfg.zenoh.mode = m;
+    }
+    Ok(cfg)
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    match cli.cmd.unwrap_or(Cmd::Run) {
+        Cmd::Run => {
+            let cfg = load(&cli.run)?;
+            rt.block_on(teleop_robot_site::site::run(cfg, cli::shutdown_signal()))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::PrintConfig => {
+            let cfg = load(&cli.run)?;
+            println!("{}", serde_json::to_string_pretty(&cfg.to_json())?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Sim {
+            bind,
+            cycle_ms,
+            r3,
+            allow,
+        } => {
+            cli::run_sim(bind, cycle_ms, r3, allow)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Metrics { file, json, plot } => {
+            let mut out = std::io::stdout().lock();
+            teleop_robot_site::metrics::run_metrics(&file, json, plot.as_deref(), &mut out)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Demo { .. } | Cmd::Eval { .. } | Cmd::Check => {
+            eprintln!("not built yet: see README status table");
+            Ok(ExitCode::from(2))
+        }
+    }
+}

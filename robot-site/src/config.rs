@@ -1,0 +1,414 @@
+//! Site configuration (DESIGN §8): TOML parsed into raw structs that reject unknown keys by
+//! name, then validated into [`SiteConfig`]. The only place configuration is checked; it does no
+//! I/O beyond reading the file it is given.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use teleop_protocol::CellId;
+use teleop_protocol::messages::FilterKind;
+
+use crate::pipeline::config::PipelineConfig;
+
+/// Configuration failures. Each names the key or the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// TOML syntax, a wrong type, or an unknown key (the message names it).
+    #[error("config {origin}: {message}")]
+    Parse {
+        /// File name or `<string>`.
+        origin: String,
+        /// The parser's message, naming the key.
+        message: String,
+    },
+    /// A value out of range.
+    #[error("config: {key} {problem}")]
+    Invalid {
+        /// Dotted key.
+        key: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The pipeline section is invalid.
+    #[error("config: pipeline: {0}")]
+    Pipeline(#[from] crate::pipeline::config::ConfigError),
+}
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Peer (default): talks directly to the operator on a LAN.
+    #[default]
+    Peer,
+    /// Client of a router.
+    Client,
+    /// Router: the cell PC routes for others.
+    Router,
+}
+
+impl ZenohMode {
+    /// Zenoh's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Client => "client",
+            Self::Router => "router",
+        }
+    }
+}
+
+impl std::str::FromStr for ZenohMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "peer" => Ok(Self::Peer),
+            "client" => Ok(Self::Client),
+            "router" => Ok(Self::Router),
+            o => Err(format!("unknown mode {o:?}; expected peer, client or router")),
+        }
+    }
+}
+
+/// `[zenoh]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohConfig {
+    /// Session mode.
+    pub mode: ZenohMode,
+    /// Listen endpoints, e.g. `tcp/0.0.0.0:7447`.
+    pub listen: Vec<String>,
+    /// Connect endpoints, e.g. `tcp/192.168.1.10:7447`.
+    pub connect: Vec<String>,
+    /// Multicast scouting. Off by default: explicit endpoints are reliable, multicast is not.
+    pub multicast: bool,
+    /// Optional Zenoh JSON5 config file merged first (TLS, ACL, auth); our keys override it.
+    pub config_file: Option<PathBuf>,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        Self {
+            mode: ZenohMode::Peer,
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            multicast: false,
+            config_file: None,
+        }
+    }
+}
+
+/// Which controller to drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerChoice {
+    /// The embedded simulator on loopback (default).
+    #[default]
+    Sim,
+    /// A real MELFA controller at `robot`.
+    Melfa,
+}
+
+/// `[controller]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// `sim` or `melfa`.
+    pub kind: ControllerChoice,
+    /// Controller address for `melfa` (Mxt UDP, port 10000).
+    pub robot: Option<SocketAddr>,
+    /// Control cycle, ms: 3.5 (CR800-D) or 7.11 (CR750 / CR800 with user mechanical).
+    pub cycle_ms: f64,
+    /// SCHED_FIFO + mlockall on the controller thread (warns if not permitted).
+    pub realtime: bool,
+    /// First bit of the gripper's hand-output window (900 on CR800).
+    pub hand_bit_top: u16,
+    /// F/T monitor datagram address (unconfirmed on real hardware; simulator: automatic).
+    pub ft_monitor: Option<SocketAddr>,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            kind: ControllerChoice::Sim,
+            robot: None,
+            cycle_ms: 3.5,
+            realtime: false,
+            hand_bit_top: 900,
+            ft_monitor: None,
+        }
+    }
+}
+
+/// `[publish]` rates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PublishConfig {
+    /// `joint_states`, `ee_pose` and `wrench` rate, Hz.
+    pub feedback_hz: f64,
+    /// `status` rate, Hz (also sent on every state change).
+    pub status_hz: f64,
+}
+
+impl Default for PublishConfig {
+    fn default() -> Self {
+        Self {
+            feedback_hz: 100.0,
+            status_hz: 5.0,
+        }
+    }
+}
+
+/// `[lease]` and clock sync.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LeaseConfig {
+    /// Lease time-to-live, ms.
+    pub ttl_ms: u64,
+    /// Clock-sync queries per second to the lease holder.
+    pub clock_sync_hz: f64,
+}
+
+impl Default for LeaseConfig {
+    fn default() -> Self {
+        Self {
+            ttl_ms: 1000,
+            clock_sync_hz: 4.0,
+        }
+    }
+}
+
+/// The file as written.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawSiteConfig {
+    /// Robot cell id.
+    pub cell: Option<String>,
+    /// Zenoh.
+    pub zenoh: ZenohConfig,
+    /// Controller.
+    pub controller: ControllerConfig,
+    /// Filters, watchdogs, safety.
+    pub pipeline: Option<toml::Value>,
+    /// Publish rates.
+    pub publish: PublishConfig,
+    /// Lease and clock sync.
+    pub lease: LeaseConfig,
+    /// MCAP file to record to.
+    pub record: Option<PathBuf>,
+}
+
+/// Validated configuration.
+#[derive(Debug, Clone)]
+pub struct SiteConfig {
+    /// Robot cell id.
+    pub cell: CellId,
+    /// Zenoh.
+    pub zenoh: ZenohConfig,
+    /// Controller.
+    pub controller: ControllerConfig,
+    /// Pipeline (validated).
+    pub pipeline: PipelineConfig,
+    /// Publish rates.
+    pub publish: PublishConfig,
+    /// Lease.
+    pub lease: LeaseConfig,
+    /// Recording target.
+    pub record: Option<PathBuf>,
+}
+
+impl SiteConfig {
+    /// Defaults: cell1, peer on tcp/127.0.0.1:7447, simulator, smooth filter.
+    pub fn defaults() -> Result<Self, ConfigError> {
+        Self::from_raw(RawSiteConfig::default())
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates TOML text.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let raw: RawSiteConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_owned(),
+            message: e.to_string(),
+        })?;
+        Self::from_raw(raw)
+    }
+
+    /// Validates a raw configuration.
+    pub fn from_raw(raw: RawSiteConfig) -> Result<Self, ConfigError> {
+        let cell = CellId::new(raw.cell.unwrap_or_else(|| "cell1".into())).map_err(|e| {
+            ConfigError::Invalid {
+                key: "cell",
+                problem: e.to_string(),
+            }
+        })?;
+        let mut pipeline: PipelineConfig = match raw.pipeline {
+            Some(v) => v.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+                origin: "[pipeline]".into(),
+                message: e.to_string(),
+            })?,
+            None => PipelineConfig::default(),
+        };
+        let c = &raw.controller;
+        if !(c.cycle_ms.is_finite() && (1.0..=20.0).contains(&c.cycle_ms)) {
+            return Err(ConfigError::Invalid {
+                key: "controller.cycle_ms",
+                problem: format!("{} is outside [1, 20] ms", c.cycle_ms),
+            });
+        }
+        pipeline.cycle_s = c.cycle_ms * 1e-3;
+        if c.kind == ControllerChoice::Melfa {
+            if c.robot.is_none() {
+                return Err(ConfigError::Invalid {
+                    key: "controller.robot",
+                    problem: "is required with kind = \"melfa\" (e.g. \"192.168.0.20:10000\")"
+                        .into(),
+                });
+            }
+            if pipeline.filter == FilterKind::None {
+                return Err(ConfigError::Invalid {
+                    key: "pipeline.filter",
+                    problem: "\"none\" is for evaluation only and refused with a real controller"
+                        .into(),
+                });
+            }
+            if !pipeline.safety.enabled {
+                return Err(ConfigError::Invalid {
+                    key: "pipeline.safety.enabled",
+                    problem: "the safety layer cannot be switched off with a real controller"
+                        .into(),
+                });
+            }
+        }
+        for (key, hz) in [
+            ("publish.feedback_hz", raw.publish.feedback_hz),
+            ("publish.status_hz", raw.publish.status_hz),
+            ("lease.clock_sync_hz", raw.lease.clock_sync_hz),
+        ] {
+            if !(hz.is_finite() && (0.5..=1000.0).contains(&hz)) {
+                return Err(ConfigError::Invalid {
+                    key,
+                    problem: format!("{hz} is outside [0.5, 1000] Hz"),
+                });
+            }
+        }
+        if raw.publish.status_hz < 5.0 {
+            return Err(ConfigError::Invalid {
+                key: "publish.status_hz",
+                problem: "must be at least 5 Hz (DESIGN §4)".into(),
+            });
+        }
+        if raw.lease.clock_sync_hz < 2.0 {
+            return Err(ConfigError::Invalid {
+                key: "lease.clock_sync_hz",
+                problem: "must be at least 2 Hz".into(),
+            });
+        }
+        if !(100..=60_000).contains(&raw.lease.ttl_ms) {
+            return Err(ConfigError::Invalid {
+                key: "lease.ttl_ms",
+                problem: format!("{} is outside [100, 60000] ms", raw.lease.ttl_ms),
+            });
+        }
+        pipeline.validate()?;
+        Ok(Self {
+            cell,
+            zenoh: raw.zenoh,
+            controller: raw.controller,
+            pipeline,
+            publish: raw.publish,
+            lease: raw.lease,
+            record: raw.record,
+        })
+    }
+
+    /// Control cycle.
+    pub fn cycle(&self) -> Duration {
+        Duration::from_secs_f64(self.controller.cycle_ms * 1e-3)
+    }
+
+    /// The effective configuration as JSON (served on `teleop/{cell}/site/config`).
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "cell": self.cell.as_str(),
+            "zenoh": self.zenoh,
+            "controller": self.controller,
+            "pipeline": format!("{:?}", self.pipeline),
+            "filter": self.pipeline.filter.as_str(),
+            "safety": self.pipeline.safety.enabled,
+            "publish": self.publish,
+            "lease": self.lease,
+            "record": self.record,
+            "version": env!("CARGO_PKG_VERSION"),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        assert!(SiteConfig::from_raw(RawSiteConfig::default()).is_ok());
+        assert_eq!(SiteConfig::defaults().unwrap().cell.as_str(), "cell1");
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        for (text, key) in [
+            ("colour = 1", "colour"),
+            ("[zenoh]\nmod = \"peer\"", "mod"),
+            ("[controller]\ncycle = 3.5", "cycle"),
+            ("[pipeline]\nfilterr = \"paper\"", "filterr"),
+        ] {
+            let e = SiteConfig::parse(text, "t.toml").unwrap_err().to_string();
+            assert!(e.contains(key), "{e} should name {key}");
+        }
+    }
+
+    #[test]
+    fn real_controller_rules() {
+        let e = SiteConfig::parse("[controller]\nkind = \"melfa\"", "t").unwrap_err();
+        assert!(e.to_string().contains("controller.robot"));
+        let e = SiteConfig::parse(
+            "[controller]\nkind = \"melfa\"\nrobot = \"10.0.0.2:10000\"\n[pipeline]\nfilter = \"none\"",
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("evaluation only"));
+        let ok = SiteConfig::parse(
+            "cell = \"c2\"\n[controller]\nkind = \"melfa\"\nrobot = \"10.0.0.2:10000\"\ncycle_ms = 7.11\n[pipeline]\nfilter = \"paper\"",
+            "t",
+        )
+        .unwrap();
+        assert!((ok.pipeline.cycle_s - 0.00711).abs() < 1e-12);
+        assert_eq!(ok.pipeline.filter, FilterKind::Paper);
+    }
+
+    #[test]
+    fn ranges_checked() {
+        assert!(SiteConfig::parse("[publish]\nstatus_hz = 1.0", "t").is_err());
+        assert!(SiteConfig::parse("[controller]\ncycle_ms = 0.1", "t").is_err());
+        assert!(SiteConfig::parse("cell = \"a/b\"", "t").is_err());
+        assert!(SiteConfig::parse("[lease]\nttl_ms = 5", "t").is_err());
+    }
+}

@@ -1,0 +1,62 @@
+//! JSON schemas (draft 2020-12) of the recorded channels. The interop tests validate every
+//! recorded message against them with Python `jsonschema`, so keep them exact.
+
+/// `foxglove.PoseInFrame` (the subset Foxglove requires).
+pub const POSE_IN_FRAME: &[u8] = br#"{
+ "title":"foxglove.PoseInFrame","type":"object",
+ "properties":{
+  "timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}},"required":["sec","nsec"]},
+  "frame_id":{"type":"string"},
+  "pose":{"type":"object","properties":{
+    "position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}},"required":["x","y","z"]},
+    "orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}},"required":["x","y","z","w"]}},
+   "required":["position","orientation"]}},
+ "required":["timestamp","frame_id","pose"]}"#;
+
+/// `JointState` (rad, rad/s).
+pub const JOINT_STATE: &[u8] = br#"{
+ "title":"teleop.JointState","type":"object",
+ "properties":{"t_ns":{"type":"integer"},"seq":{"type":"integer"},
+  "name":{"type":"array","items":{"type":"string"}},
+  "position":{"type":"array","items":{"type":"number"}},
+  "velocity":{"type":"array","items":{"type":"number"}}},
+ "required":["t_ns","seq","name","position","velocity"]}"#;
+
+/// `Wrench` (N, N·m, tool frame).
+pub const WRENCH: &[u8] = br#"{
+ "title":"teleop.Wrench","type":"object",
+ "properties":{"t_ns":{"type":"integer"},"frame":{"type":"string"},
+  "force":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},
+  "torque":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3}},
+ "required":["t_ns","frame","force","torque"]}"#;
+
+/// `DeltaCommand` as received. Not required to be valid: rejects are recorded too.
+pub const DELTA_COMMAND: &[u8] = br#"{
+ "title":"teleop.DeltaCommand","description":"every command received, valid or not; invalid ones have a matching /site/rejects entry"}"#;
+
+/// A rejected command: `{"t_ns","op","seq","reason","code"}`.
+pub const REJECT: &[u8] = br#"{
+ "title":"teleop.Reject","type":"object",
+ "properties":{"t_ns":{"type":"integer"},"op":{"type":["string","null"]},"seq":{"type":["integer","null"]},
+  "code":{"type":"string"},"reason":{"type":"string"}},
+ "required":["t_ns","code","reason"]}"#;
+
+/// `SiteStatus`.
+pub const SITE_STATUS: &[u8] = br#"{
+ "title":"teleop.SiteStatus","type":"object",
+ "properties":{"t_ns":{"type":"integer"},
+  "state":{"enum":["idle","engaged","holding","stopped","fault","estop"]},
+  "filter":{"enum":["paper","smooth","none"]},
+  "lease":{"type":["object","null"]},"fault":{"type":["object","null"]},
+  "latency_ms":{"type":["object","null"]},"speed_scale":{"type":"number","minimum":0,"maximum":1},
+  "controller":{"type":"object","required":["kind","cycle_ms","connected"]},
+  "counters":{"type":"object","required":["accepted","stale","invalid","unauthorized","duplicate","watchdog_holds","missed_replies","faults"]}},
+ "required":["t_ns","state","filter","lease","fault","latency_ms","speed_scale","controller","counters"]}"#;
+
+/// `SiteEvent`.
+pub const SITE_EVENT: &[u8] = br#"{
+ "title":"teleop.SiteEvent","type":"object",
+ "properties":{"t_ns":{"type":"integer"},"kind":{"enum":["fault","watchdog","lease","estop","state","reset"]},
+  "code":{"type":"string"},"message":{"type":"string"},
+  "state":{"enum":["idle","engaged","holding","stopped","fault","estop"]}},
+ "required":["t_ns","kind","code","message","state"]}"#;

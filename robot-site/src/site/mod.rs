@@ -1,0 +1,214 @@
+//! The robot-site agent (DESIGN §1, §6): wires the controller (embedded simulator or a real
+//! MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
+//!
+//! Start order: simulator → driver (NULL handshake, seeded from the encoders) → control thread
+//! → recorder → Zenoh. Stop order is the reverse, and the driver sends END last. The site always
+//! comes up `idle`: nothing moves until an operator holds the lease and clutches in.
+
+pub mod clock;
+pub mod control;
+pub mod lease;
+pub mod net;
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::net::SocketAddr;
+
+use teleop_protocol::Keys;
+use teleop_protocol::messages::{ControllerKind, SiteStatus};
+
+use crate::config::{ControllerChoice, SiteConfig};
+use crate::kinematics::Chain;
+use crate::melfa::driver::{Driver, DriverConfig, HandIo};
+use crate::melfa::sim::{SimHandle, SimServer, SimServerConfig};
+use crate::pipeline::Pipeline;
+use crate::record::Recorder;
+use control::{Control, WallClock};
+use net::{Net, NetInfo};
+
+/// Why the site could not start or stop cleanly.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SiteError {
+    /// Kinematic model.
+    #[error("robot model: {0}")]
+    Kinematics(#[from] crate::kinematics::KinematicsError),
+    /// Simulator.
+    #[error("controller simulator: {0}")]
+    Sim(#[from] crate::melfa::sim::SimError),
+    /// Controller link.
+    #[error("controller: {0}")]
+    Driver(#[from] crate::melfa::driver::DriverError),
+    /// Pipeline configuration.
+    #[error("pipeline: {0}")]
+    Pipeline(#[from] crate::pipeline::config::ConfigError),
+    /// Recorder.
+    #[error("recorder: {0}")]
+    Record(#[from] crate::record::RecordError),
+    /// Zenoh.
+    #[error(transparent)]
+    Net(#[from] net::NetError),
+    /// Threads.
+    #[error("cannot start the control thread: {0}")]
+    Thread(std::io::Error),
+    /// Configuration.
+    #[error("{0}")]
+    Config(String),
+}
+
+/// A running site.
+pub struct RunningSite {
+    net: Net,
+    control: Control,
+    recorder: Option<Recorder>,
+    sim: Option<SimHandle>,
+    keys: Keys,
+}
+
+impl std::fmt::Debug for RunningSite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunningSite").field("keys", &self.keys).finish()
+    }
+}
+
+/// Starts the site. `metadata` goes into the recording's `teleop` metadata record.
+pub async fn start(
+    cfg: &SiteConfig,
+    mut metadata: BTreeMap<String, String>,
+) -> Result<RunningSite, SiteError> {
+    let chain = Chain::rv5as()?;
+    let (robot, sim, kind): (SocketAddr, Option<SimHandle>, ControllerKind) =
+        match cfg.controller.kind {
+            ControllerChoice::Sim => {
+                let mut sc = SimServerConfig::loopback_ephemeral();
+                sc.sim.cycle = cfg.cycle();
+                let h = SimServer::spawn(sc)?;
+                (h.local_addr(), Some(h), ControllerKind::Sim)
+            }
+            ControllerChoice::Melfa => {
+                let addr = cfg.controller.robot.ok_or_else(|| {
+                    SiteError::Config("controller.robot is required for melfa".into())
+                })?;
+                (addr, None, ControllerKind::Melfa)
+            }
+        };
+    let mut dcfg = DriverConfig::new(robot).with_cycle(cfg.cycle());
+    dcfg.realtime = cfg.controller.realtime;
+    dcfg.hand_io = HandIo {
+        bit_top: cfg.controller.hand_bit_top,
+        ..HandIo::default()
+    };
+    if let Some(h) = &sim {
+        dcfg.r3_addr = h.r3_addr();
+        dcfg.ft_addr = h.ft_addr();
+    } else if cfg.controller.ft_monitor.is_some() {
+        dcfg.ft_addr = cfg.controller.ft_monitor;
+    }
+    let driver = Driver::start(dcfg)?;
+    let pipeline = Pipeline::new(cfg.pipeline.clone(), chain.clone())?;
+
+    metadata
+        .entry("filter".into())
+        .or_insert_with(|| cfg.pipeline.filter.as_str().into());
+    metadata
+        .entry("safety".into())
+        .or_insert_with(|| cfg.pipeline.safety.enabled.to_string());
+    metadata.insert("config".into(), cfg.to_json().to_string());
+    metadata.insert("version".into(), env!("CARGO_PKG_VERSION").into());
+    let recorder = match &cfg.record {
+        Some(p) => Some(Recorder::start(p, metadata)?),
+        None => None,
+    };
+    let cycle_ns = cfg.cycle().as_nanos() as u64;
+    let control = Control::start(
+        pipeline,
+        driver,
+        cycle_ns,
+        recorder.as_ref().map(|r| r.sink()),
+        WallClock::now_offset(),
+    )
+    .map_err(SiteError::Thread)?;
+
+    let keys = Keys::new(&cfg.cell);
+    let info = NetInfo {
+        filter: cfg.pipeline.filter,
+        controller: kind,
+        cycle_ms: cfg.controller.cycle_ms,
+        lease_ttl_ns: cfg.lease.ttl_ms * 1_000_000,
+        feedback_hz: cfg.publish.feedback_hz,
+        status_hz: cfg.publish.status_hz,
+        clock_sync_hz: cfg.lease.clock_sync_hz,
+        config_json: cfg.to_json().to_string(),
+        urdf: chain.urdf_text().to_owned(),
+    };
+    let net = Net::start(
+        net::zenoh_config(&cfg.zenoh)?,
+        keys.clone(),
+        info,
+        control.shared().clone(),
+        recorder.as_ref().map(|r| r.sink()),
+    )
+    .await?;
+    tracing::info!(
+        "site up: cell {}, controller {:?} at {robot}, filter {}, state idle",
+        cfg.cell,
+        kind,
+        cfg.pipeline.filter.as_str()
+    );
+    Ok(RunningSite {
+        net,
+        control,
+        recorder,
+        sim,
+        keys,
+    })
+}
+
+impl RunningSite {
+    /// The status as it would be published now.
+    pub fn status(&self) -> SiteStatus {
+        self.net.status()
+    }
+
+    /// The embedded simulator, if any.
+    pub fn sim(&self) -> Option<&SimHandle> {
+        self.sim.as_ref()
+    }
+
+    /// The Zenoh session.
+    pub fn session(&self) -> &zenoh::Session {
+        self.net.session()
+    }
+
+    /// Stops everything in order: Zenoh, control thread, driver (END), recorder, simulator.
+    pub async fn shutdown(self) -> Result<u64, SiteError> {
+        let RunningSite {
+            net,
+            control,
+            recorder,
+            sim,
+            ..
+        } = self;
+        net.close().await;
+        if let Some(d) = control.stop() {
+            d.shutdown()?;
+        }
+        let written = match recorder {
+            Some(r) => r.finish()?,
+            None => 0,
+        };
+        if let Some(s) = sim {
+            s.shutdown();
+        }
+        Ok(written)
+    }
+}
+
+/// Runs the site until `shutdown` resolves.
+pub async fn run(cfg: SiteConfig, shutdown: impl Future<Output = ()>) -> Result<(), SiteError> {
+    let site = start(&cfg, BTreeMap::new()).await?;
+    shutdown.await;
+    tracing::info!("shutting down: holding, then END to the controller");
+    site.shutdown().await?;
+    Ok(())
+}
