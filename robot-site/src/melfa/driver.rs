@@ -553,22 +553,22 @@ impl Rt {
             self.send(&p);
             let timeout_ns = duration_ns(self.cfg.handshake_timeout);
             let deadline = rt::mono_now_ns().saturating_add(timeout_ns);
-            if let Some(reply) = self.await_reply(deadline, false) {
-                if let Some(fb) = reply.monitor(DataType::FbJoint) {
-                    self.last_sent_q = fb.joint6_rad();
-                    // Commands published before this point are stale.
-                    if let Some(c) = self.shared.cell.take() {
-                        self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
-                    }
-                    if let Some(c) = self.newest.take() {
-                        self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
-                    }
-                    self.hand_out = 0;
-                    self.consecutive_missed = 0;
-                    self.last_send_ns = None;
-                    self.next_deadline_ns = rt::mono_now_ns() + self.period_ns;
-                    return Ok(());
+            if let Some(reply) = self.await_reply(deadline, false)
+                && let Some(fb) = reply.monitor(DataType::FbJoint)
+            {
+                self.last_sent_q = fb.joint6_rad();
+                // Commands published before this point are stale.
+                if let Some(c) = self.shared.cell.take() {
+                    self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
                 }
+                if let Some(c) = self.newest.take() {
+                    self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
+                }
+                self.hand_out = 0;
+                self.consecutive_missed = 0;
+                self.last_send_ns = None;
+                self.next_deadline_ns = rt::mono_now_ns() + self.period_ns;
+                return Ok(());
             }
         }
         Err(DriverError::NoReply {

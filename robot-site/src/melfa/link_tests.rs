@@ -245,7 +245,7 @@ fn malformed_datagrams_are_ignored_on_both_sides() {
                 };
                 k += 1;
                 // The handshake (first datagram) gets a valid reply; then alternate.
-                if k == 1 || k % 2 == 0 {
+                if k == 1 || k.is_multiple_of(2) {
                     fake.send_to(&reply, from).unwrap();
                 } else {
                     let mut garbage = reply;

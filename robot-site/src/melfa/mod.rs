@@ -42,6 +42,8 @@ pub const R3_PORT: u16 = 10_001;
 /// RV-5AS limits as published in Mitsubishi's URDF / MoveIt config (reference/melfa.md §5.1).
 /// The same numbers as `assets/rv5as.urdf` (a test checks they agree with the kinematics chain);
 /// kept here so that driver and simulator defaults need no fallible URDF parse.
+/// J6's 6.28318 rad/s is the published figure (360 °/s), not a rounded 2π.
+#[allow(clippy::approx_constant)]
 pub const RV5AS_LIMITS: JointLimits = JointLimits {
     lower_rad: [-4.18879, -2.58309, -2.61799, -3.49066, -2.0944, -3.49066],
     upper_rad: [4.18879, 2.58309, 2.61799, 3.49066, 2.0944, 3.49066],

@@ -254,14 +254,14 @@ impl SimCore {
         }
         let new_q: [f64; 6] = std::array::from_fn(|i| f64::from(j[i]));
         let l = self.cfg.limits;
-        for i in 0..6 {
-            if new_q[i] < l.lower_rad[i] || new_q[i] > l.upper_rad[i] {
+        for (i, &v) in new_q.iter().enumerate() {
+            if v < l.lower_rad[i] || v > l.upper_rad[i] {
                 self.raise(
                     codes::JOINT_LIMIT,
                     format!(
                         "J{} command {:.5} rad outside the limits [{:.5}, {:.5}] rad",
                         i + 1,
-                        new_q[i],
+                        v,
                         l.lower_rad[i],
                         l.upper_rad[i]
                     ),
@@ -269,8 +269,8 @@ impl SimCore {
                 return;
             }
         }
-        for i in 0..6 {
-            let step = (new_q[i] - self.cmd_q[i]).abs();
+        for (i, &v) in new_q.iter().enumerate() {
+            let step = (v - self.cmd_q[i]).abs();
             let max = l.max_vel_rad_s[i] * self.dt_s;
             if step > max {
                 self.raise(
@@ -353,10 +353,11 @@ impl SimCore {
                 let v = (self.filt_q[i] - prev) / dt;
                 self.filt_a[i] = (v - self.filt_v[i]) / dt;
                 self.filt_v[i] = v;
-                if let Some(lim) = self.cfg.acc_limit_rad_s2 {
-                    if self.filt_a[i].abs() > lim[i] && exceeded.is_none() {
-                        exceeded = Some((i, self.filt_a[i], lim[i]));
-                    }
+                if let Some(lim) = self.cfg.acc_limit_rad_s2
+                    && self.filt_a[i].abs() > lim[i]
+                    && exceeded.is_none()
+                {
+                    exceeded = Some((i, self.filt_a[i], lim[i]));
                 }
             }
             if let Some((i, a, lim)) = exceeded {
@@ -713,8 +714,8 @@ mod tests {
         assert_eq!(p.recv_type, DataType::FbJoint);
         assert_eq!(p.send_type, DataType::FbJoint);
         assert_eq!(p.recv_type1, DataType::FbPose);
-        for i in 0..6 {
-            assert!((fb_joints(&reply)[i] - q0[i]).abs() < 1e-6);
+        for (a, b) in fb_joints(&reply).iter().zip(q0.iter()) {
+            assert!((a - b).abs() < 1e-6);
         }
         // FB_POSE is the tool pose by FK, in mm.
         let pose = p.monitor(DataType::FbPose).unwrap().pose().to_si();
@@ -744,8 +745,8 @@ mod tests {
                 .handle(&request(Command::Null, &q, 1), 1_000_000_000)
                 .is_none()
         );
-        for i in 0..6 {
-            assert!((above.joints()[i] - q[i]).abs() < 1e-12);
+        for (a, b) in above.joints().iter().zip(q.iter()) {
+            assert!((a - b).abs() < 1e-12);
         }
     }
 
@@ -789,7 +790,7 @@ mod tests {
         let mut hold = core_with(|c| c.mxttout_ms = -1);
         let mut q = hold.joints();
         hold.handle(&request(Command::Null, &q, 0), 0).unwrap();
-        q[0] += 0.005;
+        q[0] += 0.001; // small enough for the acceleration check
         hold.handle(&request(Command::Move, &q, 1), CYCLE_NS)
             .unwrap();
         hold.tick(60_000_000_000); // a minute of silence

@@ -218,10 +218,10 @@ impl SimConfig {
                     "must be finite and within the joint limits",
                 );
             }
-            if let Some(a) = self.acc_limit_rad_s2 {
-                if !(a[i].is_finite() && a[i] > 0.0) {
-                    return bad("acc_limit_rad_s2", "must be finite and > 0");
-                }
+            if let Some(a) = self.acc_limit_rad_s2
+                && !(a[i].is_finite() && a[i] > 0.0)
+            {
+                return bad("acc_limit_rad_s2", "must be finite and > 0");
             }
             if !(self.pulses_per_rad[i].is_finite() && self.pulses_per_rad[i] > 0.0) {
                 return bad("pulses_per_rad", "must be finite and > 0");
@@ -231,9 +231,13 @@ impl SimConfig {
             return bad("mxttout_ms", "must be -1 (no timeout) or >= 0 ms");
         }
         let c = &self.contact;
-        if !(c.env_stiffness_n_m >= 0.0 && c.robot_stiffness_n_m >= 0.0)
-            || !(c.force_noise_n >= 0.0 && c.torque_noise_nm >= 0.0)
-        {
+        let non_negative = [
+            c.env_stiffness_n_m,
+            c.robot_stiffness_n_m,
+            c.force_noise_n,
+            c.torque_noise_nm,
+        ];
+        if !non_negative.iter().all(|v| *v >= 0.0) {
             return bad("contact", "stiffness and noise must be >= 0");
         }
         Ok(())
