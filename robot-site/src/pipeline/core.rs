@@ -119,6 +119,8 @@ struct Pending {
     t_ns: u64,
 }
 
+/// One per pipeline, built once and never moved per cycle: the size difference is harmless.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 enum Filter {
     Paper(PaperFilter),
@@ -449,18 +451,18 @@ impl Pipeline {
 
         // 2. The newest command drives the state machine.
         let mut new_target = None;
-        if let Some(c) = self.pending.take() {
-            if event.is_none() {
-                let (ev, tgt) = self.process(&c, measured_q, &fk_cmd, &jac, now_ns);
-                event = ev;
-                new_target = tgt;
-            }
+        if let Some(c) = self.pending.take()
+            && event.is_none()
+        {
+            let (ev, tgt) = self.process(&c, measured_q, &fk_cmd, &jac, now_ns);
+            event = ev;
+            new_target = tgt;
         }
 
         // 3. Watchdogs.
         if self.state == SiteState::Engaged && event.is_none() {
             let f = Vector3::new(wrench_tool[0], wrench_tool[1], wrench_tool[2]).norm();
-            if !(f <= self.cfg.watchdog.max_force_n) {
+            if f.is_nan() || f > self.cfg.watchdog.max_force_n {
                 event = self.enter_hold(HoldReason::ForceLimit, now_ns);
             } else if now_ns.saturating_sub(self.last_accept_ns) >= self.hold_after_ns {
                 event = self.enter_hold(HoldReason::CommandTimeout, now_ns);
@@ -488,20 +490,20 @@ impl Pipeline {
                 }
                 let mut x_des = f.update(&ctx);
                 saturated = f.saturated();
-                if self.cfg.safety.enabled {
-                    if let Some(b) = &self.cfg.safety.workspace {
-                        let mut p = x_des.translation.vector;
-                        if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
-                            x_des.translation.vector = p;
-                            clamps.workspace = true;
-                        }
+                if self.cfg.safety.enabled
+                    && let Some(b) = &self.cfg.safety.workspace
+                {
+                    let mut p = x_des.translation.vector;
+                    if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
+                        x_des.translation.vector = p;
+                        clamps.workspace = true;
                     }
                 }
                 self.ik(&x_des, &fk_cmd, &jac, lambda)
             }
             SiteState::Fault => self.q_sent,
             _ => {
-                let d = self.brake.as_mut().map_or([0.0; 6], Brake::next);
+                let d = self.brake.as_mut().map_or([0.0; 6], Brake::next_increment);
                 if self.state == SiteState::Holding
                     && event.is_none()
                     && self.brake.as_ref().is_none_or(Brake::at_rest)
@@ -630,13 +632,13 @@ impl Pipeline {
             return (event, None);
         };
         let mut t = apply_delta(&anchor, &c.delta);
-        if self.cfg.safety.enabled {
-            if let Some(b) = &self.cfg.safety.workspace {
-                let mut p = t.translation.vector;
-                if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
-                    t.translation.vector = p;
-                    self.counters.clamp_workspace += 1;
-                }
+        if self.cfg.safety.enabled
+            && let Some(b) = &self.cfg.safety.workspace
+        {
+            let mut p = t.translation.vector;
+            if clamp_workspace(&mut p, &fk_cmd.translation.vector, b) {
+                t.translation.vector = p;
+                self.counters.clamp_workspace += 1;
             }
         }
         self.target = Some(t);

@@ -208,7 +208,7 @@ impl Brake {
     }
 
     /// The joint increment for this cycle.
-    pub fn next(&mut self) -> Joints {
+    pub fn next_increment(&mut self) -> Joints {
         if self.sigma <= 0.0 {
             return [0.0; 6];
         }
@@ -234,7 +234,7 @@ mod tests {
         let mut prev = d;
         let mut cycles = 0;
         while !b.at_rest() {
-            let n = b.next();
+            let n = b.next_increment();
             for i in 0..6 {
                 let acc = (n[i] - prev[i]) / (dt * dt);
                 assert!(
@@ -250,7 +250,7 @@ mod tests {
         // 0.8·v / (0.8·a) = v/a ≈ 0.36 s for J1 plus the ramp: between 0.3 and 0.6 s.
         let t = cycles as f64 * dt;
         assert!((0.3..0.6).contains(&t), "{t}");
-        assert_eq!(b.next(), [0.0; 6]);
+        assert_eq!(b.next_increment(), [0.0; 6]);
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! Pipeline-level tests on the injected clock: intake through the core, watchdogs, epochs,
 //! safety over time, smooth-filter behaviour, and a lockstep closed loop with the simulator.
 
+#![allow(clippy::needless_range_loop)] // joint-indexed arithmetic reads best with indices
+
 use nalgebra::{Isometry3, Vector3};
 use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::{Valid, Validate};
@@ -186,10 +188,10 @@ fn holding_decelerates_within_velocity_and_acceleration_limits_then_stops() {
                 // Braking: 0.8 × acc limit by default, and never above 0.9 after the safety layer.
                 assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "holding");
             }
-            if let Some(e) = out.event {
-                if e.code == EventCode::Stopped {
-                    stopped_at = Some(out.q_cmd);
-                }
+            if let Some(e) = out.event
+                && e.code == EventCode::Stopped
+            {
+                stopped_at = Some(out.q_cmd);
             }
             if let Some(q) = stopped_at {
                 assert_eq!(out.q_cmd, q, "{filter:?}: moved after stopping");
@@ -568,11 +570,11 @@ fn closed_loop(filter: FilterKind) -> (f64, u64) {
         if sim.handle(&move_packet(&out.q_cmd), t).is_none() {
             break;
         }
-        if let Some(target) = out.target {
-            if ts > 0.5 {
-                sum += (pos(&target) - pos(&ch.fk_tool(&sim.joints()))).norm_squared();
-                n += 1;
-            }
+        if let Some(target) = out.target
+            && ts > 0.5
+        {
+            sum += (pos(&target) - pos(&ch.fk_tool(&sim.joints()))).norm_squared();
+            n += 1;
         }
         t += DT_NS;
         sim.tick(t);
