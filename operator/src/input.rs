@@ -1,1 +1,582 @@
-//! placeholder
+//! VR input → [`DeltaCommand`]: clutch, epochs, re-centre, frame calibration and motion scale.
+//!
+//! Pure: the caller feeds inputs and calls [`InputMapper::tick`] at the VR rate with the time
+//! ([`Now`]) injected. While the clutch is in and the pose stream is fresh, every tick yields an
+//! engaged command whose `delta` is the pose since clutch-in,
+//! `pose_error(current, at_clutch)`, mapped from the VR frame into the robot base frame and
+//! scaled. A clutch-in starts a new `epoch`; so does a re-centre (the site re-anchors on the
+//! measured pose, so the robot does not move) and the return of a pose stream that went stale.
+//! Clutch-out, or a stale stream, yields `release_repeats` commands with `engaged=false` and
+//! then nothing.
+//!
+//! Two input modes (DESIGN §7): `target_pose` (the paper's virtual end-effector copy,
+//! published in the base frame, plus engage / gripper topics) and `controller` (the raw
+//! controller pose plus a `sensor_msgs/Joy` with a button map: grip = clutch, trigger =
+//! gripper, menu = re-centre).
+
+use nalgebra::{Isometry3, Matrix3, Rotation3, Vector3};
+use teleop_protocol::messages::{Delta, DeltaCommand};
+use teleop_protocol::pose::pose_error;
+use teleop_protocol::validate::{MAX_DELTA_P_M, MAX_DELTA_R_RAD};
+
+use crate::rosbridge::Inbound;
+
+/// Where the pose comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputMode {
+    /// `/teleop/target_pose` + `/teleop/engage` + `/teleop/gripper`.
+    #[default]
+    TargetPose,
+    /// `/vr/controller_pose` + `/vr/joy`.
+    Controller,
+}
+
+/// One signed axis of the VR frame (`x`, `-y`, …).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SignedAxis {
+    /// 0, 1 or 2.
+    pub index: usize,
+    /// +1 or −1.
+    pub sign: f64,
+}
+
+/// Why an axis map is unusable.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum FrameMapError {
+    /// An entry is not one of `x y z -x -y -z`.
+    #[error("axis {0:?} is not one of x, y, z, -x, -y, -z")]
+    BadAxis(String),
+    /// The entries do not use each VR axis exactly once.
+    #[error("axis map {0:?} must use each of x, y, z exactly once")]
+    NotPermutation(Vec<String>),
+}
+
+impl std::str::FromStr for SignedAxis {
+    type Err = FrameMapError;
+    fn from_str(s: &str) -> Result<Self, FrameMapError> {
+        let t = s.trim();
+        let (sign, name) = match t.strip_prefix('-') {
+            Some(rest) => (-1.0, rest),
+            None => (1.0, t.strip_prefix('+').unwrap_or(t)),
+        };
+        let index = match name {
+            "x" => 0,
+            "y" => 1,
+            "z" => 2,
+            _ => return Err(FrameMapError::BadAxis(s.to_owned())),
+        };
+        Ok(Self { index, sign })
+    }
+}
+
+/// The linear map from the VR frame to the robot base frame: a signed axis permutation
+/// (possibly a reflection, for left-handed VR frames) followed by a rotation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMap {
+    m: Matrix3<f64>,
+    det: f64,
+}
+
+impl Default for FrameMap {
+    fn default() -> Self {
+        Self {
+            m: Matrix3::identity(),
+            det: 1.0,
+        }
+    }
+}
+
+impl FrameMap {
+    /// `axes[i]` is the VR axis that feeds base axis i (e.g. `["z", "-x", "y"]` for raw Unity
+    /// coordinates); `rpy_rad` is a further rotation (roll, pitch, yaw about the base axes),
+    /// e.g. the operator's heading relative to the robot.
+    pub fn new(axes: &[String; 3], rpy_rad: [f64; 3]) -> Result<Self, FrameMapError> {
+        let parsed: Vec<SignedAxis> = axes
+            .iter()
+            .map(|a| a.parse())
+            .collect::<Result<_, _>>()?;
+        let mut used = [false; 3];
+        let mut p = Matrix3::zeros();
+        for (row, a) in parsed.iter().enumerate() {
+            if used[a.index] {
+                return Err(FrameMapError::NotPermutation(axes.to_vec()));
+            }
+            used[a.index] = true;
+            p[(row, a.index)] = a.sign;
+        }
+        let r = Rotation3::from_euler_angles(rpy_rad[0], rpy_rad[1], rpy_rad[2]);
+        let m = r.matrix() * p;
+        let det = if p.determinant() < 0.0 { -1.0 } else { 1.0 };
+        Ok(Self { m, det })
+    }
+
+    /// Maps a VR-frame delta into the base frame. Positions map as vectors; rotation vectors are
+    /// pseudovectors, so a reflection flips them.
+    pub fn map(&self, d: &Delta) -> Delta {
+        let p = self.m * Vector3::from(d.p);
+        let r = self.m * Vector3::from(d.r) * self.det;
+        Delta {
+            p: p.into(),
+            r: r.into(),
+        }
+    }
+}
+
+/// Controller button and axis assignments for `sensor_msgs/Joy`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ButtonMap {
+    /// Button index of the clutch (grip).
+    pub clutch: usize,
+    /// `true`: each press toggles the clutch; `false` (default): hold to engage (dead-man).
+    pub clutch_toggle: bool,
+    /// Button index of re-centre (menu).
+    pub recentre: usize,
+    /// Axis index of the gripper (trigger).
+    pub trigger_axis: usize,
+    /// Trigger values mapped to gripper 0 and 1.
+    pub trigger_range: [f64; 2],
+}
+
+impl Default for ButtonMap {
+    fn default() -> Self {
+        Self {
+            clutch: 0,
+            clutch_toggle: false,
+            recentre: 1,
+            trigger_axis: 0,
+            trigger_range: [0.0, 1.0],
+        }
+    }
+}
+
+/// Settings of the mapper (validated; see `config`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputSettings {
+    /// Pose source.
+    pub mode: InputMode,
+    /// VR frame → base frame.
+    pub frame: FrameMap,
+    /// Translation scale (robot metres per hand metre).
+    pub scale: f64,
+    /// Rotation scale.
+    pub rotation_scale: f64,
+    /// Controller buttons.
+    pub buttons: ButtonMap,
+    /// A pose older than this (monotonic) counts as lost tracking, ns.
+    pub stale_ns: u64,
+    /// `engaged=false` commands sent after clutch-out.
+    pub release_repeats: u32,
+}
+
+impl Default for InputSettings {
+    fn default() -> Self {
+        Self {
+            mode: InputMode::TargetPose,
+            frame: FrameMap::default(),
+            scale: 1.0,
+            rotation_scale: 1.0,
+            buttons: ButtonMap::default(),
+            stale_ns: 250_000_000,
+            release_repeats: 5,
+        }
+    }
+}
+
+/// Injected time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Now {
+    /// Monotonic time, ns (any origin); used for staleness.
+    pub mono_ns: u64,
+    /// Wall clock, ns since the Unix epoch; used for `t_ns`.
+    pub unix_ns: u64,
+}
+
+/// The clutch state machine. See the module docs.
+#[derive(Debug, Clone)]
+pub struct InputMapper {
+    op: String,
+    cfg: InputSettings,
+    seq: u64,
+    epoch: u64,
+    clutch_requested: bool,
+    /// Pose at clutch-in of the current epoch, while engaged commands flow.
+    at_clutch: Option<Isometry3<f64>>,
+    recentre_pending: bool,
+    pose: Option<(Isometry3<f64>, u64)>,
+    gripper: Option<f64>,
+    last_delta: Delta,
+    release_left: u32,
+    prev_buttons: Vec<bool>,
+}
+
+impl InputMapper {
+    /// A mapper for operator `op`.
+    pub fn new(op: impl Into<String>, cfg: InputSettings) -> Self {
+        Self {
+            op: op.into(),
+            cfg,
+            seq: 0,
+            epoch: 0,
+            clutch_requested: false,
+            at_clutch: None,
+            recentre_pending: false,
+            pose: None,
+            gripper: None,
+            last_delta: Delta::default(),
+            release_left: 0,
+            prev_buttons: Vec::new(),
+        }
+    }
+
+    /// The current clutch epoch (0 before the first clutch-in).
+    pub fn epoch(&self) -> u64 {
+        self.epoch
+    }
+
+    /// Whether engaged commands are flowing.
+    pub fn engaged(&self) -> bool {
+        self.at_clutch.is_some()
+    }
+
+    /// Whether the clutch is requested (it may not be engaged yet, e.g. without a pose).
+    pub fn clutch_requested(&self) -> bool {
+        self.clutch_requested
+    }
+
+    /// A new pose sample (VR frame), received at monotonic time `mono_ns`.
+    pub fn set_pose(&mut self, pose: Isometry3<f64>, mono_ns: u64) {
+        self.pose = Some((pose, mono_ns));
+    }
+
+    /// Clutch in or out.
+    pub fn set_clutch(&mut self, on: bool) {
+        self.clutch_requested = on;
+    }
+
+    /// Gripper 0 open … 1 closed (clamped; non-finite ignored).
+    pub fn set_gripper(&mut self, g: f64) {
+        if g.is_finite() {
+            self.gripper = Some(g.clamp(0.0, 1.0));
+        }
+    }
+
+    /// Re-centre: while engaged, start a new epoch from the current pose (the robot stays).
+    pub fn recentre(&mut self) {
+        if self.at_clutch.is_some() {
+            self.recentre_pending = true;
+        }
+    }
+
+    /// A controller state: clutch, re-centre and trigger through the button map.
+    pub fn set_joy(&mut self, axes: &[f64], buttons: &[i64]) {
+        let b = self.cfg.buttons;
+        let pressed: Vec<bool> = buttons.iter().map(|&x| x != 0).collect();
+        let was = |i: usize| self.prev_buttons.get(i).copied().unwrap_or(false);
+        let is = |i: usize| pressed.get(i).copied().unwrap_or(false);
+        if b.clutch_toggle {
+            if is(b.clutch) && !was(b.clutch) {
+                self.clutch_requested = !self.clutch_requested;
+            }
+        } else {
+            self.clutch_requested = is(b.clutch);
+        }
+        if is(b.recentre) && !was(b.recentre) {
+            self.recentre();
+        }
+        if let Some(&t) = axes.get(b.trigger_axis) {
+            let [lo, hi] = b.trigger_range;
+            let span = hi - lo;
+            if span.abs() > f64::EPSILON {
+                self.set_gripper((t - lo) / span);
+            }
+        }
+        self.prev_buttons = pressed;
+    }
+
+    /// Feeds a rosbridge input; the pose topic of the other mode is ignored.
+    pub fn on_inbound(&mut self, input: &Inbound, mono_ns: u64) {
+        match (input, self.cfg.mode) {
+            (Inbound::TargetPose { pose, .. }, InputMode::TargetPose)
+            | (Inbound::ControllerPose { pose, .. }, InputMode::Controller) => {
+                self.set_pose(*pose, mono_ns);
+            }
+            (Inbound::Engage(on), _) => self.set_clutch(*on),
+            (Inbound::Gripper(g), _) => self.set_gripper(*g),
+            (Inbound::Joy { axes, buttons }, InputMode::Controller) => self.set_joy(axes, buttons),
+            _ => {}
+        }
+    }
+
+    /// One VR-rate tick: the command to publish now, if any.
+    pub fn tick(&mut self, now: Now) -> Option<DeltaCommand> {
+        let fresh = self
+            .pose
+            .filter(|(_, t)| now.mono_ns.saturating_sub(*t) <= self.cfg.stale_ns)
+            .map(|(p, _)| p);
+        if let (true, Some(pose)) = (self.clutch_requested, fresh) {
+            if self.at_clutch.is_none() || self.recentre_pending {
+                self.epoch += 1;
+                self.at_clutch = Some(pose);
+                self.recentre_pending = false;
+            }
+            let at = self.at_clutch.unwrap_or(pose);
+            let delta = self.scaled(&pose_error(&pose, &at));
+            self.last_delta = delta;
+            self.release_left = self.cfg.release_repeats;
+            return Some(self.command(now, true, delta));
+        }
+        self.at_clutch = None;
+        self.recentre_pending = false;
+        if self.release_left > 0 {
+            self.release_left -= 1;
+            let d = self.last_delta;
+            return Some(self.command(now, false, d));
+        }
+        None
+    }
+
+    /// Ends the session: clutch out; the next `release_repeats` ticks send `engaged=false`.
+    pub fn release(&mut self) {
+        self.clutch_requested = false;
+    }
+
+    fn scaled(&self, d: &Delta) -> Delta {
+        let m = self.cfg.frame.map(d);
+        let mut p = Vector3::from(m.p) * self.cfg.scale;
+        let mut r = Vector3::from(m.r) * self.cfg.rotation_scale;
+        // Keep the command valid (DESIGN §5): the site refuses larger deltas outright.
+        if p.norm() > MAX_DELTA_P_M {
+            p *= MAX_DELTA_P_M / p.norm();
+        }
+        if r.norm() > MAX_DELTA_R_RAD {
+            r *= MAX_DELTA_R_RAD / r.norm();
+        }
+        Delta {
+            p: p.into(),
+            r: r.into(),
+        }
+    }
+
+    fn command(&mut self, now: Now, engaged: bool, delta: Delta) -> DeltaCommand {
+        self.seq += 1;
+        DeltaCommand {
+            op: self.op.clone(),
+            seq: self.seq,
+            t_ns: now.unix_ns,
+            epoch: self.epoch,
+            engaged,
+            delta,
+            gripper: self.gripper,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+    use std::f64::consts::FRAC_PI_2;
+
+    const MS: u64 = 1_000_000;
+
+    fn at(ms: u64) -> Now {
+        Now {
+            mono_ns: ms * MS,
+            unix_ns: 1_700_000_000_000_000_000 + ms * MS,
+        }
+    }
+
+    fn pose(p: [f64; 3], r: [f64; 3]) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(p[0], p[1], p[2]),
+            UnitQuaternion::from_scaled_axis(Vector3::from(r)),
+        )
+    }
+
+    fn close(a: [f64; 3], b: [f64; 3]) -> bool {
+        (Vector3::from(a) - Vector3::from(b)).norm() < 1e-9
+    }
+
+    #[test]
+    fn clutch_in_out_epochs_and_release_repeats() {
+        let mut m = InputMapper::new("alice", InputSettings::default());
+        m.set_pose(pose([0.1, 0.2, 0.3], [0.0; 3]), 0);
+        assert_eq!(m.tick(at(0)), None, "nothing while disengaged");
+        m.set_clutch(true);
+        let c = m.tick(at(1)).unwrap();
+        assert!(c.engaged);
+        assert_eq!((c.epoch, c.seq, c.op.as_str()), (1, 1, "alice"));
+        assert_eq!(c.delta, Delta::default());
+        m.set_pose(pose([0.15, 0.2, 0.3], [0.0, 0.0, 0.1]), 10);
+        let c = m.tick(at(11)).unwrap();
+        assert!(close(c.delta.p, [0.05, 0.0, 0.0]));
+        assert!(close(c.delta.r, [0.0, 0.0, 0.1]));
+        assert_eq!(c.t_ns, at(11).unix_ns);
+        m.set_clutch(false);
+        for i in 0..5 {
+            let c = m.tick(at(20 + i)).unwrap();
+            assert!(!c.engaged);
+            assert_eq!(c.epoch, 1);
+            assert!(close(c.delta.p, [0.05, 0.0, 0.0]), "release keeps the last delta");
+        }
+        assert_eq!(m.tick(at(30)), None);
+        m.set_clutch(true);
+        let c = m.tick(at(31)).unwrap();
+        assert_eq!(c.epoch, 2);
+        assert_eq!(c.delta, Delta::default(), "delta restarts at the new clutch-in");
+        assert_eq!(c.seq, 9, "seq is strictly increasing across epochs");
+    }
+
+    #[test]
+    fn recentre_starts_new_epoch_at_current_pose() {
+        let mut m = InputMapper::new("a", InputSettings::default());
+        m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        assert_eq!(m.tick(at(0)).unwrap().epoch, 1);
+        m.set_pose(pose([0.2, 0.0, 0.0], [0.0; 3]), 5);
+        assert!(close(m.tick(at(5)).unwrap().delta.p, [0.2, 0.0, 0.0]));
+        m.recentre();
+        let c = m.tick(at(6)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.epoch, 2);
+        assert_eq!(c.delta, Delta::default());
+        m.set_pose(pose([0.25, 0.0, 0.0], [0.0; 3]), 7);
+        assert!(close(m.tick(at(7)).unwrap().delta.p, [0.05, 0.0, 0.0]));
+        // Re-centre while disengaged is a no-op.
+        m.set_clutch(false);
+        while m.tick(at(8)).is_some() {}
+        m.recentre();
+        assert_eq!(m.tick(at(9)), None);
+    }
+
+    #[test]
+    fn axis_map_and_scale_on_known_poses() {
+        // Raw Unity coordinates (left-handed, y up): base x = unity z, base y = -unity x,
+        // base z = unity y.
+        let axes = ["z".to_string(), "-x".to_string(), "y".to_string()];
+        let cfg = InputSettings {
+            frame: FrameMap::new(&axes, [0.0; 3]).unwrap(),
+            scale: 0.5,
+            rotation_scale: 2.0,
+            ..InputSettings::default()
+        };
+        let mut m = InputMapper::new("a", cfg);
+        m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        m.tick(at(0));
+        // Hand moves 0.2 m along Unity z (forward) and 0.1 along Unity x (right).
+        m.set_pose(pose([0.1, 0.0, 0.2], [0.0; 3]), 1);
+        let c = m.tick(at(1)).unwrap();
+        assert!(close(c.delta.p, [0.1, -0.05, 0.0]), "{:?}", c.delta.p);
+        // A rotation about Unity y (up) by +0.1: left-handed, so it is -0.1 about base z.
+        m.set_pose(pose([0.0; 3], [0.0, 0.1, 0.0]), 2);
+        let c = m.tick(at(2)).unwrap();
+        assert!(close(c.delta.r, [0.0, 0.0, -0.2]), "{:?}", c.delta.r);
+    }
+
+    #[test]
+    fn yaw_calibration_rotates_translation_and_rotation() {
+        let axes = ["x".to_string(), "y".to_string(), "z".to_string()];
+        let cfg = InputSettings {
+            frame: FrameMap::new(&axes, [0.0, 0.0, FRAC_PI_2]).unwrap(),
+            ..InputSettings::default()
+        };
+        let mut m = InputMapper::new("a", cfg);
+        m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        m.tick(at(0));
+        m.set_pose(pose([0.1, 0.0, 0.0], [0.3, 0.0, 0.0]), 1);
+        let c = m.tick(at(1)).unwrap();
+        assert!(close(c.delta.p, [0.0, 0.1, 0.0]), "{:?}", c.delta.p);
+        assert!(close(c.delta.r, [0.0, 0.3, 0.0]), "{:?}", c.delta.r);
+    }
+
+    #[test]
+    fn bad_axis_maps_refused() {
+        let s = |a: [&str; 3]| a.map(String::from);
+        assert!(matches!(FrameMap::new(&s(["x", "x", "z"]), [0.0; 3]), Err(FrameMapError::NotPermutation(_))));
+        assert!(matches!(FrameMap::new(&s(["x", "w", "z"]), [0.0; 3]), Err(FrameMapError::BadAxis(_))));
+    }
+
+    #[test]
+    fn stale_pose_releases_and_return_starts_new_epoch() {
+        let mut m = InputMapper::new("a", InputSettings::default());
+        m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        assert!(m.tick(at(100)).unwrap().engaged);
+        let c = m.tick(at(400)).unwrap();
+        assert!(!c.engaged, "tracking lost for 400 ms → clutch-out");
+        m.set_pose(pose([0.3, 0.0, 0.0], [0.0; 3]), 450 * MS);
+        let c = m.tick(at(450)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.epoch, 2);
+        assert_eq!(c.delta, Delta::default(), "no jump when tracking returns");
+    }
+
+    #[test]
+    fn no_engaged_command_without_a_pose() {
+        let mut m = InputMapper::new("a", InputSettings::default());
+        m.set_clutch(true);
+        assert_eq!(m.tick(at(0)), None);
+        assert_eq!(m.epoch(), 0);
+    }
+
+    #[test]
+    fn joy_button_map_hold_toggle_trigger_and_menu() {
+        let cfg = InputSettings {
+            mode: InputMode::Controller,
+            buttons: ButtonMap {
+                clutch: 2,
+                recentre: 0,
+                trigger_axis: 1,
+                trigger_range: [-1.0, 1.0],
+                clutch_toggle: false,
+            },
+            ..InputSettings::default()
+        };
+        let mut m = InputMapper::new("a", cfg);
+        m.on_inbound(&Inbound::ControllerPose { pose: pose([0.0; 3], [0.0; 3]), stamp_ns: None }, 0);
+        m.on_inbound(&Inbound::TargetPose { pose: pose([9.0; 3], [0.0; 3]), stamp_ns: None }, 0);
+        m.on_inbound(&Inbound::Joy { axes: vec![0.0, 0.0], buttons: vec![0, 0, 1] }, 0);
+        let c = m.tick(at(0)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.delta, Delta::default(), "target_pose ignored in controller mode");
+        assert_eq!(c.gripper, Some(0.5));
+        m.on_inbound(&Inbound::Joy { axes: vec![0.0, 1.0], buttons: vec![1, 0, 1] }, 0);
+        let c = m.tick(at(1)).unwrap();
+        assert_eq!((c.epoch, c.gripper), (2, Some(1.0)), "menu press re-centres");
+        m.on_inbound(&Inbound::Joy { axes: vec![], buttons: vec![1, 0, 1] }, 0);
+        assert_eq!(m.tick(at(2)).unwrap().epoch, 2, "held menu does not repeat");
+        m.on_inbound(&Inbound::Joy { axes: vec![], buttons: vec![0, 0, 0] }, 0);
+        assert!(!m.tick(at(3)).unwrap().engaged, "grip released → clutch-out");
+
+        let mut t = InputMapper::new("a", InputSettings {
+            mode: InputMode::Controller,
+            buttons: ButtonMap { clutch_toggle: true, ..ButtonMap::default() },
+            ..InputSettings::default()
+        });
+        t.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        t.set_joy(&[], &[1]);
+        t.set_joy(&[], &[0]);
+        assert!(t.clutch_requested(), "toggle: press and release keeps it in");
+        t.set_joy(&[], &[1]);
+        assert!(!t.clutch_requested());
+    }
+
+    #[test]
+    fn deltas_are_clamped_to_valid_range() {
+        let cfg = InputSettings { scale: 10.0, rotation_scale: 3.0, ..InputSettings::default() };
+        let mut m = InputMapper::new("a", cfg);
+        m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        m.tick(at(0));
+        m.set_pose(pose([0.5, 0.0, 0.0], [0.0, 0.0, 2.0]), 1);
+        let c = m.tick(at(1)).unwrap();
+        assert!(close(c.delta.p, [2.0, 0.0, 0.0]));
+        assert!((Vector3::from(c.delta.r).norm() - std::f64::consts::PI).abs() < 1e-9);
+        use teleop_protocol::Validate;
+        assert!(c.validate().is_ok());
+    }
+}
