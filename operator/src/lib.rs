@@ -6,8 +6,10 @@
 //! - [`tasks`]: synthetic operator for the paper's 8 tasks (seeded, human-like).
 //! - [`replay`]: recording and replay of raw VR input.
 
+pub mod config;
 pub mod input;
 pub mod link;
 pub mod replay;
 pub mod rosbridge;
+pub mod run;
 pub mod tasks;

@@ -523,11 +523,32 @@ async fn publish_estop(p: &Publisher<'static>, source: &str, reason: &str) -> Re
     Ok(())
 }
 
-/// Publishes one e-stop on `session` (the `teleop-operator estop` subcommand).
-pub async fn send_estop(session: &Session, cell: &CellId, source: &str, reason: &str) -> Result<(), LinkError> {
+/// Publishes one e-stop on `session` (the `teleop-operator estop` subcommand). Waits up to
+/// `wait` for a matching subscriber (the site) first, so a freshly opened session does not
+/// publish into the void; returns whether one matched.
+pub async fn send_estop(
+    session: &Session,
+    cell: &CellId,
+    source: &str,
+    reason: &str,
+    wait: Duration,
+) -> Result<bool, LinkError> {
     let keys = Keys::new(cell);
     let p = estop_publisher(session, &keys).await?;
-    publish_estop(&p, source, reason).await
+    let deadline = Instant::now() + wait;
+    let matched = loop {
+        let m = p
+            .matching_status()
+            .await
+            .map_err(zerr("checking e-stop subscribers"))?
+            .matching();
+        if m || Instant::now() >= deadline {
+            break m;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    publish_estop(&p, source, reason).await?;
+    Ok(matched)
 }
 
 /// A fetcher of the URDF from the site's `robot_description` queryable, for the rosbridge
