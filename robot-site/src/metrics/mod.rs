@@ -1,1 +1,127 @@
-//! placeholder, owned by the metrics work.
+//! The paper's metrics table, smoothness metrics and plots from a recording (DESIGN §9).
+//!
+//! - [`signal`]: pure numerics (resampling, derivatives, jerk, DJ/LDLJ, SPARC, RMS, lag search).
+//! - [`report`]: [`Series`] → [`TaskMetrics`]; the paper-format table; the JSON report.
+//! - [`mcap_read`]: an MCAP recording → [`Series`], with typed errors.
+//! - [`plot`]: trajectory / speed / error plots, SVG and PNG.
+//!
+//! [`run_metrics`] is what `teleop-robot-site metrics FILE.mcap [--json] [--plot DIR]` calls.
+//! Metric definitions (filtering.md §4) are documented in [`report`] and printed with every
+//! output: commanded = `/site/target`, executed = `/site/measured`, jerk = the paper's mean
+//! ‖Δ³p‖ in metres at a stated `f_ref`.
+
+pub mod mcap_read;
+pub mod plot;
+pub mod report;
+pub mod signal;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+pub use mcap_read::{ReadError, read_bytes, read_file};
+pub use plot::{PlotError, plot_run};
+pub use report::{
+    RV5AS_MAX_JOINT_VEL_RAD_S, Report, Series, Summary, TaskMetrics, compute, summarize,
+    write_json, write_table,
+};
+
+/// Why `metrics` failed.
+#[derive(Debug, Error)]
+pub enum MetricsError {
+    /// The recording could not be read.
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// A plot could not be written.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+    /// Writing the table or JSON failed.
+    #[error("cannot write output: {0}")]
+    Output(#[from] std::io::Error),
+}
+
+/// What [`run_metrics`] produced besides the text on `out`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MetricsOutput {
+    /// The run's metrics.
+    pub metrics: TaskMetrics,
+    /// Plot files written (empty without a plot directory).
+    pub plots: Vec<PathBuf>,
+}
+
+/// Reads `path`, computes its metrics with the RV-5AS joint speed limits, writes the table (or
+/// with `json` the `{"runs":[…],"summary":{…}}` object) to `out`, and with `plot_dir` writes the
+/// plots there (`{task}_{filter}_{traj|speed|error}.{svg|png}`).
+pub fn run_metrics(
+    path: &Path,
+    json: bool,
+    plot_dir: Option<&Path>,
+    out: &mut impl Write,
+) -> Result<MetricsOutput, MetricsError> {
+    run_metrics_with_limits(path, json, plot_dir, &RV5AS_MAX_JOINT_VEL_RAD_S, out)
+}
+
+/// [`run_metrics`] with explicit joint speed limits (rad/s).
+pub fn run_metrics_with_limits(
+    path: &Path,
+    json: bool,
+    plot_dir: Option<&Path>,
+    limits: &[f64; 6],
+    out: &mut impl Write,
+) -> Result<MetricsOutput, MetricsError> {
+    let series = read_file(path)?;
+    let metrics = compute(&series, limits);
+    let plots = match plot_dir {
+        Some(dir) => plot_run(&series, &metrics, dir)?,
+        None => Vec::new(),
+    };
+    let runs = std::slice::from_ref(&metrics);
+    if json {
+        write_json(runs, out)?;
+    } else {
+        write_table(runs, out)?;
+        for p in &plots {
+            writeln!(out, "wrote {}", p.display())?;
+        }
+    }
+    Ok(MetricsOutput { metrics, plots })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mcap_read::tests::{Fixture, write_fixture};
+
+    #[test]
+    fn run_metrics_end_to_end() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("run.mcap");
+        std::fs::write(
+            &file,
+            write_fixture(&Fixture {
+                with_target: true,
+                bad_measured_at: None,
+            }),
+        )
+        .unwrap();
+        let mut out = Vec::new();
+        let res = run_metrics(&file, true, None, &mut out).unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+        assert_eq!(v["runs"][0]["task"], "handover");
+        assert_eq!(v["runs"][0]["faults"], 1);
+        assert!(res.plots.is_empty());
+
+        let plots = dir.path().join("plots");
+        let mut out = Vec::new();
+        let res = run_metrics(&file, false, Some(&plots), &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert!(text.contains("Handover #7"), "{text}");
+        assert_eq!(res.plots.len(), 6);
+        assert!(plots.join("handover_paper_traj.svg").is_file());
+
+        let missing = dir.path().join("nope.mcap");
+        let err = run_metrics(&missing, false, None, &mut Vec::new()).unwrap_err();
+        assert!(matches!(err, MetricsError::Read(ReadError::Io { .. })));
+    }
+}
