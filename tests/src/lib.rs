@@ -102,11 +102,31 @@ impl ScriptedOperator {
             .timeout(Duration::from_secs(3))
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let reply = replies.recv_async().await?;
+        let reply = replies
+            .recv_async()
+            .await
+            .map_err(|e| anyhow::anyhow!("no lease reply: {e}"))?;
         let sample = reply
             .result()
             .map_err(|e| anyhow::anyhow!("lease error reply: {e:?}"))?;
         Ok(decode(&sample.payload().to_bytes())?)
+    }
+
+    /// Renews the lease every 300 ms in the background, as the real operator agent does.
+    pub fn spawn_renewer(&self) -> tokio::task::JoinHandle<()> {
+        let (session, selector) = (
+            self.session.clone(),
+            self.keys
+                .lease_selector(&self.op, teleop_protocol::keys::LeaseAction::Renew),
+        );
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                if let Ok(r) = session.get(&selector).timeout(Duration::from_secs(1)).await {
+                    let _ = r.recv_async().await;
+                }
+            }
+        })
     }
 
     /// Publishes one command with the next seq.

@@ -143,6 +143,7 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice").await.unwrap();
     let r = alice.lease(LeaseAction::Acquire).await.unwrap();
     assert!(r.granted, "{r:?}");
+    let renewer = alice.spawn_renewer();
     // Let the clock sync see the operator.
     tokio::time::sleep(Duration::from_millis(600)).await;
 
@@ -261,6 +262,7 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     assert!(!r.granted, "lease revoked by the e-stop");
     assert!(w.events.lock().unwrap().iter().any(|e| e.kind == EventKind::Estop));
 
+    renewer.abort();
     let written = site.shutdown().await.unwrap();
     assert!(written > 1000, "recorded {written} messages");
     // The recording opens and holds the DESIGN §9 channels.

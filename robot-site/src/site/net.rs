@@ -627,10 +627,18 @@ impl Net {
                 if action == LatencyAction::Hold {
                     i.shared.request(Request::Hold(HoldReason::LatencyHigh));
                 }
+                let snap = i.shared.latest();
                 while let Some(ev) = i.shared.events.pop() {
+                    // Every transition gets its own status, even one shorter than a tick.
+                    if let ControlEvent::Pipeline(pe) = &ev {
+                        let st = i.status(snap.as_ref(), Some(pe.state));
+                        if let Ok(b) = encode(&st) {
+                            i.record(JsonTopic::Status, b.clone());
+                            let _ = p_st.put(b).await;
+                        }
+                    }
                     handle_control_event(&i, &p_ev, ev).await;
                 }
-                let snap = i.shared.latest();
                 if let Some(s) = &snap {
                     seq += 1;
                     let js = JointState {
