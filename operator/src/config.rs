@@ -21,28 +21,28 @@ use crate::rosbridge::{BridgeSettings, HeaderStyle, InboundKind, OutboundKind, T
 #[non_exhaustive]
 pub enum ConfigError {
     /// The file cannot be read.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}: {cause}")]
     Read {
         /// The file.
         path: PathBuf,
         /// The cause.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The file is not valid TOML of our shape (unknown keys are named here).
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Parse {
         /// The file.
         path: PathBuf,
         /// The parser's message, with the offending key and line.
-        source: Box<toml::de::Error>,
+        cause: Box<toml::de::Error>,
     },
     /// An id is invalid.
-    #[error("{key}: {source}")]
+    #[error("{key}: {cause}")]
     Id {
         /// The config key.
         key: &'static str,
         /// The cause.
-        source: IdError,
+        cause: IdError,
     },
     /// A value is out of range or malformed.
     #[error("{key}: {message}")]
@@ -282,15 +282,15 @@ impl RawConfig {
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self, ConfigError> {
         toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_owned(),
-            source: Box::new(e),
+            cause: Box::new(e),
         })
     }
 
     /// Reads and parses a file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Read {
             path: path.to_owned(),
-            source,
+            cause,
         })?;
         Self::from_toml(&text, path)
     }
@@ -354,9 +354,9 @@ impl Config {
     /// Validates a raw configuration.
     pub fn from_raw(raw: RawConfig) -> Result<Self, ConfigError> {
         let operator = OperatorId::new(raw.operator.id.clone())
-            .map_err(|source| ConfigError::Id { key: "operator.id", source })?;
+            .map_err(|cause| ConfigError::Id { key: "operator.id", cause })?;
         let cell = CellId::new(raw.operator.cell.clone())
-            .map_err(|source| ConfigError::Id { key: "operator.cell", source })?;
+            .map_err(|cause| ConfigError::Id { key: "operator.cell", cause })?;
 
         let z = &raw.zenoh;
         let zenoh = ZenohSettings {
