@@ -5,7 +5,7 @@
 //! 2. Send period at 3.5 ms: the driver streaming to the simulator on loopback, against a bare
 //!    `Instant` + `thread::sleep` sleep-until loop measured in the same run, both while a busy
 //!    thread spins (the other core busy). Reports p50/p99/max |interval − 3.5 ms| and counts
-//!    stalls (intervals longer than 5 ms, i.e. deviation ≥ 1.5 ms) separately.
+//!    stalls (send intervals longer than 5 ms) separately.
 //!
 //! Run: `cargo bench -p teleop-robot-site --bench melfa -- [SECONDS]` (or `MELFA_BENCH_SECS`).
 //! Default 10 s per loop; use 60 s for numbers that go on the record.
@@ -20,7 +20,7 @@ use teleop_robot_site::melfa::sim::{SimServer, SimServerConfig};
 use teleop_robot_site::melfa::stats::{Histogram, HistogramSummary};
 
 const PERIOD_NS: u64 = 3_500_000;
-const STALL_DEV_NS: u64 = 1_500_000;
+const STALL_NS: u128 = 5_000_000;
 
 fn sample_packet() -> Packet {
     Packet {
@@ -103,6 +103,7 @@ fn bare_sleep_until(seconds: f64) -> (HistogramSummary, u64) {
     let t_end = Instant::now() + Duration::from_secs_f64(seconds);
     let mut deadline = Instant::now() + period;
     let mut last: Option<Instant> = None;
+    let mut stalls = 0;
     while Instant::now() < t_end {
         let now = Instant::now();
         if deadline > now {
@@ -110,16 +111,24 @@ fn bare_sleep_until(seconds: f64) -> (HistogramSummary, u64) {
         }
         let t = Instant::now();
         if let Some(prev) = last {
-            h.record((t - prev).as_nanos().abs_diff(u128::from(PERIOD_NS)) as u64);
+            let dt = (t - prev).as_nanos();
+            h.record(dt.abs_diff(u128::from(PERIOD_NS)) as u64);
+            if dt > STALL_NS {
+                stalls += 1;
+            }
         }
         last = Some(t);
         deadline += period;
     }
-    (h.summary(), h.count_at_least_ns(STALL_DEV_NS))
+    (h.summary(), stalls)
 }
 
 fn driver_against_sim(seconds: f64) -> Result<(HistogramSummary, u64, String), String> {
-    let sim = SimServer::spawn(SimServerConfig::loopback_ephemeral()).map_err(|e| e.to_string())?;
+    let mut sc = SimServerConfig::loopback_ephemeral();
+    // The producer below is a plain sleeping thread on a loaded machine; its stalls would make
+    // velocity steps that trip the acceleration check. Timing is measured here, not faults.
+    sc.sim.acc_limit_rad_s2 = None;
+    let sim = SimServer::spawn(sc).map_err(|e| e.to_string())?;
     let mut cfg = DriverConfig::new(sim.local_addr());
     cfg.r3_addr = sim.r3_addr();
     cfg.link_lost_after = 1_000_000; // measure timing, never stop streaming
@@ -128,6 +137,7 @@ fn driver_against_sim(seconds: f64) -> Result<(HistogramSummary, u64, String), S
     // Warm-up, then measure.
     std::thread::sleep(Duration::from_millis(500));
     drv.clear_period_stats();
+    let stalls_before = drv.counters().long_intervals;
     let t0 = Instant::now();
     let mut seq = 0;
     while t0.elapsed().as_secs_f64() < seconds {
@@ -142,7 +152,7 @@ fn driver_against_sim(seconds: f64) -> Result<(HistogramSummary, u64, String), S
         std::thread::sleep(Duration::from_millis(2));
     }
     let summary = drv.period_stats();
-    let stalls = drv.period_deviations_at_least_ns(STALL_DEV_NS);
+    let stalls = drv.counters().long_intervals - stalls_before;
     let c = drv.counters();
     let extra = format!(
         "sent {} received {} missed {} late {} overruns {} (sim alarm: {:?})",

@@ -196,6 +196,9 @@ pub struct DriverConfig {
     pub max_step_rad: [f64; 6],
     /// Apply the step clamp. Only tests and evaluation switch it off.
     pub clamp_steps: bool,
+    /// Send intervals longer than this count as stalls (`long_intervals`); default cycle × 10/7
+    /// (5 ms at 3.5 ms), where the controller has surely run a cycle without a fresh command.
+    pub stall_threshold: Duration,
     /// Consecutive missed replies that declare the link lost (20 × 3.5 ms = 70 ms).
     pub link_lost_after: u32,
     /// Try SCHED_FIFO + mlockall on the driver thread (warns, does not fail, when refused).
@@ -235,6 +238,7 @@ impl DriverConfig {
             speed_limit_rad_s: speed,
             max_step_rad: Self::default_max_step_rad(cycle, &speed),
             clamp_steps: true,
+            stall_threshold: cycle * 10 / 7,
             link_lost_after: 20,
             realtime: false,
             rt_priority: 80,
@@ -252,9 +256,10 @@ impl DriverConfig {
         speed_limit_rad_s.map(|v| 0.9 * v * cycle.as_secs_f64())
     }
 
-    /// Change the cycle and rescale `max_step_rad` to the default for it.
+    /// Change the cycle and rescale `max_step_rad` and `stall_threshold` to their defaults.
     pub fn with_cycle(mut self, cycle: Duration) -> Self {
         self.cycle = cycle;
+        self.stall_threshold = cycle * 10 / 7;
         self.max_step_rad = Self::default_max_step_rad(cycle, &self.speed_limit_rad_s);
         self
     }
@@ -269,6 +274,12 @@ impl DriverConfig {
             return bad(
                 "handshake",
                 "retries and timeout must be positive".to_owned(),
+            );
+        }
+        if self.stall_threshold <= self.cycle {
+            return bad(
+                "stall_threshold",
+                "must be longer than the cycle".to_owned(),
             );
         }
         if self.link_lost_after == 0 {
@@ -432,6 +443,7 @@ struct Rt {
     cfg: DriverConfig,
     shared: Arc<Shared>,
     period_ns: u64,
+    stall_ns: u64,
     next_deadline_ns: u64,
     last_send_ns: Option<u64>,
     cycle: u64,
@@ -564,7 +576,10 @@ impl Rt {
                 if let Some(c) = self.newest.take() {
                     self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
                 }
-                self.hand_out = 0;
+                // Keep the gripper as it is: never open or close it on a (re)connect.
+                if self.cfg.hand_io.readback == IoType::Out {
+                    self.hand_out = reply.io_data & self.cfg.hand_io.bit_mask;
+                }
                 self.consecutive_missed = 0;
                 self.last_send_ns = None;
                 self.next_deadline_ns = rt::mono_now_ns() + self.period_ns;
@@ -677,6 +692,9 @@ impl Rt {
         if let Some(prev) = self.last_send_ns {
             let dt = t_send.saturating_sub(prev);
             self.shared.period.record(dt.abs_diff(self.period_ns));
+            if dt > self.stall_ns {
+                DriverCounters::bump(&self.shared.counters.long_intervals);
+            }
         }
         self.last_send_ns = Some(t_send);
         self.cycle += 1;
@@ -810,6 +828,7 @@ impl Driver {
             sock,
             ft_sock,
             period_ns: duration_ns(cfg.cycle),
+            stall_ns: duration_ns(cfg.stall_threshold),
             cfg: cfg.clone(),
             shared: shared.clone(),
             next_deadline_ns: 0,

@@ -142,6 +142,8 @@ pub struct DriverCounters {
     pub overruns: AtomicU64,
     /// Cycles in which at least one joint increment was clamped.
     pub clamped: AtomicU64,
+    /// Send intervals longer than the configured stall threshold (default 5 ms).
+    pub long_intervals: AtomicU64,
     /// Commands refused (non-finite values).
     pub rejected: AtomicU64,
     /// Link-lost events raised.
@@ -167,6 +169,8 @@ pub struct CounterSnapshot {
     pub overruns: u64,
     /// See [`DriverCounters::clamped`].
     pub clamped: u64,
+    /// See [`DriverCounters::long_intervals`].
+    pub long_intervals: u64,
     /// See [`DriverCounters::rejected`].
     pub rejected: u64,
     /// See [`DriverCounters::link_losses`].
@@ -193,6 +197,7 @@ impl DriverCounters {
             malformed: l(&self.malformed),
             overruns: l(&self.overruns),
             clamped: l(&self.clamped),
+            long_intervals: l(&self.long_intervals),
             rejected: l(&self.rejected),
             link_losses: l(&self.link_losses),
             send_errors: l(&self.send_errors),
