@@ -6,6 +6,8 @@
 //!   output is bounded newest-wins queues of [`driver::Feedback`] and [`driver::DriverEvent`].
 //! - [`sim`]: the controller simulator: a pure [`sim::SimCore`] with injected time (offline
 //!   evaluation, faster than real time) and a thin UDP/TCP server ([`sim::SimServer`]).
+//! - [`r3`]: the R3 text protocol (TCP 10001) subset for error text, alarm reset and program
+//!   restart; blocking, never on the cycle path.
 //! - [`stats`]: lock-free counters and the send-period histogram.
 //! - `rt`: the only `unsafe` code (clock, absolute sleep, SCHED_FIFO, mlockall).
 //!
