@@ -213,7 +213,7 @@ fn pose(ctx: &Ctx<'_>, data: &[u8]) -> Result<([f64; 3], [f64; 4]), ReadError> {
         return Err(ctx.bad("non-finite pose component"));
     }
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if !(n > 1e-6) {
+    if n.is_nan() || n <= 1e-6 {
         return Err(ctx.bad("zero-norm orientation quaternion"));
     }
     Ok((p, [q[0] / n, q[1] / n, q[2] / n, q[3] / n]))

@@ -348,12 +348,15 @@ fn draw_traj<DB: DrawingBackend>(
     root.present()
 }
 
+/// A named, coloured group of `(t s, value)` polylines.
+type LineGroup<'a> = (&'a str, RGBColor, &'a [Vec<(f64, f64)>]);
+
 /// A 2D time plot of several named groups of lines.
 fn draw_lines<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     caption: &str,
     y_desc: &str,
-    groups: &[(&str, RGBColor, &[Vec<(f64, f64)>])],
+    groups: &[LineGroup<'_>],
     text: bool,
 ) -> DrawResult<DB::ErrorType> {
     root.fill(&WHITE)?;

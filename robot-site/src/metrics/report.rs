@@ -46,6 +46,8 @@ pub const START_DEADBAND_M: f64 = 0.001;
 pub const START_DEADBAND_RAD: f64 = 0.01;
 
 /// Joint speed limits of the RV-5AS, rad/s (URDF velocities, reference/melfa.md §5.1).
+// 6.28318 is the URDF's literal J6 limit, not an attempt at 2π.
+#[allow(clippy::approx_constant)]
 pub const RV5AS_MAX_JOINT_VEL_RAD_S: [f64; 6] =
     [2.16421, 2.16421, 2.16421, 3.4383, 6.21337, 6.28318];
 
@@ -615,6 +617,16 @@ pub fn paper_task_name(task: &str) -> &str {
     }
 }
 
+/// A jerk value: fixed 6 decimals like the paper's table when ≥ 1e-3, else 3 significant
+/// digits in scientific notation (so small values never print as 0.000000).
+fn jerk_cell(v: Option<f64>) -> String {
+    match v {
+        Some(x) if x.abs() >= 1e-3 || x == 0.0 => format!("{x:.6}"),
+        Some(x) => format!("{x:.3e}"),
+        None => "-".into(),
+    }
+}
+
 fn cell(v: Option<f64>, prec: usize) -> String {
     match v {
         Some(x) => format!("{x:.prec$}"),
@@ -656,8 +668,8 @@ pub fn write_table(runs: &[TaskMetrics], out: &mut impl Write) -> io::Result<()>
                 filter,
                 cell(r.time_s, 2),
                 cell(r.rms_mm, 2),
-                cell(r.jerk_cmd, 6),
-                cell(r.jerk_exe, 6),
+                jerk_cell(r.jerk_cmd),
+                jerk_cell(r.jerk_exe),
                 cell(r.rms_lagcomp_mm, 2),
                 cell(r.lag_ms, 1),
                 cell(r.rms_rot_deg, 2),
@@ -874,5 +886,8 @@ mod tests {
         assert!(t.contains("Comm. Jerk | Exe. Jerk"));
         assert!(t.contains("Peg-in-hole #3"));
         assert!(t.contains("/site/target"));
+        assert_eq!(jerk_cell(Some(0.000611)), "0.000611");
+        assert_eq!(jerk_cell(Some(1.3558e-7)), "1.356e-7");
+        assert_eq!(jerk_cell(None), "-");
     }
 }
