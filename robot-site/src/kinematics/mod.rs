@@ -252,7 +252,10 @@ impl Chain {
                 return Err(not_serial(format!("duplicate link `{a}`")));
             }
         }
-        for j in &robot.joints {
+        for (i, j) in robot.joints.iter().enumerate() {
+            if robot.joints[..i].iter().any(|k| k.name == j.name) {
+                return Err(not_serial(format!("duplicate joint name `{}`", j.name)));
+            }
             for l in [&j.parent.link, &j.child.link] {
                 if !links.contains(&l.as_str()) {
                     return Err(not_serial(format!(

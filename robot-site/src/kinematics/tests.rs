@@ -291,6 +291,10 @@ fn invalid_urdf_is_rejected_with_typed_errors() {
     );
     assert!(matches!(r(&dangling), Err(E::NotSerial { .. })));
 
+    // Two joints with the same name.
+    let dup = replace_once(RV5AS_URDF, "name=\"joint_4\"", "name=\"joint_3\"");
+    assert!(matches!(r(&dup), Err(E::NotSerial { .. })), "{:?}", r(&dup));
+
     // NaN origin.
     let nan = replace_once(RV5AS_URDF, "0 0 0.410", "0 NaN 0.410");
     assert!(matches!(r(&nan), Err(E::InvalidJoint { joint, .. }) if joint == "joint_3"));
