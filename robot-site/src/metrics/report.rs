@@ -617,11 +617,11 @@ pub fn paper_task_name(task: &str) -> &str {
     }
 }
 
-/// A jerk value: fixed 6 decimals like the paper's table when ≥ 1e-3, else 3 significant
+/// A jerk value: fixed 6 decimals like the paper's table when ≥ 1e-4, else 3 significant
 /// digits in scientific notation (so small values never print as 0.000000).
 fn jerk_cell(v: Option<f64>) -> String {
     match v {
-        Some(x) if x.abs() >= 1e-3 || x == 0.0 => format!("{x:.6}"),
+        Some(x) if x.abs() >= 1e-4 || x == 0.0 => format!("{x:.6}"),
         Some(x) => format!("{x:.3e}"),
         None => "-".into(),
     }
