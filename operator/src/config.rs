@@ -334,7 +334,10 @@ fn topic(key: &'static str, t: &str) -> Result<String, ConfigError> {
     if t.starts_with('/') && t.len() > 1 && !t.contains(char::is_whitespace) {
         Ok(t.to_owned())
     } else {
-        Err(invalid(key, format!("{t:?} must start with '/' and contain no spaces")))
+        Err(invalid(
+            key,
+            format!("{t:?} must start with '/' and contain no spaces"),
+        ))
     }
 }
 
@@ -344,7 +347,10 @@ fn endpoints(key: &'static str, eps: &[String]) -> Result<Vec<String>, ConfigErr
             .split_once('/')
             .is_some_and(|(proto, addr)| !proto.is_empty() && !addr.is_empty());
         if !ok {
-            return Err(invalid(key, format!("{e:?} is not a Zenoh endpoint like tcp/192.168.1.20:7447")));
+            return Err(invalid(
+                key,
+                format!("{e:?} is not a Zenoh endpoint like tcp/192.168.1.20:7447"),
+            ));
         }
     }
     Ok(eps.to_vec())
@@ -353,10 +359,15 @@ fn endpoints(key: &'static str, eps: &[String]) -> Result<Vec<String>, ConfigErr
 impl Config {
     /// Validates a raw configuration.
     pub fn from_raw(raw: RawConfig) -> Result<Self, ConfigError> {
-        let operator = OperatorId::new(raw.operator.id.clone())
-            .map_err(|cause| ConfigError::Id { key: "operator.id", cause })?;
-        let cell = CellId::new(raw.operator.cell.clone())
-            .map_err(|cause| ConfigError::Id { key: "operator.cell", cause })?;
+        let operator =
+            OperatorId::new(raw.operator.id.clone()).map_err(|cause| ConfigError::Id {
+                key: "operator.id",
+                cause,
+            })?;
+        let cell = CellId::new(raw.operator.cell.clone()).map_err(|cause| ConfigError::Id {
+            key: "operator.cell",
+            cause,
+        })?;
 
         let z = &raw.zenoh;
         let zenoh = ZenohSettings {
@@ -378,7 +389,11 @@ impl Config {
         if (i.stale_ms as f64) < 2.0 * period_ms || i.stale_ms > 5000 {
             return Err(invalid(
                 "input.stale_ms",
-                format!("{} must be at least two input periods ({:.0} ms) and at most 5000", i.stale_ms, 2.0 * period_ms),
+                format!(
+                    "{} must be at least two input periods ({:.0} ms) and at most 5000",
+                    i.stale_ms,
+                    2.0 * period_ms
+                ),
             ));
         }
         if i.release_repeats == 0 || i.release_repeats > 100 {
@@ -386,7 +401,10 @@ impl Config {
         }
         let [lo, hi] = i.trigger_range;
         if !(lo.is_finite() && hi.is_finite()) || (hi - lo).abs() < 1e-6 {
-            return Err(invalid("input.trigger_range", "needs two different finite values"));
+            return Err(invalid(
+                "input.trigger_range",
+                "needs two different finite values",
+            ));
         }
         let input = InputSettings {
             mode: i.mode,
@@ -406,15 +424,24 @@ impl Config {
 
         let t = &raw.topics;
         let inbound = vec![
-            (topic("topics.target_pose", &t.target_pose)?, InboundKind::TargetPose),
+            (
+                topic("topics.target_pose", &t.target_pose)?,
+                InboundKind::TargetPose,
+            ),
             (topic("topics.engage", &t.engage)?, InboundKind::Engage),
             (topic("topics.gripper", &t.gripper)?, InboundKind::Gripper),
-            (topic("topics.controller_pose", &t.controller_pose)?, InboundKind::ControllerPose),
+            (
+                topic("topics.controller_pose", &t.controller_pose)?,
+                InboundKind::ControllerPose,
+            ),
             (topic("topics.joy", &t.joy)?, InboundKind::Joy),
             (topic("topics.estop", &t.estop)?, InboundKind::Estop),
         ];
         let outbound = vec![
-            (topic("topics.joint_states", &t.joint_states)?, OutboundKind::JointStates),
+            (
+                topic("topics.joint_states", &t.joint_states)?,
+                OutboundKind::JointStates,
+            ),
             (topic("topics.wrench", &t.wrench)?, OutboundKind::Wrench),
             (topic("topics.ee_pose", &t.ee_pose)?, OutboundKind::EePose),
             (topic("topics.status", &t.status)?, OutboundKind::Status),
@@ -444,7 +471,11 @@ impl Config {
             }
             Some(BridgeSettings {
                 bind,
-                topics: TopicTable { inbound, outbound, style },
+                topics: TopicTable {
+                    inbound,
+                    outbound,
+                    style,
+                },
                 default_queue: r.default_queue,
                 max_clients: r.max_clients,
             })
@@ -463,7 +494,10 @@ impl Config {
         if !(20..=500).contains(&l.renew_ms) {
             return Err(invalid(
                 "lease.renew_ms",
-                format!("{} must be in 20..=500 (the site's lease TTL is 1000 ms)", l.renew_ms),
+                format!(
+                    "{} must be in 20..=500 (the site's lease TTL is 1000 ms)",
+                    l.renew_ms
+                ),
             ));
         }
         if !(10..=2000).contains(&l.query_timeout_ms) {
@@ -528,17 +562,33 @@ mod tests {
 
     #[test]
     fn validation_names_the_key() {
-        let cases: Vec<(&str, Box<dyn Fn(&mut RawConfig)>)> = vec![
+        type Edit = Box<dyn Fn(&mut RawConfig)>;
+        let cases: Vec<(&str, Edit)> = vec![
             ("operator.id", Box::new(|r| r.operator.id = "a b".into())),
             ("input.rate_hz", Box::new(|r| r.input.rate_hz = 0.0)),
             ("input.scale", Box::new(|r| r.input.scale = f64::NAN)),
-            ("input.axis_map", Box::new(|r| r.input.axis_map[1] = "x".into())),
+            (
+                "input.axis_map",
+                Box::new(|r| r.input.axis_map[1] = "x".into()),
+            ),
             ("input.stale_ms", Box::new(|r| r.input.stale_ms = 1)),
             ("lease.renew_ms", Box::new(|r| r.lease.renew_ms = 900)),
-            ("rosbridge.bind", Box::new(|r| r.rosbridge.bind = "nope".into())),
-            ("topics.wrench", Box::new(|r| r.topics.wrench = "wrench".into())),
-            ("topics", Box::new(|r| r.topics.wrench = "/joint_states".into())),
-            ("zenoh.connect", Box::new(|r| r.zenoh.connect = vec!["127.0.0.1".into()])),
+            (
+                "rosbridge.bind",
+                Box::new(|r| r.rosbridge.bind = "nope".into()),
+            ),
+            (
+                "topics.wrench",
+                Box::new(|r| r.topics.wrench = "wrench".into()),
+            ),
+            (
+                "topics",
+                Box::new(|r| r.topics.wrench = "/joint_states".into()),
+            ),
+            (
+                "zenoh.connect",
+                Box::new(|r| r.zenoh.connect = vec!["127.0.0.1".into()]),
+            ),
         ];
         for (key, f) in cases {
             let mut raw = RawConfig::default();

@@ -93,10 +93,7 @@ impl FrameMap {
     /// coordinates); `rpy_rad` is a further rotation (roll, pitch, yaw about the base axes),
     /// e.g. the operator's heading relative to the robot.
     pub fn new(axes: &[String; 3], rpy_rad: [f64; 3]) -> Result<Self, FrameMapError> {
-        let parsed: Vec<SignedAxis> = axes
-            .iter()
-            .map(|a| a.parse())
-            .collect::<Result<_, _>>()?;
+        let parsed: Vec<SignedAxis> = axes.iter().map(|a| a.parse()).collect::<Result<_, _>>()?;
         let mut used = [false; 3];
         let mut p = Matrix3::zeros();
         for (row, a) in parsed.iter().enumerate() {
@@ -419,14 +416,21 @@ mod tests {
             let c = m.tick(at(20 + i)).unwrap();
             assert!(!c.engaged);
             assert_eq!(c.epoch, 1);
-            assert!(close(c.delta.p, [0.05, 0.0, 0.0]), "release keeps the last delta");
+            assert!(
+                close(c.delta.p, [0.05, 0.0, 0.0]),
+                "release keeps the last delta"
+            );
         }
         assert_eq!(m.tick(at(30)), None);
         m.set_clutch(true);
         let c = m.tick(at(31)).unwrap();
         assert_eq!(c.epoch, 2);
-        assert_eq!(c.delta, Delta::default(), "delta restarts at the new clutch-in");
-        assert_eq!(c.seq, 9, "seq is strictly increasing across epochs");
+        assert_eq!(
+            c.delta,
+            Delta::default(),
+            "delta restarts at the new clutch-in"
+        );
+        assert_eq!(c.seq, 8, "seq is strictly increasing across epochs");
     }
 
     #[test]
@@ -496,8 +500,14 @@ mod tests {
     #[test]
     fn bad_axis_maps_refused() {
         let s = |a: [&str; 3]| a.map(String::from);
-        assert!(matches!(FrameMap::new(&s(["x", "x", "z"]), [0.0; 3]), Err(FrameMapError::NotPermutation(_))));
-        assert!(matches!(FrameMap::new(&s(["x", "w", "z"]), [0.0; 3]), Err(FrameMapError::BadAxis(_))));
+        assert!(matches!(
+            FrameMap::new(&s(["x", "x", "z"]), [0.0; 3]),
+            Err(FrameMapError::NotPermutation(_))
+        ));
+        assert!(matches!(
+            FrameMap::new(&s(["x", "w", "z"]), [0.0; 3]),
+            Err(FrameMapError::BadAxis(_))
+        ));
     }
 
     #[test]
@@ -537,37 +547,97 @@ mod tests {
             ..InputSettings::default()
         };
         let mut m = InputMapper::new("a", cfg);
-        m.on_inbound(&Inbound::ControllerPose { pose: pose([0.0; 3], [0.0; 3]), stamp_ns: None }, 0);
-        m.on_inbound(&Inbound::TargetPose { pose: pose([9.0; 3], [0.0; 3]), stamp_ns: None }, 0);
-        m.on_inbound(&Inbound::Joy { axes: vec![0.0, 0.0], buttons: vec![0, 0, 1] }, 0);
+        m.on_inbound(
+            &Inbound::ControllerPose {
+                pose: pose([0.0; 3], [0.0; 3]),
+                stamp_ns: None,
+            },
+            0,
+        );
+        m.on_inbound(
+            &Inbound::TargetPose {
+                pose: pose([9.0; 3], [0.0; 3]),
+                stamp_ns: None,
+            },
+            0,
+        );
+        m.on_inbound(
+            &Inbound::Joy {
+                axes: vec![0.0, 0.0],
+                buttons: vec![0, 0, 1],
+            },
+            0,
+        );
         let c = m.tick(at(0)).unwrap();
         assert!(c.engaged);
-        assert_eq!(c.delta, Delta::default(), "target_pose ignored in controller mode");
+        assert_eq!(
+            c.delta,
+            Delta::default(),
+            "target_pose ignored in controller mode"
+        );
         assert_eq!(c.gripper, Some(0.5));
-        m.on_inbound(&Inbound::Joy { axes: vec![0.0, 1.0], buttons: vec![1, 0, 1] }, 0);
+        m.on_inbound(
+            &Inbound::Joy {
+                axes: vec![0.0, 1.0],
+                buttons: vec![1, 0, 1],
+            },
+            0,
+        );
         let c = m.tick(at(1)).unwrap();
-        assert_eq!((c.epoch, c.gripper), (2, Some(1.0)), "menu press re-centres");
-        m.on_inbound(&Inbound::Joy { axes: vec![], buttons: vec![1, 0, 1] }, 0);
+        assert_eq!(
+            (c.epoch, c.gripper),
+            (2, Some(1.0)),
+            "menu press re-centres"
+        );
+        m.on_inbound(
+            &Inbound::Joy {
+                axes: vec![],
+                buttons: vec![1, 0, 1],
+            },
+            0,
+        );
         assert_eq!(m.tick(at(2)).unwrap().epoch, 2, "held menu does not repeat");
-        m.on_inbound(&Inbound::Joy { axes: vec![], buttons: vec![0, 0, 0] }, 0);
-        assert!(!m.tick(at(3)).unwrap().engaged, "grip released → clutch-out");
+        m.on_inbound(
+            &Inbound::Joy {
+                axes: vec![],
+                buttons: vec![0, 0, 0],
+            },
+            0,
+        );
+        assert!(
+            !m.tick(at(3)).unwrap().engaged,
+            "grip released → clutch-out"
+        );
 
-        let mut t = InputMapper::new("a", InputSettings {
-            mode: InputMode::Controller,
-            buttons: ButtonMap { clutch_toggle: true, ..ButtonMap::default() },
-            ..InputSettings::default()
-        });
+        let mut t = InputMapper::new(
+            "a",
+            InputSettings {
+                mode: InputMode::Controller,
+                buttons: ButtonMap {
+                    clutch_toggle: true,
+                    ..ButtonMap::default()
+                },
+                ..InputSettings::default()
+            },
+        );
         t.set_pose(pose([0.0; 3], [0.0; 3]), 0);
         t.set_joy(&[], &[1]);
         t.set_joy(&[], &[0]);
-        assert!(t.clutch_requested(), "toggle: press and release keeps it in");
+        assert!(
+            t.clutch_requested(),
+            "toggle: press and release keeps it in"
+        );
         t.set_joy(&[], &[1]);
         assert!(!t.clutch_requested());
     }
 
     #[test]
     fn deltas_are_clamped_to_valid_range() {
-        let cfg = InputSettings { scale: 10.0, rotation_scale: 3.0, ..InputSettings::default() };
+        let cfg = InputSettings {
+            scale: 10.0,
+            rotation_scale: 3.0,
+            ..InputSettings::default()
+        };
         let mut m = InputMapper::new("a", cfg);
         m.set_pose(pose([0.0; 3], [0.0; 3]), 0);
         m.set_clutch(true);

@@ -94,7 +94,9 @@ fn zerr(context: &'static str) -> impl FnOnce(zenoh::Error) -> LinkError {
 /// Builds the Zenoh config of `z`.
 pub fn zenoh_config(z: &ZenohSettings) -> Result<zenoh::Config, LinkError> {
     let mut c = match &z.config_file {
-        Some(path) => zenoh::Config::from_file(path).map_err(zerr("loading the zenoh config file"))?,
+        Some(path) => {
+            zenoh::Config::from_file(path).map_err(zerr("loading the zenoh config file"))?
+        }
         None => zenoh::Config::default(),
     };
     let json = |v: Value| v.to_string();
@@ -104,8 +106,11 @@ pub fn zenoh_config(z: &ZenohSettings) -> Result<zenoh::Config, LinkError> {
     };
     c.insert_json5("mode", &json(Value::from(mode)))
         .map_err(zerr("setting mode"))?;
-    c.insert_json5("scouting/multicast/enabled", &json(Value::from(z.multicast)))
-        .map_err(zerr("setting scouting/multicast/enabled"))?;
+    c.insert_json5(
+        "scouting/multicast/enabled",
+        &json(Value::from(z.multicast)),
+    )
+    .map_err(zerr("setting scouting/multicast/enabled"))?;
     if !z.connect.is_empty() {
         c.insert_json5("connect/endpoints", &json(Value::from(z.connect.clone())))
             .map_err(zerr("setting connect/endpoints"))?;
@@ -263,7 +268,9 @@ impl Shared {
             let mut gate = lock(&self.status_gate);
             let now = Instant::now();
             let changed = gate.1 != site_state || gate.2 != Some(state);
-            let due = gate.0.is_none_or(|t| now.duration_since(t) >= self.status_period);
+            let due = gate
+                .0
+                .is_none_or(|t| now.duration_since(t) >= self.status_period);
             if !(force || changed || due) {
                 return;
             }
@@ -404,7 +411,9 @@ impl Link {
             .map_err(zerr("declaring the clock queryable"))?;
         tasks.push(tokio::spawn(async move {
             while let Ok(q) = clock.recv_async().await {
-                let reply = ClockReply { t_ns: unix_now_ns() };
+                let reply = ClockReply {
+                    t_ns: unix_now_ns(),
+                };
                 let Ok(body) = encode(&reply) else { continue };
                 if let Err(e) = q
                     .reply(q.key_expr().clone(), body)
@@ -482,9 +491,19 @@ impl Link {
             t.abort();
         }
         if lock(&self.shared.lease).held {
-            match lease_query(&self.session, &self.keys, &self.shared.op, LeaseAction::Release, self.query_timeout).await {
+            match lease_query(
+                &self.session,
+                &self.keys,
+                &self.shared.op,
+                LeaseAction::Release,
+                self.query_timeout,
+            )
+            .await
+            {
                 Some(r) => tracing::info!(granted = r.granted, "lease released"),
-                None => tracing::warn!("no reply to the lease release; the site's TTL will expire it"),
+                None => {
+                    tracing::warn!("no reply to the lease release; the site's TTL will expire it")
+                }
             }
             lock(&self.shared.lease).held = false;
         }
@@ -508,7 +527,11 @@ async fn estop_publisher(session: &Session, keys: &Keys) -> Result<Publisher<'st
         .map_err(zerr("declaring the e-stop publisher"))
 }
 
-async fn publish_estop(p: &Publisher<'static>, source: &str, reason: &str) -> Result<(), LinkError> {
+async fn publish_estop(
+    p: &Publisher<'static>,
+    source: &str,
+    reason: &str,
+) -> Result<(), LinkError> {
     let msg = EStop {
         source: source.to_owned(),
         reason: reason.to_owned(),
@@ -558,7 +581,13 @@ pub fn robot_description_fetcher(
     cell: &CellId,
 ) -> impl Fn() -> crate::rosbridge::ParamFuture + Send + Sync + 'static {
     let key = Keys::new(cell).robot_description();
-    move || Box::pin(fetch_text(session.clone(), key.clone(), Duration::from_secs(3)))
+    move || {
+        Box::pin(fetch_text(
+            session.clone(),
+            key.clone(),
+            Duration::from_secs(3),
+        ))
+    }
 }
 
 async fn fetch_text(session: Session, key: String, timeout: Duration) -> Result<String, String> {
@@ -567,22 +596,24 @@ async fn fetch_text(session: Session, key: String, timeout: Duration) -> Result<
         .timeout(timeout)
         .await
         .map_err(|e| format!("query {key} failed: {e}"))?;
-    while let Ok(reply) = replies.recv_async().await {
-        match reply.result() {
-            Ok(sample) => {
-                return sample
-                    .payload()
-                    .try_to_string()
-                    .map(|s| s.into_owned())
-                    .map_err(|e| format!("{key} replied with non-UTF-8 text: {e}"));
-            }
-            Err(e) => {
-                let why = e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_default();
-                return Err(format!("{key} replied with an error: {why}"));
-            }
+    let Ok(reply) = replies.recv_async().await else {
+        return Err(format!("no reply from {key} (is the robot site running?)"));
+    };
+    match reply.result() {
+        Ok(sample) => sample
+            .payload()
+            .try_to_string()
+            .map(|s| s.into_owned())
+            .map_err(|e| format!("{key} replied with non-UTF-8 text: {e}")),
+        Err(e) => {
+            let why = e
+                .payload()
+                .try_to_string()
+                .map(|s| s.into_owned())
+                .unwrap_or_default();
+            Err(format!("{key} replied with an error: {why}"))
         }
     }
-    Err(format!("no reply from {key} (is the robot site running?)"))
 }
 
 async fn lease_query(
@@ -592,7 +623,11 @@ async fn lease_query(
     action: LeaseAction,
     timeout: Duration,
 ) -> Option<LeaseReply> {
-    let replies = match session.get(keys.lease_selector(op, action)).timeout(timeout).await {
+    let replies = match session
+        .get(keys.lease_selector(op, action))
+        .timeout(timeout)
+        .await
+    {
         Ok(r) => r,
         Err(e) => {
             tracing::debug!(error = %e, "lease query failed");
@@ -609,14 +644,24 @@ async fn lease_query(
     None
 }
 
-async fn lease_loop(session: Session, keys: Keys, shared: Arc<Shared>, renew: Duration, timeout: Duration) {
+async fn lease_loop(
+    session: Session,
+    keys: Keys,
+    shared: Arc<Shared>,
+    renew: Duration,
+    timeout: Duration,
+) {
     let ttl = Duration::from_secs(1);
     let mut tick = tokio::time::interval(renew);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
         let held = lock(&shared.lease).held;
-        let action = if held { LeaseAction::Renew } else { LeaseAction::Acquire };
+        let action = if held {
+            LeaseAction::Renew
+        } else {
+            LeaseAction::Acquire
+        };
         let reply = lease_query(&session, &keys, &shared.op, action, timeout).await;
         let before = shared.state();
         {
@@ -664,60 +709,86 @@ async fn forwarders(
     let mut subs = Vec::new();
 
     if let Some(topic) = topics.outbound_topic(OutboundKind::JointStates) {
-        let (b, topic, gate) = (bridge.clone(), topic.to_owned(), RateGate::new(rates.joint_states_hz));
-        subs.push(subscribe(session, keys.joint_states(), "joint_states", move |bytes| {
-            if !b.has_subscribers(&topic) || !gate.pass() {
-                return Ok(());
-            }
-            let js = decode_valid::<JointState>(bytes)?;
-            b.publish(&topic, msgs::joint_state_msg(style, &js));
-            Ok(())
-        })
-        .await?);
+        let (b, topic, gate) = (
+            bridge.clone(),
+            topic.to_owned(),
+            RateGate::new(rates.joint_states_hz),
+        );
+        subs.push(
+            subscribe(session, keys.joint_states(), "joint_states", move |bytes| {
+                if !b.has_subscribers(&topic) || !gate.pass() {
+                    return Ok(());
+                }
+                let js = decode_valid::<JointState>(bytes)?;
+                b.publish(&topic, msgs::joint_state_msg(style, &js));
+                Ok(())
+            })
+            .await?,
+        );
     }
     if let Some(topic) = topics.outbound_topic(OutboundKind::Wrench) {
-        let (b, topic, gate) = (bridge.clone(), topic.to_owned(), RateGate::new(rates.wrench_hz));
+        let (b, topic, gate) = (
+            bridge.clone(),
+            topic.to_owned(),
+            RateGate::new(rates.wrench_hz),
+        );
         let seq = std::sync::atomic::AtomicU64::new(0);
-        subs.push(subscribe(session, keys.wrench(), "wrench", move |bytes| {
-            if !b.has_subscribers(&topic) || !gate.pass() {
-                return Ok(());
-            }
-            let w = decode_valid::<Wrench>(bytes)?;
-            let n = seq.fetch_add(1, Ordering::Relaxed);
-            b.publish(&topic, msgs::wrench_msg(style, &w, n));
-            Ok(())
-        })
-        .await?);
+        subs.push(
+            subscribe(session, keys.wrench(), "wrench", move |bytes| {
+                if !b.has_subscribers(&topic) || !gate.pass() {
+                    return Ok(());
+                }
+                let w = decode_valid::<Wrench>(bytes)?;
+                let n = seq.fetch_add(1, Ordering::Relaxed);
+                b.publish(&topic, msgs::wrench_msg(style, &w, n));
+                Ok(())
+            })
+            .await?,
+        );
     }
     if let Some(topic) = topics.outbound_topic(OutboundKind::EePose) {
-        let (b, topic, gate) = (bridge.clone(), topic.to_owned(), RateGate::new(rates.ee_pose_hz));
+        let (b, topic, gate) = (
+            bridge.clone(),
+            topic.to_owned(),
+            RateGate::new(rates.ee_pose_hz),
+        );
         let seq = std::sync::atomic::AtomicU64::new(0);
-        subs.push(subscribe(session, keys.ee_pose(), "ee_pose", move |bytes| {
-            if !b.has_subscribers(&topic) || !gate.pass() {
-                return Ok(());
-            }
-            let e = decode_valid::<EePose>(bytes)?;
-            let n = seq.fetch_add(1, Ordering::Relaxed);
-            b.publish(&topic, msgs::ee_pose_msg(style, &e, n));
-            Ok(())
-        })
-        .await?);
+        subs.push(
+            subscribe(session, keys.ee_pose(), "ee_pose", move |bytes| {
+                if !b.has_subscribers(&topic) || !gate.pass() {
+                    return Ok(());
+                }
+                let e = decode_valid::<EePose>(bytes)?;
+                let n = seq.fetch_add(1, Ordering::Relaxed);
+                b.publish(&topic, msgs::ee_pose_msg(style, &e, n));
+                Ok(())
+            })
+            .await?,
+        );
     }
     let sh = shared.clone();
-    subs.push(subscribe(session, keys.status(), "status", move |bytes| {
-        decode_valid::<SiteStatus>(bytes)?;
-        // Forward the site's JSON as sent (fields added by newer sites survive).
-        let raw: Value = serde_json::from_slice(bytes).map_err(teleop_protocol::CodecError::from)?;
-        *lock(&sh.last_status) = Some(raw);
-        sh.publish_status(false);
-        Ok(())
-    })
-    .await?);
+    subs.push(
+        subscribe(session, keys.status(), "status", move |bytes| {
+            decode_valid::<SiteStatus>(bytes)?;
+            // Forward the site's JSON as sent (fields added by newer sites survive).
+            let raw: Value =
+                serde_json::from_slice(bytes).map_err(teleop_protocol::CodecError::from)?;
+            *lock(&sh.last_status) = Some(raw);
+            sh.publish_status(false);
+            Ok(())
+        })
+        .await?,
+    );
     Ok(subs)
 }
 
 /// A callback subscriber that counts and logs (rate-limited) the samples `f` refuses.
-async fn subscribe<F>(session: &Session, key: String, what: &'static str, f: F) -> Result<Subscriber<()>, LinkError>
+async fn subscribe<F>(
+    session: &Session,
+    key: String,
+    what: &'static str,
+    f: F,
+) -> Result<Subscriber<()>, LinkError>
 where
     F: Fn(&[u8]) -> Result<(), teleop_protocol::InboundError> + Send + Sync + 'static,
 {

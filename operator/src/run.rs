@@ -113,7 +113,14 @@ pub async fn start(
         let server = BridgeServer::start(settings.clone(), Arc::new(fetch), tx).await?;
         let b = server.bridge();
         bridge = Some(server);
-        Link::start(session, &config.cell, &config.operator, &config.link, Some(b)).await?
+        Link::start(
+            session,
+            &config.cell,
+            &config.operator,
+            &config.link,
+            Some(b),
+        )
+        .await?
     } else {
         drop(tx);
         Link::start(session, &config.cell, &config.operator, &config.link, None).await?

@@ -1,6 +1,8 @@
 //! rosbridge server over a real WebSocket: binary frames, ROS 1 headers, malformed input,
 //! throttle_rate / queue_length, rosapi services. No Zenoh here (see `zenoh_link.rs`).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -30,14 +32,20 @@ async fn server() -> (BridgeServer, mpsc::Receiver<ClientEvent>) {
 }
 
 async fn connect(addr: SocketAddr) -> Ws {
-    let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}")).await.unwrap();
+    let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}"))
+        .await
+        .unwrap();
     ws
 }
 
 /// Next text frame as JSON; panics on a binary frame (the server must always send text).
 async fn recv(ws: &mut Ws) -> Value {
     loop {
-        let m = tokio::time::timeout(WAIT, ws.next()).await.expect("timed out").unwrap().unwrap();
+        let m = tokio::time::timeout(WAIT, ws.next())
+            .await
+            .expect("timed out")
+            .unwrap()
+            .unwrap();
         match m {
             Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
             Message::Binary(_) => panic!("server sent a binary frame"),
@@ -47,12 +55,17 @@ async fn recv(ws: &mut Ws) -> Value {
 }
 
 async fn send_bin(ws: &mut Ws, v: &Value) {
-    ws.send(Message::binary(v.to_string().into_bytes())).await.unwrap();
+    ws.send(Message::binary(v.to_string().into_bytes()))
+        .await
+        .unwrap();
 }
 
 async fn next_input(rx: &mut mpsc::Receiver<ClientEvent>) -> Inbound {
     loop {
-        let ev = tokio::time::timeout(WAIT, rx.recv()).await.expect("timed out").unwrap();
+        let ev = tokio::time::timeout(WAIT, rx.recv())
+            .await
+            .expect("timed out")
+            .unwrap();
         if let ClientEventKind::Input(i) = ev.kind {
             return i;
         }
@@ -77,9 +90,17 @@ async fn binary_frames_and_ros1_headers_are_accepted() {
         other => panic!("unexpected {other:?}"),
     }
     // ROS 2 style type name and std_msgs in a text frame.
-    ws.send(Message::text(json!({"op":"publish","topic":"/teleop/engage","msg":{"data":true}}).to_string())).await.unwrap();
+    ws.send(Message::text(
+        json!({"op":"publish","topic":"/teleop/engage","msg":{"data":true}}).to_string(),
+    ))
+    .await
+    .unwrap();
     assert_eq!(next_input(&mut rx).await, Inbound::Engage(true));
-    ws.send(Message::text(json!({"op":"publish","topic":"/teleop/gripper","msg":{"data":0.75}}).to_string())).await.unwrap();
+    ws.send(Message::text(
+        json!({"op":"publish","topic":"/teleop/gripper","msg":{"data":0.75}}).to_string(),
+    ))
+    .await
+    .unwrap();
     assert_eq!(next_input(&mut rx).await, Inbound::Gripper(0.75));
 }
 
@@ -107,7 +128,11 @@ async fn malformed_input_gets_status_and_connection_stays_open() {
         }
     }
     // Still open, and nothing from the bad frames was published: the first input is the probe.
-    send_bin(&mut ws, &json!({"op":"publish","topic":"/teleop/engage","msg":{"data":false}})).await;
+    send_bin(
+        &mut ws,
+        &json!({"op":"publish","topic":"/teleop/engage","msg":{"data":false}}),
+    )
+    .await;
     assert_eq!(next_input(&mut rx).await, Inbound::Engage(false));
     assert!(rx.try_recv().is_err());
     let stats = srv.bridge().stats();
@@ -125,7 +150,11 @@ async fn subscribe(ws: &mut Ws, topic: &str, throttle: u64, queue: u64) {
     ws.send(Message::text(sub.to_string())).await.unwrap();
     // A round trip through the server (the reply to a service call) orders the subscription
     // before anything published after it.
-    ws.send(Message::text(json!({"op":"call_service","id":"sync","service":"/rosapi/topics","args":{}}).to_string())).await.unwrap();
+    ws.send(Message::text(
+        json!({"op":"call_service","id":"sync","service":"/rosapi/topics","args":{}}).to_string(),
+    ))
+    .await
+    .unwrap();
     let r = recv(ws).await;
     assert_eq!(r["id"], "sync");
 }
@@ -147,7 +176,10 @@ async fn throttle_rate_limits_and_keeps_the_newest() {
     let first = seq_of(&recv(&mut ws).await);
     // Within the throttle interval nothing else may arrive.
     let early = tokio::time::timeout(Duration::from_millis(500), ws.next()).await;
-    assert!(early.is_err(), "a second message arrived inside the throttle interval: {early:?}");
+    assert!(
+        early.is_err(),
+        "a second message arrived inside the throttle interval: {early:?}"
+    );
     // Then the newest (queue_length 1) arrives.
     if first != 19 {
         assert_eq!(seq_of(&recv(&mut ws).await), 19);
@@ -176,7 +208,11 @@ async fn queue_length_bounds_backlog_newest_wins() {
     subscribe(&mut other, "/wrench", 0, 1).await;
     b.publish("/joint_states", json!({"seq": 99}));
     assert_eq!(seq_of(&recv(&mut ws).await), 99);
-    assert!(tokio::time::timeout(Duration::from_millis(200), other.next()).await.is_err());
+    assert!(
+        tokio::time::timeout(Duration::from_millis(200), other.next())
+            .await
+            .is_err()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -188,8 +224,20 @@ async fn rosapi_topics_and_robot_description() {
     assert_eq!(r["op"], "service_response");
     assert_eq!(r["id"], "call_service:/rosapi/topics:1");
     assert_eq!(r["result"], true);
-    let topics: Vec<&str> = r["values"]["topics"].as_array().unwrap().iter().filter_map(Value::as_str).collect();
-    for t in ["/joint_states", "/wrench", "/teleop/ee_pose", "/teleop/status", "/teleop/target_pose", "/teleop/engage"] {
+    let topics: Vec<&str> = r["values"]["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    for t in [
+        "/joint_states",
+        "/wrench",
+        "/teleop/ee_pose",
+        "/teleop/status",
+        "/teleop/target_pose",
+        "/teleop/engage",
+    ] {
         assert!(topics.contains(&t), "{t} missing from {topics:?}");
     }
     assert_eq!(r["values"]["types"].as_array().unwrap().len(), topics.len());
@@ -201,22 +249,39 @@ async fn rosapi_topics_and_robot_description() {
     let value: String = serde_json::from_str(r["values"]["value"].as_str().unwrap()).unwrap();
     assert_eq!(value, "<robot name=\"rv5as\"/>");
 
-    send_bin(&mut ws, &json!({"op":"call_service","id":"x","service":"/rosapi/nodes"})).await;
+    send_bin(
+        &mut ws,
+        &json!({"op":"call_service","id":"x","service":"/rosapi/nodes"}),
+    )
+    .await;
     assert_eq!(recv(&mut ws).await["op"], "status");
     let r = recv(&mut ws).await;
-    assert_eq!((r["op"].as_str(), r["result"].as_bool()), (Some("service_response"), Some(false)));
+    assert_eq!(
+        (r["op"].as_str(), r["result"].as_bool()),
+        (Some("service_response"), Some(false))
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn disconnect_is_reported() {
     let (srv, mut rx) = server().await;
     let mut ws = connect(srv.local_addr()).await;
-    send_bin(&mut ws, &json!({"op":"publish","topic":"/teleop/engage","msg":{"data":true}})).await;
-    let ev = tokio::time::timeout(WAIT, rx.recv()).await.unwrap().unwrap();
+    send_bin(
+        &mut ws,
+        &json!({"op":"publish","topic":"/teleop/engage","msg":{"data":true}}),
+    )
+    .await;
+    let ev = tokio::time::timeout(WAIT, rx.recv())
+        .await
+        .unwrap()
+        .unwrap();
     ws.close(None).await.unwrap();
     drop(ws);
     loop {
-        let e = tokio::time::timeout(WAIT, rx.recv()).await.unwrap().unwrap();
+        let e = tokio::time::timeout(WAIT, rx.recv())
+            .await
+            .unwrap()
+            .unwrap();
         if e.kind == ClientEventKind::Disconnected {
             assert_eq!(e.client, ev.client);
             break;

@@ -2,6 +2,8 @@
 //! `tcp/127.0.0.1:<free port>` with multicast off: clock queryable, lease acquire / renew /
 //! release, command key and JSON, feedback forwarded to a WebSocket client, status link state.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -20,16 +22,26 @@ use zenoh::bytes::Encoding;
 const WAIT: Duration = Duration::from_secs(10);
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 async fn session(listen: Option<&str>, connect: Option<&str>) -> Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    c.insert_json5("listen/endpoints", &json!(listen.map_or(vec![], |l| vec![l])).to_string()).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5(
+        "listen/endpoints",
+        &json!(listen.map_or(vec![], |l| vec![l])).to_string(),
+    )
+    .unwrap();
     if let Some(ep) = connect {
-        c.insert_json5("connect/endpoints", &json!([ep]).to_string()).unwrap();
+        c.insert_json5("connect/endpoints", &json!([ep]).to_string())
+            .unwrap();
     }
     zenoh::open(c).await.unwrap()
 }
@@ -42,7 +54,10 @@ impl VrSource for Slide {
     }
     fn sample(&self, t_s: f64) -> VrSample {
         VrSample {
-            pose: Isometry3::from_parts(Translation3::new(0.5 + 0.001 * t_s, 0.0, 0.4), UnitQuaternion::identity()),
+            pose: Isometry3::from_parts(
+                Translation3::new(0.5 + 0.001 * t_s, 0.0, 0.4),
+                UnitQuaternion::identity(),
+            ),
             engaged: true,
             gripper: 0.25,
         }
@@ -50,7 +65,9 @@ impl VrSource for Slide {
 }
 
 async fn within<T>(what: &str, f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(WAIT, f).await.unwrap_or_else(|_| panic!("timed out waiting for {what}"))
+    tokio::time::timeout(WAIT, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out waiting for {what}"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -63,7 +80,11 @@ async fn operator_against_fake_site() {
     let op = OperatorId::new("alice").unwrap();
 
     // Fake site: liveliness, lease queryable (records the parameters), URDF queryable.
-    let _alive = site.liveliness().declare_token(keys.alive_site()).await.unwrap();
+    let _alive = site
+        .liveliness()
+        .declare_token(keys.alive_site())
+        .await
+        .unwrap();
     let lease_log: Arc<Mutex<Vec<String>>> = Arc::default();
     let log = lease_log.clone();
     let _lease = site
@@ -79,7 +100,9 @@ async fn operator_against_fake_site() {
                 expires_ns: Some(unix_now_ns() + 1_000_000_000),
                 reason: None,
             };
-            let _ = q.reply(q.key_expr().clone(), encode(&reply).unwrap()).wait();
+            let _ = q
+                .reply(q.key_expr().clone(), encode(&reply).unwrap())
+                .wait();
         })
         .await
         .unwrap();
@@ -87,7 +110,9 @@ async fn operator_against_fake_site() {
         .declare_queryable(keys.robot_description())
         .callback(|q| {
             use zenoh::Wait;
-            let _ = q.reply(q.key_expr().clone(), "<robot name=\"fake\"/>").wait();
+            let _ = q
+                .reply(q.key_expr().clone(), "<robot name=\"fake\"/>")
+                .wait();
         })
         .await
         .unwrap();
@@ -97,7 +122,9 @@ async fn operator_against_fake_site() {
     raw.operator.id = "alice".into();
     raw.rosbridge.bind = "127.0.0.1:0".into();
     let config = Config::from_raw(raw).unwrap();
-    let handle = run::start(op_session.clone(), &config, Some(Box::new(Slide))).await.unwrap();
+    let handle = run::start(op_session.clone(), &config, Some(Box::new(Slide)))
+        .await
+        .unwrap();
     let ws_addr = handle.rosbridge_addr().unwrap();
 
     // Commands: right key, valid JSON, our id, engaged, epoch 1, increasing seq.
@@ -106,7 +133,9 @@ async fn operator_against_fake_site() {
         let s = within("a command", cmds.recv_async()).await.unwrap();
         assert_eq!(s.key_expr().as_str(), "teleop/cell1/operator/alice/cmd");
         assert_eq!(s.encoding(), &Encoding::APPLICATION_JSON);
-        let c: DeltaCommand = decode_valid::<DeltaCommand>(&s.payload().to_bytes()).unwrap().into_inner();
+        let c: DeltaCommand = decode_valid::<DeltaCommand>(&s.payload().to_bytes())
+            .unwrap()
+            .into_inner();
         assert_eq!(c.op, "alice");
         assert!(c.engaged);
         assert_eq!(c.epoch, 1);
@@ -120,12 +149,21 @@ async fn operator_against_fake_site() {
     let t0 = unix_now_ns();
     let replies = op_session_clock(&site, &keys, &op).await;
     let t2 = unix_now_ns();
-    assert!(t0 <= replies.t_ns && replies.t_ns <= t2, "{t0} {} {t2}", replies.t_ns);
+    assert!(
+        t0 <= replies.t_ns && replies.t_ns <= t2,
+        "{t0} {} {t2}",
+        replies.t_ns
+    );
 
     // Lease: acquired, then renewed.
     within("lease renewals", async {
         loop {
-            let n = lease_log.lock().unwrap().iter().filter(|p| p.contains("action=renew")).count();
+            let n = lease_log
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|p| p.contains("action=renew"))
+                .count();
             if n >= 2 {
                 break;
             }
@@ -137,15 +175,23 @@ async fn operator_against_fake_site() {
     assert!(handle.lease_held());
 
     // Feedback: a WebSocket client subscribes; the site publishes joint states and status.
-    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{ws_addr}")).await.unwrap();
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{ws_addr}"))
+        .await
+        .unwrap();
     for topic in ["/joint_states", "/teleop/status"] {
-        ws.send(Message::text(json!({"op":"subscribe","topic":topic,"queue_length":1}).to_string())).await.unwrap();
+        ws.send(Message::text(
+            json!({"op":"subscribe","topic":topic,"queue_length":1}).to_string(),
+        ))
+        .await
+        .unwrap();
     }
     ws.send(Message::text(json!({"op":"call_service","id":"sync","service":"/rosapi/get_param","args":{"name":"robot_description"}}).to_string())).await.unwrap();
     let js = JointState {
         t_ns: 1_700_000_001_500_000_000,
         seq: 3,
-        name: ["j1", "j2", "j3", "j4", "j5", "j6"].map(String::from).to_vec(),
+        name: ["j1", "j2", "j3", "j4", "j5", "j6"]
+            .map(String::from)
+            .to_vec(),
         position: vec![0.0, 0.1, 0.2, 0.3, 0.4, 0.5],
         velocity: vec![0.0; 6],
     };
@@ -158,16 +204,21 @@ async fn operator_against_fake_site() {
     within("forwarded feedback", async {
         while got_js.is_none() || got_status.is_none() || got_urdf.is_none() {
             // Keep publishing until the subscription has propagated.
-            site.put(keys.joint_states(), encode(&js).unwrap()).await.unwrap();
+            site.put(keys.joint_states(), encode(&js).unwrap())
+                .await
+                .unwrap();
             site.put(keys.status(), status.to_string()).await.unwrap();
-            let Ok(Some(Ok(Message::Text(t)))) = tokio::time::timeout(Duration::from_millis(100), ws.next()).await else {
+            let Ok(Some(Ok(Message::Text(t)))) =
+                tokio::time::timeout(Duration::from_millis(100), ws.next()).await
+            else {
                 continue;
             };
             let v: Value = serde_json::from_str(t.as_str()).unwrap();
             match (v["op"].as_str(), v["topic"].as_str()) {
                 (Some("publish"), Some("/joint_states")) => got_js = Some(v),
                 (Some("publish"), Some("/teleop/status")) => {
-                    let inner: Value = serde_json::from_str(v["msg"]["data"].as_str().unwrap()).unwrap();
+                    let inner: Value =
+                        serde_json::from_str(v["msg"]["data"].as_str().unwrap()).unwrap();
                     if inner["state"] == "engaged" {
                         got_status = Some(inner);
                     }
@@ -179,7 +230,10 @@ async fn operator_against_fake_site() {
     })
     .await;
     let m = &got_js.unwrap()["msg"];
-    assert_eq!(m["header"]["stamp"], json!({"sec": 1_700_000_001u64, "nanosec": 500_000_000u64}));
+    assert_eq!(
+        m["header"]["stamp"],
+        json!({"sec": 1_700_000_001u64, "nanosec": 500_000_000u64})
+    );
     assert_eq!(m["name"][5], "j6");
     assert_eq!(m["position"][2], 0.2);
     let st = got_status.unwrap();
@@ -195,14 +249,21 @@ async fn operator_against_fake_site() {
     // Shutdown: clutch-out commands, then a lease release.
     handle.shutdown().await.unwrap();
     let mut saw_release_cmd = false;
-    while let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(500), cmds.recv_async()).await {
+    while let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(500), cmds.recv_async()).await
+    {
         let c = decode_valid::<DeltaCommand>(&s.payload().to_bytes()).unwrap();
         if !c.engaged {
             saw_release_cmd = true;
         }
     }
     assert!(saw_release_cmd, "no engaged=false command at shutdown");
-    assert!(lease_log.lock().unwrap().iter().any(|p| p == "op=alice;action=release"));
+    assert!(
+        lease_log
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|p| p == "op=alice;action=release")
+    );
     op_session.close().await.unwrap();
     site.close().await.unwrap();
 }
@@ -210,7 +271,9 @@ async fn operator_against_fake_site() {
 async fn op_session_clock(site: &Session, keys: &Keys, op: &OperatorId) -> ClockReply {
     let replies = site.get(keys.clock(op)).timeout(WAIT).await.unwrap();
     let r = within("clock reply", replies.recv_async()).await.unwrap();
-    decode_valid::<ClockReply>(&r.result().unwrap().payload().to_bytes()).unwrap().into_inner()
+    decode_valid::<ClockReply>(&r.result().unwrap().payload().to_bytes())
+        .unwrap()
+        .into_inner()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -221,7 +284,9 @@ async fn estop_subcommand_path_reaches_the_site() {
     let keys = Keys::new(&cell);
     let sub = site.declare_subscriber(keys.estop()).await.unwrap();
     let op_session = session(None, Some(&ep)).await;
-    let matched = teleop_operator::link::send_estop(&op_session, &cell, "alice", "test", WAIT).await.unwrap();
+    let matched = teleop_operator::link::send_estop(&op_session, &cell, "alice", "test", WAIT)
+        .await
+        .unwrap();
     assert!(matched);
     let s = within("e-stop", sub.recv_async()).await.unwrap();
     let e = decode_valid::<teleop_protocol::messages::EStop>(&s.payload().to_bytes()).unwrap();

@@ -21,7 +21,11 @@ use teleop_operator::run::{self, VrSource};
 use teleop_operator::tasks::{Task, TaskName, layout};
 
 #[derive(Parser, Debug)]
-#[command(name = "teleop-operator", version, about = "Operator agent: Unity (ROS#) rosbridge server → delta commands over Zenoh")]
+#[command(
+    name = "teleop-operator",
+    version,
+    about = "Operator agent: Unity (ROS#) rosbridge server → delta commands over Zenoh"
+)]
 #[command(args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
@@ -177,10 +181,12 @@ async fn shutdown_signal() {
 
 fn source(args: &RunArgs) -> Result<Option<Box<dyn VrSource + Send>>> {
     if let Some(name) = &args.task {
-        let name: TaskName = name
-            .parse()
-            .map_err(|e| anyhow::anyhow!("--task: {e}"))?;
-        return Ok(Some(Box::new(Task::new(name, args.seed, layout::nominal_home()))));
+        let name: TaskName = name.parse().map_err(|e| anyhow::anyhow!("--task: {e}"))?;
+        return Ok(Some(Box::new(Task::new(
+            name,
+            args.seed,
+            layout::nominal_home(),
+        ))));
     }
     if let Some(path) = &args.replay {
         let r = Replay::from_path(path).with_context(|| format!("--replay {}", path.display()))?;
@@ -223,7 +229,10 @@ async fn main() -> Result<()> {
             tokio::time::sleep(Duration::from_millis(200)).await;
             let _ = session.close().await;
             if !matched {
-                bail!("e-stop published, but no subscriber (robot site) was reachable on {}", config.cell);
+                bail!(
+                    "e-stop published, but no subscriber (robot site) was reachable on {}",
+                    config.cell
+                );
             }
             println!("e-stop sent to cell {}", config.cell);
             Ok(())

@@ -93,10 +93,16 @@ pub struct TopicTable {
 
 impl TopicTable {
     fn inbound(&self, topic: &str) -> Option<InboundKind> {
-        self.inbound.iter().find(|(t, _)| t == topic).map(|(_, k)| *k)
+        self.inbound
+            .iter()
+            .find(|(t, _)| t == topic)
+            .map(|(_, k)| *k)
     }
     fn outbound(&self, topic: &str) -> Option<OutboundKind> {
-        self.outbound.iter().find(|(t, _)| t == topic).map(|(_, k)| *k)
+        self.outbound
+            .iter()
+            .find(|(t, _)| t == topic)
+            .map(|(_, k)| *k)
     }
     /// The topic name of an outbound kind, if configured.
     pub fn outbound_topic(&self, kind: OutboundKind) -> Option<&str> {
@@ -273,7 +279,8 @@ impl Ctx<'_> {
         if level < self.state.level {
             return;
         }
-        self.out.push(Action::Reply(status_text(level, id, op, &msg)));
+        self.out
+            .push(Action::Reply(status_text(level, id, op, &msg)));
     }
 
     fn frame(&mut self, table: &TopicTable, frame: &[u8]) {
@@ -320,7 +327,11 @@ impl Ctx<'_> {
             "subscribe" => self.subscribe(table, &obj, id),
             "unsubscribe" => self.unsubscribe(&obj, id),
             "call_service" => self.call_service(table, &obj, id),
-            "set_level" => match obj.get("level").and_then(Value::as_str).and_then(Level::parse) {
+            "set_level" => match obj
+                .get("level")
+                .and_then(Value::as_str)
+                .and_then(Level::parse)
+            {
                 Some(l) => self.state.level = l,
                 None => self.status(
                     Level::Error,
@@ -331,8 +342,13 @@ impl Ctx<'_> {
             },
             // Replies to services we never call, and client-side status reports: nothing to do.
             "service_response" | "status" => {}
-            "advertise_service" | "unadvertise_service" | "fragment" | "auth"
-            | "send_action_goal" | "cancel_action_goal" | "advertise_action"
+            "advertise_service"
+            | "unadvertise_service"
+            | "fragment"
+            | "auth"
+            | "send_action_goal"
+            | "cancel_action_goal"
+            | "advertise_action"
             | "unadvertise_action" => self.status(
                 Level::Error,
                 id,
@@ -347,7 +363,12 @@ impl Ctx<'_> {
         match obj.get("topic").and_then(Value::as_str) {
             Some(t) if !t.is_empty() => Some(t.to_owned()),
             _ => {
-                self.status(Level::Error, id, op, format!("{op} needs a string \"topic\""));
+                self.status(
+                    Level::Error,
+                    id,
+                    op,
+                    format!("{op} needs a string \"topic\""),
+                );
                 None
             }
         }
@@ -380,7 +401,9 @@ impl Ctx<'_> {
                 Level::Warning,
                 id,
                 "advertise",
-                format!("topic {topic} is not consumed by teleop-operator; its messages will be refused"),
+                format!(
+                    "topic {topic} is not consumed by teleop-operator; its messages will be refused"
+                ),
             ),
         }
     }
@@ -441,7 +464,10 @@ impl Ctx<'_> {
                     Level::Error,
                     id,
                     "subscribe",
-                    format!("{topic} carries {}, not {ty}; not subscribed", kind.ros_type()),
+                    format!(
+                        "{topic} carries {}, not {ty}; not subscribed",
+                        kind.ros_type()
+                    ),
                 );
             }
         }
@@ -538,7 +564,8 @@ impl Ctx<'_> {
                     )
                     .unzip();
                 let values = json!({"topics": topics, "types": types});
-                self.out.push(Action::Reply(service_response(&service, id, true, values)));
+                self.out
+                    .push(Action::Reply(service_response(&service, id, true, values)));
             }
             "rosapi/get_param" => {
                 let name = args.get("name").and_then(Value::as_str).unwrap_or("");
@@ -557,10 +584,12 @@ impl Ctx<'_> {
                             format!("parameter {name:?} is not served; only robot_description is"),
                         );
                         let values = Value::String(format!("parameter {name:?} is not set"));
-                        self.out.push(Action::Reply(service_response(&service, id, false, values)));
+                        self.out
+                            .push(Action::Reply(service_response(&service, id, false, values)));
                     } else {
                         let values = json!({"value": default});
-                        self.out.push(Action::Reply(service_response(&service, id, true, values)));
+                        self.out
+                            .push(Action::Reply(service_response(&service, id, true, values)));
                     }
                 }
             }
@@ -572,7 +601,8 @@ impl Ctx<'_> {
                     format!("service {service:?} is not provided; try /rosapi/topics or /rosapi/get_param"),
                 );
                 let values = Value::String(format!("service {service:?} is not provided"));
-                self.out.push(Action::Reply(service_response(&service, id, false, values)));
+                self.out
+                    .push(Action::Reply(service_response(&service, id, false, values)));
             }
         }
     }
@@ -588,9 +618,11 @@ fn is_robot_description(name: &str) -> bool {
 fn non_negative_int(obj: &Map<String, Value>, key: &str) -> Option<u64> {
     match obj.get(key) {
         None | Some(Value::Null) => Some(0),
-        Some(v) => v
-            .as_u64()
-            .or_else(|| v.as_f64().filter(|f| f.is_finite() && *f >= 0.0).map(|f| f as u64)),
+        Some(v) => v.as_u64().or_else(|| {
+            v.as_f64()
+                .filter(|f| f.is_finite() && *f >= 0.0)
+                .map(|f| f as u64)
+        }),
     }
 }
 
@@ -610,7 +642,11 @@ fn merged(topic: &str, entries: &[SubEntry]) -> Action {
     }
 }
 
-fn parse_inbound(kind: InboundKind, msg: &Value, advertised: Option<&str>) -> Result<Inbound, MsgError> {
+fn parse_inbound(
+    kind: InboundKind,
+    msg: &Value,
+    advertised: Option<&str>,
+) -> Result<Inbound, MsgError> {
     Ok(match kind {
         InboundKind::TargetPose => {
             let (pose, stamp_ns) = msgs::parse_pose_stamped(msg)?;
@@ -716,7 +752,13 @@ mod tests {
     fn garbage_gets_status_and_counts() {
         let t = table();
         let mut s = ClientState::new();
-        for f in [&b"\xff\xfe"[..], b"{", b"[1]", b"{\"id\":7}", b"{\"op\":\"bogus\",\"id\":\"x\"}"] {
+        for f in [
+            &b"\xff\xfe"[..],
+            b"{",
+            b"[1]",
+            b"{\"id\":7}",
+            b"{\"op\":\"bogus\",\"id\":\"x\"}",
+        ] {
             let a = handle_frame(&mut s, &t, f);
             let r = replies(&a);
             assert_eq!(r.len(), 1, "{:?}", String::from_utf8_lossy(f));
@@ -732,15 +774,32 @@ mod tests {
     fn publish_engage_and_bad_shapes() {
         let t = table();
         let mut s = ClientState::new();
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/teleop/engage","msg":{"data":true}}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","topic":"/teleop/engage","msg":{"data":true}}"#,
+        );
         assert_eq!(a, vec![Action::Inbound(Inbound::Engage(true))]);
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","id":3,"topic":"/teleop/engage","msg":{"data":1}}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","id":3,"topic":"/teleop/engage","msg":{"data":1}}"#,
+        );
         assert!(matches!(a.as_slice(), [Action::Reply(_)]));
         assert_eq!(replies(&a)[0]["id"], 3);
         let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/nope","msg":{}}"#);
         assert!(matches!(a.as_slice(), [Action::Reply(_)]));
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/joint_states","msg":{}}"#);
-        assert!(replies(&a)[0]["msg"].as_str().unwrap().contains("not by clients"));
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","topic":"/joint_states","msg":{}}"#,
+        );
+        assert!(
+            replies(&a)[0]["msg"]
+                .as_str()
+                .unwrap()
+                .contains("not by clients")
+        );
     }
 
     #[test]
@@ -760,16 +819,54 @@ mod tests {
         let t = table();
         let mut s = ClientState::new();
         let a = handle_frame(&mut s, &t, br#"{"op":"subscribe","id":"a","topic":"/joint_states","throttle_rate":100,"queue_length":1}"#);
-        assert_eq!(a, vec![Action::Subscribe { topic: "/joint_states".into(), throttle_ms: 100, queue_length: 1 }]);
+        assert_eq!(
+            a,
+            vec![Action::Subscribe {
+                topic: "/joint_states".into(),
+                throttle_ms: 100,
+                queue_length: 1
+            }]
+        );
         let a = handle_frame(&mut s, &t, br#"{"op":"subscribe","id":"b","topic":"/joint_states","throttle_rate":20,"queue_length":0}"#);
-        assert_eq!(a, vec![Action::Subscribe { topic: "/joint_states".into(), throttle_ms: 20, queue_length: 1 }]);
-        let a = handle_frame(&mut s, &t, br#"{"op":"unsubscribe","id":"b","topic":"/joint_states"}"#);
-        assert_eq!(a, vec![Action::Subscribe { topic: "/joint_states".into(), throttle_ms: 100, queue_length: 1 }]);
-        let a = handle_frame(&mut s, &t, br#"{"op":"unsubscribe","topic":"/joint_states"}"#);
-        assert_eq!(a, vec![Action::Unsubscribe { topic: "/joint_states".into() }]);
+        assert_eq!(
+            a,
+            vec![Action::Subscribe {
+                topic: "/joint_states".into(),
+                throttle_ms: 20,
+                queue_length: 1
+            }]
+        );
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"unsubscribe","id":"b","topic":"/joint_states"}"#,
+        );
+        assert_eq!(
+            a,
+            vec![Action::Subscribe {
+                topic: "/joint_states".into(),
+                throttle_ms: 100,
+                queue_length: 1
+            }]
+        );
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"unsubscribe","topic":"/joint_states"}"#,
+        );
+        assert_eq!(
+            a,
+            vec![Action::Unsubscribe {
+                topic: "/joint_states".into()
+            }]
+        );
         let a = handle_frame(&mut s, &t, br#"{"op":"subscribe","topic":"/tf"}"#);
         assert_eq!(replies(&a)[0]["level"], "warning");
-        let a = handle_frame(&mut s, &t, br#"{"op":"subscribe","topic":"/joint_states","compression":"png"}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"subscribe","topic":"/joint_states","compression":"png"}"#,
+        );
         assert_eq!(replies(&a)[0]["level"], "error");
     }
 
@@ -787,16 +884,41 @@ mod tests {
     fn services() {
         let t = table();
         let mut s = ClientState::new();
-        let a = handle_frame(&mut s, &t, br#"{"op":"call_service","id":"c:1","service":"/rosapi/topics","args":{}}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"call_service","id":"c:1","service":"/rosapi/topics","args":{}}"#,
+        );
         let r = &replies(&a)[0];
         assert_eq!(r["op"], "service_response");
         assert_eq!(r["result"], true);
         assert_eq!(r["id"], "c:1");
-        assert!(r["values"]["topics"].as_array().unwrap().contains(&json!("/joint_states")));
-        assert!(r["values"]["types"].as_array().unwrap().contains(&json!("sensor_msgs/msg/JointState")));
+        assert!(
+            r["values"]["topics"]
+                .as_array()
+                .unwrap()
+                .contains(&json!("/joint_states"))
+        );
+        assert!(
+            r["values"]["types"]
+                .as_array()
+                .unwrap()
+                .contains(&json!("sensor_msgs/msg/JointState"))
+        );
         let a = handle_frame(&mut s, &t, br#"{"op":"call_service","id":"g","service":"/rosapi/get_param","args":{"name":"/robot_description"}}"#);
-        assert_eq!(a, vec![Action::GetParam { id: Some(json!("g")), service: "/rosapi/get_param".into() }]);
-        let p: Value = serde_json::from_str(&param_response("/rosapi/get_param", Some(&json!("g")), Ok("<robot/>"))).unwrap();
+        assert_eq!(
+            a,
+            vec![Action::GetParam {
+                id: Some(json!("g")),
+                service: "/rosapi/get_param".into()
+            }]
+        );
+        let p: Value = serde_json::from_str(&param_response(
+            "/rosapi/get_param",
+            Some(&json!("g")),
+            Ok("<robot/>"),
+        ))
+        .unwrap();
         assert_eq!(p["values"]["value"], "\"<robot/>\"");
         let a = handle_frame(&mut s, &t, br#"{"op":"call_service","service":"/x"}"#);
         let r = replies(&a);
@@ -808,11 +930,26 @@ mod tests {
     fn estop_as_bool_or_string() {
         let t = table();
         let mut s = ClientState::new();
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":"hand slipped"}}"#);
-        assert_eq!(a, vec![Action::Inbound(Inbound::Estop("hand slipped".into()))]);
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":true}}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":"hand slipped"}}"#,
+        );
+        assert_eq!(
+            a,
+            vec![Action::Inbound(Inbound::Estop("hand slipped".into()))]
+        );
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":true}}"#,
+        );
         assert!(matches!(a.as_slice(), [Action::Inbound(Inbound::Estop(_))]));
-        let a = handle_frame(&mut s, &t, br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":false}}"#);
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"publish","topic":"/teleop/estop","msg":{"data":false}}"#,
+        );
         assert!(matches!(a.as_slice(), [Action::Reply(_)]));
     }
 
@@ -824,14 +961,42 @@ mod tests {
             let mut s = ClientState::new();
             let _ = handle_frame(&mut s, &t, &bytes);
         });
-        let ops = ["advertise", "publish", "subscribe", "unsubscribe", "call_service", "set_level", "x"];
-        let vals = [json!(null), json!(1), json!(-1.5), json!("s"), json!([]), json!({}), json!({"data": [1]}),
-                    json!({"pose": {"position": {"x": 1e308}, "orientation": {"w": 1e308}}})];
+        let ops = [
+            "advertise",
+            "publish",
+            "subscribe",
+            "unsubscribe",
+            "call_service",
+            "set_level",
+            "x",
+        ];
+        let vals = [
+            json!(null),
+            json!(1),
+            json!(-1.5),
+            json!("s"),
+            json!([]),
+            json!({}),
+            json!({"data": [1]}),
+            json!({"pose": {"position": {"x": 1e308}, "orientation": {"w": 1e308}}}),
+        ];
         let mut s = ClientState::new();
         for op in ops {
-            for topic in ["/teleop/target_pose", "/teleop/engage", "/joint_states", "/teleop/estop"] {
+            for topic in [
+                "/teleop/target_pose",
+                "/teleop/engage",
+                "/joint_states",
+                "/teleop/estop",
+            ] {
                 for v in &vals {
-                    for key in ["msg", "type", "throttle_rate", "queue_length", "args", "level"] {
+                    for key in [
+                        "msg",
+                        "type",
+                        "throttle_rate",
+                        "queue_length",
+                        "args",
+                        "level",
+                    ] {
                         let f = json!({"op": op, "topic": topic, key: v, "service": "/rosapi/get_param"});
                         let _ = handle_frame(&mut s, &t, f.to_string().as_bytes());
                     }

@@ -312,11 +312,23 @@ mod tests {
 
     #[test]
     fn type_names() {
-        assert_eq!(canonical_type("geometry_msgs/msg/PoseStamped"), "geometry_msgs/PoseStamped");
-        assert_eq!(canonical_type("geometry_msgs/PoseStamped"), "geometry_msgs/PoseStamped");
+        assert_eq!(
+            canonical_type("geometry_msgs/msg/PoseStamped"),
+            "geometry_msgs/PoseStamped"
+        );
+        assert_eq!(
+            canonical_type("geometry_msgs/PoseStamped"),
+            "geometry_msgs/PoseStamped"
+        );
         assert_eq!(canonical_type("rosapi/srv/Topics"), "rosapi/Topics");
-        assert_eq!(HeaderStyle::Ros2.type_name("std_msgs/String"), "std_msgs/msg/String");
-        assert_eq!(HeaderStyle::Ros1.type_name("std_msgs/String"), "std_msgs/String");
+        assert_eq!(
+            HeaderStyle::Ros2.type_name("std_msgs/String"),
+            "std_msgs/msg/String"
+        );
+        assert_eq!(
+            HeaderStyle::Ros1.type_name("std_msgs/String"),
+            "std_msgs/String"
+        );
     }
 
     #[test]
@@ -327,10 +339,19 @@ mod tests {
         assert_eq!(s, None);
         assert!((p.translation.vector.y - 2.0).abs() < 1e-12);
         let zero_q = json!({"pose": {"position": {}, "orientation": {}}});
-        assert!(matches!(parse_pose_stamped(&zero_q), Err(MsgError::BadQuaternion(_))));
+        assert!(matches!(
+            parse_pose_stamped(&zero_q),
+            Err(MsgError::BadQuaternion(_))
+        ));
         let bad = json!({"pose": {"position": {"x": "a"}, "orientation": {"w": 1}}});
-        assert!(matches!(parse_pose_stamped(&bad), Err(MsgError::Type { .. })));
-        assert!(matches!(parse_pose_stamped(&json!({})), Err(MsgError::Missing(_))));
+        assert!(matches!(
+            parse_pose_stamped(&bad),
+            Err(MsgError::Type { .. })
+        ));
+        assert!(matches!(
+            parse_pose_stamped(&json!({})),
+            Err(MsgError::Missing(_))
+        ));
     }
 
     #[test]

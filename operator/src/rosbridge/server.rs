@@ -132,7 +132,9 @@ pub struct Bridge {
 
 impl std::fmt::Debug for Bridge {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Bridge").field("stats", &self.stats()).finish()
+        f.debug_struct("Bridge")
+            .field("stats", &self.stats())
+            .finish()
     }
 }
 
@@ -197,7 +199,9 @@ pub struct BridgeServer {
 
 impl std::fmt::Debug for BridgeServer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("BridgeServer").field("addr", &self.addr).finish()
+        f.debug_struct("BridgeServer")
+            .field("addr", &self.addr)
+            .finish()
     }
 }
 
@@ -209,12 +213,13 @@ impl BridgeServer {
         fetch_param: ParamFetcher,
         events: mpsc::Sender<ClientEvent>,
     ) -> Result<Self, BridgeError> {
-        let listener = TcpListener::bind(settings.bind)
-            .await
-            .map_err(|source| BridgeError::Bind {
-                addr: settings.bind,
-                source,
-            })?;
+        let listener =
+            TcpListener::bind(settings.bind)
+                .await
+                .map_err(|source| BridgeError::Bind {
+                    addr: settings.bind,
+                    source,
+                })?;
         let addr = listener.local_addr().map_err(|source| BridgeError::Bind {
             addr: settings.bind,
             source,
@@ -392,7 +397,10 @@ async fn serve_client(
                     queue_length,
                 } => client.outbox().subscribe(&topic, throttle_ms, queue_length),
                 Action::Unsubscribe { topic } => client.outbox().unsubscribe(&topic),
-                Action::GetParam { id: call_id, service } => {
+                Action::GetParam {
+                    id: call_id,
+                    service,
+                } => {
                     let fut = fetch_param();
                     let c = client.clone();
                     tokio::spawn(async move {
