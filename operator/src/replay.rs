@@ -54,6 +54,9 @@ pub enum ReplayError {
         #[source]
         source: io::Error,
     },
+    /// Reading a recording from a stream failed.
+    #[error("cannot read the recording: {0}")]
+    Read(#[source] io::Error),
     /// Writing a recording failed.
     #[error("cannot write the recording: {0}")]
     Write(#[source] io::Error),
@@ -263,7 +266,7 @@ impl Replay {
             let n = i + 1;
             let line = line.map_err(|e| match e.kind() {
                 io::ErrorKind::InvalidData => csv_err(n, "not UTF-8 text"),
-                _ => ReplayError::Write(e),
+                _ => ReplayError::Read(e),
             })?;
             let text = line.trim();
             if text.is_empty() || text.starts_with('#') {

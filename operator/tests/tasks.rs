@@ -82,6 +82,52 @@ fn every_target_is_inside_the_workspace() {
     }
 }
 
+/// Elbow-up geometry of the in-line RV-5AS (melfa.md §5.1): the wrist centre is 0.125 m behind
+/// the flange along the tool axis; |J5| is the angle between the forearm and the tool axis.
+fn wrist_and_j5(pose: &nalgebra::Isometry3<f64>) -> (f64, f64) {
+    const UPPER_M: f64 = 0.410;
+    const FORE_M: f64 = 0.500;
+    let shoulder = Vector3::from(SHOULDER_M);
+    let tool_z = pose.rotation * Vector3::z();
+    let wrist = pose.translation.vector - 0.125 * tool_z;
+    let sw = wrist - shoulder;
+    let d = sw.norm();
+    let cos_a = (UPPER_M * UPPER_M + d * d - FORE_M * FORE_M) / (2.0 * UPPER_M * d);
+    let alpha = cos_a.clamp(-1.0, 1.0).acos();
+    // Rotate the shoulder→wrist direction upwards by alpha in the arm's vertical plane.
+    let horiz = Vector3::new(sw.x, sw.y, 0.0).normalize();
+    let axis = nalgebra::Unit::new_normalize(horiz.cross(&Vector3::z()));
+    let elbow =
+        shoulder + UPPER_M * (nalgebra::UnitQuaternion::from_axis_angle(&axis, alpha) * (sw / d));
+    let forearm = (wrist - elbow) / FORE_M;
+    (d, forearm.dot(&tool_z).clamp(-1.0, 1.0).acos())
+}
+
+#[test]
+fn targets_keep_the_wrist_reachable_and_away_from_its_singularity() {
+    let (d_home, j5_home) = wrist_and_j5(&layout::nominal_home());
+    assert!((d_home - 0.5f64.hypot(0.41)).abs() < 1e-9);
+    assert!((j5_home - PI / 2.0).abs() < 1e-9, "home J5 = 90°");
+    for name in TaskName::ALL {
+        for seed in SEEDS {
+            for s in task(name, seed).generate(30.0) {
+                let (d, j5) = wrist_and_j5(&s.sample.pose);
+                assert!(
+                    (0.2..=0.85).contains(&d),
+                    "{name}/{seed} t={}: wrist {d}",
+                    s.t_s
+                );
+                let j5_deg = j5.to_degrees();
+                assert!(
+                    (15.0..=115.0).contains(&j5_deg),
+                    "{name}/{seed} t={}: |J5| {j5_deg}",
+                    s.t_s
+                );
+            }
+        }
+    }
+}
+
 #[test]
 fn durations_are_in_the_papers_range_and_near_its_per_task_times() {
     for name in TaskName::ALL {
@@ -346,12 +392,16 @@ fn task_character_matches_the_paper() {
 }
 
 #[test]
-fn sampling_is_cheap_enough_for_offline_use() {
-    // 100× real time at 90 Hz for the longest task is 90 s · 90 Hz = 8100 samples per 0.9 s;
-    // this only checks there is no per-sample allocation-heavy path by sampling densely.
+fn generate_covers_the_whole_duration_at_the_given_rate() {
     let t = task(TaskName::PegUnplugging, 0);
     let v = t.generate(1000.0);
     assert_eq!(v.len(), (t.duration_s() * 1000.0).floor() as usize + 1);
+    assert!(
+        v.iter()
+            .enumerate()
+            .all(|(k, s)| s.t_s == k as f64 / 1000.0)
+    );
+    assert!(v.last().is_some_and(|s| s.t_s <= t.duration_s()));
 }
 
 // ---------------------------------------------------------------------------------------------
