@@ -193,24 +193,19 @@ fn tremor_band_holds_the_stated_amplitude() {
             let samples = t.generate(VR_RATE_HZ);
             let n = (WINDOW_S * VR_RATE_HZ) as usize;
             // The engaged, glitch-free 3 s window with the least nominal travel.
+            let parts: Vec<_> = samples.iter().map(|s| t.components(s.t_s)).collect();
+            let step_m: Vec<f64> = parts
+                .windows(2)
+                .map(|w| (w[1].nominal.translation.vector - w[0].nominal.translation.vector).norm())
+                .collect();
             let mut best: Option<(f64, usize)> = None;
             for start in (0..samples.len().saturating_sub(n)).step_by(45) {
-                let win = &samples[start..start + n];
-                let clean = win.iter().all(|s| {
-                    let parts = t.components(s.t_s);
-                    s.sample.engaged && parts.glitch_m == Vector3::zeros()
-                });
+                let clean = (start..start + n)
+                    .all(|k| samples[k].sample.engaged && parts[k].glitch_m == Vector3::zeros());
                 if !clean {
                     continue;
                 }
-                let travel: f64 = win
-                    .windows(2)
-                    .map(|w| {
-                        let a = t.components(w[0].t_s).nominal.translation.vector;
-                        let b = t.components(w[1].t_s).nominal.translation.vector;
-                        (b - a).norm()
-                    })
-                    .sum();
+                let travel: f64 = step_m[start..start + n - 1].iter().sum();
                 if best.is_none_or(|(tr, _)| travel < tr) {
                     best = Some((travel, start));
                 }
