@@ -2,6 +2,8 @@
 //!
 //! Layout:
 //! - [`melfa`]: Mxt packet codec (pure), UDP driver thread, controller simulator.
+//! - [`demo`]: the one-command demo (simulator + site + synthetic operator over Zenoh).
+//! - [`eval`]: offline lockstep evaluation (operator, pipeline, simulator on one clock).
 //! - [`kinematics`]: RV-5AS chain from URDF; FK, Jacobian, IK (fixed-size, no allocation per call).
 //! - [`metrics`]: the paper's table and smoothness metrics from recordings; plots.
 //! - [`pipeline`]: pure step functions with an injected clock: intake, target, filters, safety.
@@ -13,6 +15,8 @@
 
 pub mod cli;
 pub mod config;
+pub mod demo;
+pub mod eval;
 pub mod kinematics;
 pub mod melfa;
 pub mod metrics;

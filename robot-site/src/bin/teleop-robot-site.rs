@@ -34,7 +34,7 @@ struct RunArgs {
     #[arg(long)]
     sim: bool,
     /// Motion filter.
-    #[arg(long)]
+    #[arg(long, global = true)]
     filter: Option<FilterKind>,
     /// Record every channel to this MCAP file.
     #[arg(long)]
@@ -203,7 +203,47 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             teleop_robot_site::metrics::run_metrics(&file, json, plot.as_deref(), &mut out)?;
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Demo { .. } | Cmd::Eval { .. } | Cmd::Check => {
+        Cmd::Eval {
+            tasks,
+            seeds,
+            filters,
+            json,
+            max_s,
+        } => {
+            let tasks = teleop_robot_site::eval::parse_tasks(&tasks)?;
+            let variants = teleop_robot_site::eval::parse_variants(&filters)?;
+            let mut out = std::io::stdout().lock();
+            let mut progress = std::io::stderr().lock();
+            teleop_robot_site::eval::run_eval(
+                &tasks,
+                seeds,
+                &variants,
+                max_s,
+                json,
+                &mut out,
+                &mut progress,
+            )?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Demo {
+            task,
+            out,
+            seed,
+            max_s,
+        } => {
+            let spec = teleop_robot_site::demo::DemoSpec {
+                tasks: teleop_robot_site::demo::parse_task_arg(&task).map_err(anyhow::Error::msg)?,
+                seed,
+                filter: cli.run.filter.unwrap_or(FilterKind::Smooth),
+                out_dir: out,
+                max_s,
+            };
+            let mut stdout = std::io::stdout();
+            let mut stderr = std::io::stderr();
+            rt.block_on(teleop_robot_site::demo::run_demo(&spec, &mut stdout, &mut stderr))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Check => {
             eprintln!("not built yet: see README status table");
             Ok(ExitCode::from(2))
         }

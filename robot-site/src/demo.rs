@@ -1,0 +1,208 @@
+//! `teleop-robot-site demo`: the whole system on one machine — the controller simulator (real
+//! UDP on loopback), the site, and the synthetic operator in its own Zenoh session connected
+//! over loopback TCP — running one of the paper's tasks (or all), recorded to MCAP, then measured
+//! and plotted from the recording exactly as `metrics` would.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use teleop_operator::config::{Config as OperatorConfig, RawConfig as RawOperatorConfig};
+use teleop_operator::tasks::{Task, TaskName, VrSample, VrSource};
+use teleop_protocol::messages::FilterKind;
+
+use crate::config::SiteConfig;
+use crate::kinematics::Chain;
+use crate::melfa::sim::SimConfig;
+use crate::metrics::report::TaskMetrics;
+
+/// Demo failures.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DemoError {
+    /// Site.
+    #[error("site: {0}")]
+    Site(#[from] crate::site::SiteError),
+    /// Operator.
+    #[error("operator: {0}")]
+    Operator(String),
+    /// Metrics.
+    #[error("metrics: {0}")]
+    Metrics(#[from] crate::metrics::MetricsError),
+    /// Files.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// Robot model.
+    #[error("robot model: {0}")]
+    Kinematics(#[from] crate::kinematics::KinematicsError),
+}
+
+/// A source cut off after `max_s` seconds (quick runs and CI).
+struct Truncated<S> {
+    inner: S,
+    max_s: f64,
+}
+
+impl<S: VrSource> VrSource for Truncated<S> {
+    fn duration_s(&self) -> f64 {
+        self.inner.duration_s().min(self.max_s)
+    }
+    fn sample(&self, t_s: f64) -> VrSample {
+        self.inner.sample(t_s.min(self.max_s))
+    }
+}
+
+/// Demo parameters.
+#[derive(Debug, Clone)]
+pub struct DemoSpec {
+    /// Tasks to run, in order.
+    pub tasks: Vec<TaskName>,
+    /// Synthetic-operator seed.
+    pub seed: u64,
+    /// Filter.
+    pub filter: FilterKind,
+    /// Output directory.
+    pub out_dir: PathBuf,
+    /// Cut each task after this many seconds.
+    pub max_s: Option<f64>,
+}
+
+fn free_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// Runs the demo; prints progress to `progress`, the table and file list to `out`.
+pub async fn run_demo(
+    spec: &DemoSpec,
+    out: &mut (impl Write + Send),
+    progress: &mut (impl Write + Send),
+) -> Result<Vec<TaskMetrics>, DemoError> {
+    std::fs::create_dir_all(&spec.out_dir)?;
+    let mut all = Vec::new();
+    let mut files = Vec::new();
+    for &task in &spec.tasks {
+        let (m, mut f) = run_task(spec, task, progress).await?;
+        all.push(m);
+        files.append(&mut f);
+    }
+    writeln!(out)?;
+    crate::metrics::report::write_table(&all, out)?;
+    writeln!(out, "\nfiles:")?;
+    for f in files {
+        writeln!(out, "  {}", f.display())?;
+    }
+    Ok(all)
+}
+
+async fn run_task(
+    spec: &DemoSpec,
+    task: TaskName,
+    progress: &mut (impl Write + Send),
+) -> Result<(TaskMetrics, Vec<PathBuf>), DemoError> {
+    let port = free_port()?;
+    let stem = format!("{}_{}", task.as_str(), spec.filter.as_str());
+    let rec = spec.out_dir.join(format!("{stem}.mcap"));
+    let mut cfg = SiteConfig::defaults().map_err(|e| DemoError::Operator(e.to_string()))?;
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.zenoh.multicast = false;
+    cfg.pipeline.filter = spec.filter;
+    cfg.record = Some(rec.clone());
+    let mut meta = BTreeMap::new();
+    meta.insert("task".to_owned(), task.as_str().to_owned());
+    meta.insert("seed".to_owned(), spec.seed.to_string());
+    let site = crate::site::start(&cfg, meta).await?;
+
+    // The operator: its own Zenoh session, connected over loopback TCP.
+    let mut zc = zenoh::Config::default();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    for (k, v) in [
+        ("mode", serde_json::json!("peer")),
+        ("scouting/multicast/enabled", serde_json::json!(false)),
+        ("listen/endpoints", serde_json::json!([])),
+        ("connect/endpoints", serde_json::json!([endpoint])),
+    ] {
+        zc.insert_json5(k, &v.to_string())
+            .map_err(|e| DemoError::Operator(format!("{k}: {e}")))?;
+    }
+    let session = zenoh::open(zc)
+        .await
+        .map_err(|e| DemoError::Operator(e.to_string()))?;
+    let mut raw = RawOperatorConfig::default();
+    raw.operator.id = "demo".into();
+    raw.operator.cell = cfg.cell.to_string();
+    raw.rosbridge.enabled = false;
+    let ocfg = OperatorConfig::from_raw(raw).map_err(|e| DemoError::Operator(e.to_string()))?;
+    let home = Chain::rv5as()?.fk_tool(&SimConfig::default().initial_q_rad);
+    let t = Task::new(task, spec.seed, home);
+    let duration = spec.max_s.map_or(t.duration_s(), |m| m.min(t.duration_s()));
+    let source = Truncated {
+        inner: t,
+        max_s: duration,
+    };
+    writeln!(
+        progress,
+        "demo: {} (seed {}, filter {}, {:.0} s of operator input) — site on {endpoint}, recording {}",
+        task.as_str(),
+        spec.seed,
+        spec.filter.as_str(),
+        duration,
+        rec.display()
+    )?;
+    let mut op = teleop_operator::run::start(session.clone(), &ocfg, Some(Box::new(source)))
+        .await
+        .map_err(|e| DemoError::Operator(e.to_string()))?;
+    let started = Instant::now();
+    let mut next_report = 0.0;
+    while !op.is_finished() {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        let el = started.elapsed().as_secs_f64();
+        if el >= next_report {
+            let s = site.status();
+            writeln!(
+                progress,
+                "  t={el:5.1}/{duration:.0} s  state {:<8} accepted {:>6}  faults {}  latency p50 {}",
+                s.state.as_str(),
+                s.counters.accepted,
+                s.counters.faults,
+                s.latency_ms
+                    .map_or_else(|| "-".to_owned(), |l| format!("{:.2} ms", l.p50)),
+            )?;
+            next_report += 5.0;
+        }
+        if el > duration + 30.0 {
+            break;
+        }
+    }
+    op.finished().await;
+    op.shutdown()
+        .await
+        .map_err(|e| DemoError::Operator(e.to_string()))?;
+    // Let the arm come to rest and the last samples reach the recorder.
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let _ = session.close().await;
+    site.shutdown().await?;
+    let plot_dir = spec.out_dir.join("plots");
+    std::fs::create_dir_all(&plot_dir)?;
+    let mut sink = Vec::new();
+    let r = crate::metrics::run_metrics(&rec, false, Some(&plot_dir), &mut sink)?;
+    let mut files = vec![rec];
+    files.extend(r.plots);
+    Ok((r.metrics, files))
+}
+
+/// Parses `--task NAME|all`.
+pub fn parse_task_arg(s: &str) -> Result<Vec<TaskName>, String> {
+    if s == "all" {
+        Ok(TaskName::ALL.to_vec())
+    } else {
+        s.parse::<TaskName>()
+            .map(|t| vec![t])
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// Default output directory.
+pub fn default_out() -> &'static Path {
+    Path::new("out")
+}
