@@ -152,3 +152,24 @@ impl ScriptedOperator {
             .map_err(|e| anyhow::anyhow!("{e}"))
     }
 }
+
+/// Runs a Python script of tests/interop in the test venv; returns its stdout as JSON.
+///
+/// Fails (rather than skipping) when the venv is missing, so a test that needs an independent
+/// client can never pass vacuously; `scripts/test` creates the venv.
+pub fn run_python(script: &str, args: &[&str]) -> anyhow::Result<serde_json::Value> {
+    let py = python().ok_or_else(|| {
+        anyhow::anyhow!("TELEOP_PYTHON is not set: run the tests with ./scripts/test")
+    })?;
+    let path = format!("{}/interop/{script}", env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(py).arg(&path).args(args).output()?;
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    if !out.status.success() {
+        anyhow::bail!(
+            "{script} failed ({}):\n{stdout}\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(serde_json::from_str(stdout.trim())?)
+}

@@ -140,6 +140,17 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     assert_eq!(wr["frame"], "tool");
     assert!(wr["force"].as_array().unwrap().len() == 3);
 
+    // An independent client (Python eclipse-zenoh) sees every site key with the contract fields.
+    let ep2 = ep.clone();
+    let py = tokio::task::spawn_blocking(move || {
+        teleop_tests::run_python("zenoh_observer.py", &[&ep2, "2.0"])
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(py["errors"].as_array().unwrap().is_empty(), "{py}");
+    assert!(py["keys"]["teleop/cell1/site/joint_states"].as_u64().unwrap() > 50, "{py}");
+
     let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice").await.unwrap();
     let r = alice.lease(LeaseAction::Acquire).await.unwrap();
     assert!(r.granted, "{r:?}");

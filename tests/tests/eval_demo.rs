@@ -1,0 +1,117 @@
+//! The offline evaluator and the one-command demo: determinism, the DESIGN §9 JSON fields, and a
+//! short demo whose recording `metrics` and the independent Python `mcap` reader both accept.
+
+use teleop_operator::tasks::TaskName;
+use teleop_protocol::messages::FilterKind;
+use teleop_robot_site::eval::{RunSpec, Variant, parse_variants, run_eval, run_one};
+use teleop_robot_site::pipeline::PipelineConfig;
+
+fn spec(filter: FilterKind, safety: bool, seed: u64) -> RunSpec {
+    RunSpec {
+        task: TaskName::PegInHole,
+        seed,
+        variant: Variant { filter, safety },
+        max_s: Some(8.0),
+        latency_ns: 5_000_000,
+    }
+}
+
+#[test]
+fn eval_is_deterministic_per_seed() {
+    let base = PipelineConfig::default();
+    let (a, _) = run_one(&spec(FilterKind::Smooth, true, 3), &base).unwrap();
+    let (b, _) = run_one(&spec(FilterKind::Smooth, true, 3), &base).unwrap();
+    assert_eq!(
+        serde_json::to_string(&a).unwrap(),
+        serde_json::to_string(&b).unwrap()
+    );
+    let (c, _) = run_one(&spec(FilterKind::Smooth, true, 4), &base).unwrap();
+    assert_ne!(a.rms_mm, c.rms_mm, "another seed is another operator");
+}
+
+#[test]
+fn eval_json_has_the_contract_fields() {
+    let mut out = Vec::new();
+    let mut progress = Vec::new();
+    let variants = parse_variants("paper,smooth").unwrap();
+    assert_eq!(
+        variants,
+        vec![
+            Variant { filter: FilterKind::Paper, safety: false },
+            Variant { filter: FilterKind::Smooth, safety: true }
+        ]
+    );
+    run_eval(
+        &[TaskName::Handover],
+        1,
+        &variants,
+        Some(5.0),
+        true,
+        &mut out,
+        &mut progress,
+    )
+    .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for f in [
+        "task", "seed", "filter", "safety", "time_s", "rms_mm", "rms_lagcomp_mm", "lag_ms",
+        "rms_rot_deg", "jerk_cmd", "jerk_exe", "f_ref_hz", "ldlj_exe", "sparc_exe", "faults",
+        "fault_codes", "peak_joint_speed_frac",
+    ] {
+        assert!(runs[0].get(f).is_some(), "run lacks {f}: {}", runs[0]);
+    }
+    assert_eq!(runs[0]["task"], "handover");
+    assert!(v.get("summary").is_some());
+}
+
+#[test]
+fn the_fault_model_is_real_none_faults_where_smooth_does_not() {
+    // Unfiltered deltas with tracker glitches exceed the joint speed limit; smooth never does.
+    let base = PipelineConfig::default();
+    let mut none_faults = 0;
+    let mut smooth_faults = 0;
+    for seed in 0..2 {
+        let mut s = spec(FilterKind::None, false, seed);
+        s.max_s = Some(25.0);
+        none_faults += run_one(&s, &base).unwrap().0.faults;
+        let mut s = spec(FilterKind::Smooth, true, seed);
+        s.max_s = Some(25.0);
+        smooth_faults += run_one(&s, &base).unwrap().0.faults;
+    }
+    assert!(none_faults > 0, "the unfiltered stream never faulted the simulator");
+    assert_eq!(smooth_faults, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn short_demo_records_a_file_that_metrics_and_python_mcap_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = teleop_robot_site::demo::DemoSpec {
+        tasks: vec![TaskName::PegInHole],
+        seed: 1,
+        filter: FilterKind::Smooth,
+        out_dir: dir.path().to_owned(),
+        max_s: Some(6.0),
+    };
+    let mut out = Vec::new();
+    let mut progress = Vec::new();
+    let runs = teleop_robot_site::demo::run_demo(&spec, &mut out, &mut progress)
+        .await
+        .unwrap();
+    let text = String::from_utf8_lossy(&out);
+    assert!(text.contains("Peg-in-hole"), "{text}");
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0].faults, 0, "{:?}", runs[0]);
+    assert!(runs[0].rms_mm.is_some());
+    let rec = dir.path().join("peg-in-hole_smooth.mcap");
+    // Our own metrics reader.
+    let mut sink = Vec::new();
+    let m = teleop_robot_site::metrics::run_metrics(&rec, true, None, &mut sink).unwrap();
+    assert_eq!(m.metrics.task, "peg-in-hole");
+    // The independent reader validates every message against its declared schema.
+    let py = teleop_tests::run_python("check_mcap.py", &[rec.to_str().unwrap()]).unwrap();
+    assert!(py["errors"].as_array().unwrap().is_empty(), "{py}");
+    assert!(py["counts"]["/site/measured"].as_u64().unwrap() > 1000, "{py}");
+    assert_eq!(py["metadata"]["task"], "peg-in-hole");
+    assert!(dir.path().join("plots").read_dir().unwrap().count() >= 2);
+}
