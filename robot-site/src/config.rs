@@ -76,7 +76,9 @@ impl std::str::FromStr for ZenohMode {
             "peer" => Ok(Self::Peer),
             "client" => Ok(Self::Client),
             "router" => Ok(Self::Router),
-            o => Err(format!("unknown mode {o:?}; expected peer, client or router")),
+            o => Err(format!(
+                "unknown mode {o:?}; expected peer, client or router"
+            )),
         }
     }
 }
@@ -261,10 +263,12 @@ impl SiteConfig {
             }
         })?;
         let mut pipeline: PipelineConfig = match raw.pipeline {
-            Some(v) => v.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
-                origin: "[pipeline]".into(),
-                message: e.to_string(),
-            })?,
+            Some(v) => v
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    origin: "[pipeline]".into(),
+                    message: e.to_string(),
+                })?,
             None => PipelineConfig::default(),
         };
         let c = &raw.controller;

@@ -26,8 +26,11 @@ pub async fn session_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     c.insert_json5("scouting/multicast/enabled", "false")
         .map_err(e)?;
     c.insert_json5("listen/endpoints", "[]").map_err(e)?;
-    c.insert_json5("connect/endpoints", &serde_json::json!([endpoint]).to_string())
-        .map_err(e)?;
+    c.insert_json5(
+        "connect/endpoints",
+        &serde_json::json!([endpoint]).to_string(),
+    )
+    .map_err(e)?;
     zenoh::open(c).await.map_err(e)
 }
 
@@ -95,7 +98,10 @@ impl ScriptedOperator {
     }
 
     /// Sends a lease request and returns the reply.
-    pub async fn lease(&self, action: teleop_protocol::keys::LeaseAction) -> anyhow::Result<LeaseReply> {
+    pub async fn lease(
+        &self,
+        action: teleop_protocol::keys::LeaseAction,
+    ) -> anyhow::Result<LeaseReply> {
         let replies = self
             .session
             .get(self.keys.lease_selector(&self.op, action))
@@ -130,7 +136,13 @@ impl ScriptedOperator {
     }
 
     /// Publishes one command with the next seq.
-    pub async fn send(&mut self, epoch: u64, engaged: bool, delta: Delta, gripper: Option<f64>) -> anyhow::Result<()> {
+    pub async fn send(
+        &mut self,
+        epoch: u64,
+        engaged: bool,
+        delta: Delta,
+        gripper: Option<f64>,
+    ) -> anyhow::Result<()> {
         self.seq += 1;
         let c = DeltaCommand {
             op: self.op.to_string(),
@@ -162,7 +174,10 @@ pub fn run_python(script: &str, args: &[&str]) -> anyhow::Result<serde_json::Val
         anyhow::anyhow!("TELEOP_PYTHON is not set: run the tests with ./scripts/test")
     })?;
     let path = format!("{}/interop/{script}", env!("CARGO_MANIFEST_DIR"));
-    let out = std::process::Command::new(py).arg(&path).args(args).output()?;
+    let out = std::process::Command::new(py)
+        .arg(&path)
+        .args(args)
+        .output()?;
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     if !out.status.success() {
         anyhow::bail!(

@@ -37,8 +37,14 @@ fn eval_json_has_the_contract_fields() {
     assert_eq!(
         variants,
         vec![
-            Variant { filter: FilterKind::Paper, safety: false },
-            Variant { filter: FilterKind::Smooth, safety: true }
+            Variant {
+                filter: FilterKind::Paper,
+                safety: false
+            },
+            Variant {
+                filter: FilterKind::Smooth,
+                safety: true
+            }
         ]
     );
     run_eval(
@@ -55,9 +61,23 @@ fn eval_json_has_the_contract_fields() {
     let runs = v["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 2);
     for f in [
-        "task", "seed", "filter", "safety", "time_s", "rms_mm", "rms_lagcomp_mm", "lag_ms",
-        "rms_rot_deg", "jerk_cmd", "jerk_exe", "f_ref_hz", "ldlj_exe", "sparc_exe", "faults",
-        "fault_codes", "peak_joint_speed_frac",
+        "task",
+        "seed",
+        "filter",
+        "safety",
+        "time_s",
+        "rms_mm",
+        "rms_lagcomp_mm",
+        "lag_ms",
+        "rms_rot_deg",
+        "jerk_cmd",
+        "jerk_exe",
+        "f_ref_hz",
+        "ldlj_exe",
+        "sparc_exe",
+        "faults",
+        "fault_codes",
+        "peak_joint_speed_frac",
     ] {
         assert!(runs[0].get(f).is_some(), "run lacks {f}: {}", runs[0]);
     }
@@ -79,7 +99,10 @@ fn the_fault_model_is_real_none_faults_where_smooth_does_not() {
         s.max_s = Some(25.0);
         smooth_faults += run_one(&s, &base).unwrap().0.faults;
     }
-    assert!(none_faults > 0, "the unfiltered stream never faulted the simulator");
+    assert!(
+        none_faults > 0,
+        "the unfiltered stream never faulted the simulator"
+    );
     assert_eq!(smooth_faults, 0);
 }
 
@@ -111,7 +134,10 @@ async fn short_demo_records_a_file_that_metrics_and_python_mcap_read() {
     // The independent reader validates every message against its declared schema.
     let py = teleop_tests::run_python("check_mcap.py", &[rec.to_str().unwrap()]).unwrap();
     assert!(py["errors"].as_array().unwrap().is_empty(), "{py}");
-    assert!(py["counts"]["/site/measured"].as_u64().unwrap() > 1000, "{py}");
+    assert!(
+        py["counts"]["/site/measured"].as_u64().unwrap() > 1000,
+        "{py}"
+    );
     assert_eq!(py["metadata"]["task"], "peg-in-hole");
     assert!(dir.path().join("plots").read_dir().unwrap().count() >= 2);
 }

@@ -46,26 +46,36 @@ impl Watch {
         let subs = vec![
             s.declare_subscriber(format!("teleop/{cell}/site/status"))
                 .callback(move |x| {
-                    a.lock().unwrap().push(decode(&x.payload().to_bytes()).unwrap())
+                    a.lock()
+                        .unwrap()
+                        .push(decode(&x.payload().to_bytes()).unwrap())
                 })
                 .await
                 .unwrap(),
             s.declare_subscriber(format!("teleop/{cell}/site/events"))
                 .callback(move |x| {
-                    b.lock().unwrap().push(decode(&x.payload().to_bytes()).unwrap())
+                    b.lock()
+                        .unwrap()
+                        .push(decode(&x.payload().to_bytes()).unwrap())
                 })
                 .await
                 .unwrap(),
             s.declare_subscriber(format!("teleop/{cell}/site/ee_pose"))
-                .callback(move |x| *c.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap()))
+                .callback(move |x| {
+                    *c.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap())
+                })
                 .await
                 .unwrap(),
             s.declare_subscriber(format!("teleop/{cell}/site/joint_states"))
-                .callback(move |x| *d.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap()))
+                .callback(move |x| {
+                    *d.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap())
+                })
                 .await
                 .unwrap(),
             s.declare_subscriber(format!("teleop/{cell}/site/wrench"))
-                .callback(move |x| *e.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap()))
+                .callback(move |x| {
+                    *e.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap())
+                })
                 .await
                 .unwrap(),
         ];
@@ -149,9 +159,17 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     .unwrap()
     .unwrap();
     assert!(py["errors"].as_array().unwrap().is_empty(), "{py}");
-    assert!(py["keys"]["teleop/cell1/site/joint_states"].as_u64().unwrap() > 50, "{py}");
+    assert!(
+        py["keys"]["teleop/cell1/site/joint_states"]
+            .as_u64()
+            .unwrap()
+            > 50,
+        "{py}"
+    );
 
-    let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice").await.unwrap();
+    let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice")
+        .await
+        .unwrap();
     let r = alice.lease(LeaseAction::Acquire).await.unwrap();
     assert!(r.granted, "{r:?}");
     let renewer = alice.spawn_renewer();
@@ -159,14 +177,24 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     tokio::time::sleep(Duration::from_millis(600)).await;
 
     // A second operator cannot take the lease, and its commands never move the arm.
-    let mut bob = ScriptedOperator::connect(&ep, "cell1", "bob").await.unwrap();
+    let mut bob = ScriptedOperator::connect(&ep, "cell1", "bob")
+        .await
+        .unwrap();
     let rb = bob.lease(LeaseAction::Acquire).await.unwrap();
     assert!(!rb.granted);
     assert_eq!(rb.holder.as_deref(), Some("alice"));
     for _ in 0..20 {
-        bob.send(1, true, Delta { p: [0.1, 0.0, 0.0], r: [0.0; 3] }, None)
-            .await
-            .unwrap();
+        bob.send(
+            1,
+            true,
+            Delta {
+                p: [0.1, 0.0, 0.0],
+                r: [0.0; 3],
+            },
+            None,
+        )
+        .await
+        .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
     }
     // Invalid payloads: bad JSON, overflow to infinity, oversize, wrong op in the body.
@@ -191,7 +219,10 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     assert_eq!(s.counters.unauthorized, 20, "{:?}", s.counters);
     assert_eq!(s.counters.invalid, 4, "{:?}", s.counters);
     assert_eq!(s.state, SiteState::Idle);
-    assert!(dist(w.measured(), start) < 1e-4, "bob or invalid input moved the arm");
+    assert!(
+        dist(w.measured(), start) < 1e-4,
+        "bob or invalid input moved the arm"
+    );
 
     // Alice drives +5 cm in x over ~1.5 s, then holds still, then clutches out.
     let goal = [start[0] + 0.05, start[1], start[2]];
@@ -199,14 +230,30 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
         let s = (k as f64 / 135.0).min(1.0);
         let sm = s * s * (3.0 - 2.0 * s);
         alice
-            .send(1, true, Delta { p: [0.05 * sm, 0.0, 0.0], r: [0.0; 3] }, Some(0.0))
+            .send(
+                1,
+                true,
+                Delta {
+                    p: [0.05 * sm, 0.0, 0.0],
+                    r: [0.0; 3],
+                },
+                Some(0.0),
+            )
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
     }
     for _ in 0..120 {
         alice
-            .send(1, true, Delta { p: [0.05, 0.0, 0.0], r: [0.0; 3] }, Some(1.0))
+            .send(
+                1,
+                true,
+                Delta {
+                    p: [0.05, 0.0, 0.0],
+                    r: [0.0; 3],
+                },
+                Some(1.0),
+            )
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
@@ -224,19 +271,31 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
         t_ns: teleop_protocol::time::unix_now_ns(),
         epoch: 1,
         engaged: true,
-        delta: Delta { p: [0.2, 0.0, 0.0], r: [0.0; 3] },
+        delta: Delta {
+            p: [0.2, 0.0, 0.0],
+            r: [0.0; 3],
+        },
         gripper: None,
     };
     alice.send_raw(&encode(&old).unwrap()).await.unwrap();
     for _ in 0..5 {
         alice
-            .send(1, false, Delta { p: [0.05, 0.0, 0.0], r: [0.0; 3] }, Some(1.0))
+            .send(
+                1,
+                false,
+                Delta {
+                    p: [0.05, 0.0, 0.0],
+                    r: [0.0; 3],
+                },
+                Some(1.0),
+            )
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
     }
     w.wait_for("stopped after clutch-out", |w| {
-        w.last_status().is_some_and(|s| s.state == SiteState::Stopped)
+        w.last_status()
+            .is_some_and(|s| s.state == SiteState::Stopped)
     })
     .await;
     let s = w.last_status().unwrap();
@@ -253,7 +312,11 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     assert!(i < e && e < h && h < st, "{states:?}");
     assert!(s.clock_synced, "clock sync with the operator");
     assert!(s.latency_ms.is_some());
-    assert_eq!(site.sim().unwrap().alarm(), None, "the simulator never alarmed");
+    assert_eq!(
+        site.sim().unwrap().alarm(),
+        None,
+        "the simulator never alarmed"
+    );
 
     // An observer's e-stop stops the arm and revokes the lease.
     let estop = EStop {
@@ -266,12 +329,19 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
         .await
         .unwrap();
     w.wait_for("estop state", |w| {
-        w.last_status().is_some_and(|s| s.state == SiteState::Estop && s.lease.is_none())
+        w.last_status()
+            .is_some_and(|s| s.state == SiteState::Estop && s.lease.is_none())
     })
     .await;
     let r = alice.lease(LeaseAction::Renew).await.unwrap();
     assert!(!r.granted, "lease revoked by the e-stop");
-    assert!(w.events.lock().unwrap().iter().any(|e| e.kind == EventKind::Estop));
+    assert!(
+        w.events
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|e| e.kind == EventKind::Estop)
+    );
 
     renewer.abort();
     let written = site.shutdown().await.unwrap();
@@ -280,7 +350,13 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     let bytes = std::fs::read(&rec).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     let topics: Vec<_> = summary.channels.values().map(|c| c.topic.clone()).collect();
-    for t in ["/site/target", "/site/measured", "/site/commanded", "/operator/cmd", "/site/rejects"] {
+    for t in [
+        "/site/target",
+        "/site/measured",
+        "/site/commanded",
+        "/operator/cmd",
+        "/site/rejects",
+    ] {
         assert!(topics.iter().any(|x| x == t), "missing {t}");
     }
 }

@@ -11,7 +11,11 @@ use teleop_robot_site::cli;
 use teleop_robot_site::config::{ControllerChoice, SiteConfig, ZenohMode};
 
 #[derive(Parser, Debug)]
-#[command(name = "teleop-robot-site", version, about = "Teleop cell-PC agent: drives a MELFA arm (or the embedded simulator) from operators on Zenoh")]
+#[command(
+    name = "teleop-robot-site",
+    version,
+    about = "Teleop cell-PC agent: drives a MELFA arm (or the embedded simulator) from operators on Zenoh"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -136,7 +140,9 @@ fn load(args: &RunArgs) -> anyhow::Result<SiteConfig> {
     }
     if let Some(f) = args.filter {
         if f == FilterKind::None && cfg.controller.kind == ControllerChoice::Melfa {
-            anyhow::bail!("--filter none is for evaluation only and refused with a real controller");
+            anyhow::bail!(
+                "--filter none is for evaluation only and refused with a real controller"
+            );
         }
         cfg.pipeline.filter = f;
     }
@@ -232,7 +238,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             max_s,
         } => {
             let spec = teleop_robot_site::demo::DemoSpec {
-                tasks: teleop_robot_site::demo::parse_task_arg(&task).map_err(anyhow::Error::msg)?,
+                tasks: teleop_robot_site::demo::parse_task_arg(&task)
+                    .map_err(anyhow::Error::msg)?,
                 seed,
                 filter: cli.run.filter.unwrap_or(FilterKind::Smooth),
                 out_dir: out,
@@ -240,7 +247,11 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             let mut stdout = std::io::stdout();
             let mut stderr = std::io::stderr();
-            rt.block_on(teleop_robot_site::demo::run_demo(&spec, &mut stdout, &mut stderr))?;
+            rt.block_on(teleop_robot_site::demo::run_demo(
+                &spec,
+                &mut stdout,
+                &mut stderr,
+            ))?;
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Check => {

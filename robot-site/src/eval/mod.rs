@@ -32,7 +32,9 @@ use crate::pipeline::{FaultReason, Pipeline, PipelineConfig};
 #[non_exhaustive]
 pub enum EvalError {
     /// A filter variant name is unknown.
-    #[error("unknown filter variant {0:?}; expected none, paper, paper+safety, smooth, smooth-safety")]
+    #[error(
+        "unknown filter variant {0:?}; expected none, paper, paper+safety, smooth, smooth-safety"
+    )]
     Variant(String),
     /// A task name is unknown.
     #[error("unknown task {0:?}")]
@@ -145,7 +147,9 @@ pub fn run_one(spec: &RunSpec, base: &PipelineConfig) -> Result<(TaskMetrics, Se
     let mut q_meas = sim.joints();
     pipeline.seed(&q_meas);
     let task = Task::new(spec.task, spec.seed, chain.fk_tool(&q_meas));
-    let duration_s = spec.max_s.map_or(task.duration_s(), |m| m.min(task.duration_s()));
+    let duration_s = spec
+        .max_s
+        .map_or(task.duration_s(), |m| m.min(task.duration_s()));
     let mut mapper = InputMapper::new("eval", InputSettings::default());
 
     let mut series = Series {
@@ -163,8 +167,10 @@ pub fn run_one(spec: &RunSpec, base: &PipelineConfig) -> Result<(TaskMetrics, Se
     let n_cycles = (duration_s * 1e9 / cycle_ns as f64).ceil() as u64;
     let vr_period_ns = (1e9 / VR_RATE_HZ) as u64;
     let mut next_vr = t0_mono;
-    let mut in_flight: VecDeque<(u64, teleop_protocol::Valid<teleop_protocol::messages::DeltaCommand>)> =
-        VecDeque::new();
+    let mut in_flight: VecDeque<(
+        u64,
+        teleop_protocol::Valid<teleop_protocol::messages::DeltaCommand>,
+    )> = VecDeque::new();
     let mut wrench = [0.0; 6];
     let mut q_prev = q_meas;
     let mut q_cmd_prev = q_meas;
@@ -223,7 +229,8 @@ pub fn run_one(spec: &RunSpec, base: &PipelineConfig) -> Result<(TaskMetrics, Se
                         kind: "fault".into(),
                         code: format!("controller_alarm_{}", alarm.code),
                     });
-                    let _ = pipeline.fault(FaultReason::ControllerAlarm { number: alarm.code }, now);
+                    let _ =
+                        pipeline.fault(FaultReason::ControllerAlarm { number: alarm.code }, now);
                     // Clear as an operator would, and carry on from where the arm stopped.
                     sim.reset();
                     sim.restart();
@@ -328,7 +335,8 @@ pub fn run_eval(
     } else {
         for v in variants {
             let label = v.label();
-            let sel: Vec<TaskMetrics> = runs.iter().filter(|r| r.filter == label).cloned().collect();
+            let sel: Vec<TaskMetrics> =
+                runs.iter().filter(|r| r.filter == label).cloned().collect();
             writeln!(out, "\n## filter: {label}\n")?;
             crate::metrics::report::write_table(&sel, out)?;
         }

@@ -188,7 +188,10 @@ impl Recorder {
 impl Drop for Recorder {
     fn drop(&mut self) {
         if let Err(e) = self.stop_and_join() {
-            tracing::error!("recording {} did not finish cleanly: {e}", self.path.display());
+            tracing::error!(
+                "recording {} did not finish cleanly: {e}",
+                self.path.display()
+            );
         }
     }
 }

@@ -109,7 +109,11 @@ mod tests {
                 t2_site_ns: t0 + 10 * MS,
             });
         }
-        assert_eq!(c.estimate().unwrap().rtt_ns, 10 * MS as i64, "old best slid out");
+        assert_eq!(
+            c.estimate().unwrap().rtt_ns,
+            10 * MS as i64,
+            "old best slid out"
+        );
     }
 
     #[test]

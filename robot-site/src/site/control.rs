@@ -20,9 +20,9 @@ use teleop_protocol::pose::iso_to_pose;
 use crate::kinematics::Joints;
 use crate::melfa::driver::{DriverEvent, DriverHandle, JointCommand};
 use crate::melfa::mono_now_ns;
-use crate::pipeline::{Pipeline, PipelineCounters};
 use crate::pipeline::intake::Reject;
 use crate::pipeline::supervisor::{FaultReason, HoldReason, PipelineEvent};
+use crate::pipeline::{Pipeline, PipelineCounters};
 use crate::record::{CycleSample, Record, RecordSink};
 
 /// A command the async side admitted (decoded, validated, lease-checked).
@@ -434,7 +434,8 @@ impl Loop {
             }
             DriverEvent::LinkRestored => {
                 *connected = true;
-                self.shared.emit(ControlEvent::LinkRestored { t_ns: t_wall });
+                self.shared
+                    .emit(ControlEvent::LinkRestored { t_ns: t_wall });
             }
             _ => {}
         }

@@ -32,7 +32,10 @@ pub struct Lease {
 impl Lease {
     /// A free lease with time-to-live `ttl_ns`.
     pub fn new(ttl_ns: u64) -> Self {
-        Self { ttl_ns, holder: None }
+        Self {
+            ttl_ns,
+            holder: None,
+        }
     }
 
     /// The current holder and expiry (monotonic ns), if the lease is held at `now_ns`.
@@ -61,11 +64,17 @@ impl Lease {
         match (action, &self.holder) {
             (LeaseAction::Acquire, None) => {
                 self.holder = Some((op.clone(), expires_ns));
-                LeaseOutcome::Granted { changed: true, expires_ns }
+                LeaseOutcome::Granted {
+                    changed: true,
+                    expires_ns,
+                }
             }
             (LeaseAction::Acquire | LeaseAction::Renew, Some((h, _))) if h == op => {
                 self.holder = Some((op.clone(), expires_ns));
-                LeaseOutcome::Granted { changed: false, expires_ns }
+                LeaseOutcome::Granted {
+                    changed: false,
+                    expires_ns,
+                }
             }
             (LeaseAction::Acquire | LeaseAction::Renew, Some((h, _))) => {
                 LeaseOutcome::Refused(format!("lease is held by {h}"))
@@ -141,7 +150,10 @@ mod tests {
         let mut l = Lease::new(1000 * MS);
         l.request(&op("a"), LeaseAction::Acquire, 0);
         assert!(l.is_held_by(&op("a"), 999 * MS));
-        assert!(!l.is_held_by(&op("a"), 1000 * MS), "expires at exactly the TTL");
+        assert!(
+            !l.is_held_by(&op("a"), 1000 * MS),
+            "expires at exactly the TTL"
+        );
         l.request(&op("a"), LeaseAction::Acquire, 2000 * MS);
         l.touch(&op("a"), 2900 * MS);
         assert!(l.is_held_by(&op("a"), 3800 * MS), "a command renews");
@@ -159,7 +171,10 @@ mod tests {
     fn release_and_revoke() {
         let mut l = Lease::new(1000 * MS);
         l.request(&op("a"), LeaseAction::Acquire, 0);
-        assert_eq!(l.request(&op("a"), LeaseAction::Release, 1), LeaseOutcome::Released);
+        assert_eq!(
+            l.request(&op("a"), LeaseAction::Release, 1),
+            LeaseOutcome::Released
+        );
         assert!(l.holder(2).is_none());
         l.request(&op("a"), LeaseAction::Acquire, 3);
         assert!(!l.revoke_if(&op("b")));

@@ -67,7 +67,9 @@ pub struct RunningSite {
 
 impl std::fmt::Debug for RunningSite {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RunningSite").field("keys", &self.keys).finish()
+        f.debug_struct("RunningSite")
+            .field("keys", &self.keys)
+            .finish()
     }
 }
 

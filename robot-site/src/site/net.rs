@@ -130,7 +130,12 @@ impl Inner {
             Err(e) => {
                 self.counters.invalid.fetch_add(1, Ordering::Relaxed);
                 self.warn_limited(|| format!("invalid command on {key}: {e}"));
-                self.reject(key_op.as_ref().map(|o| o.as_str()), None, e.code(), e.to_string());
+                self.reject(
+                    key_op.as_ref().map(|o| o.as_str()),
+                    None,
+                    e.code(),
+                    e.to_string(),
+                );
                 return;
             }
         };
@@ -354,7 +359,9 @@ pub struct Net {
 
 impl std::fmt::Debug for Net {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Net").field("keys", &self.inner.keys).finish()
+        f.debug_struct("Net")
+            .field("keys", &self.inner.keys)
+            .finish()
     }
 }
 
@@ -457,14 +464,8 @@ impl Net {
         let mut tasks = Vec::new();
 
         // Queryables: lease, config, robot_description, reset.
-        let q_lease = session
-            .declare_queryable(k.lease())
-            .await
-            .map_err(zerr)?;
-        let q_cfg = session
-            .declare_queryable(k.config())
-            .await
-            .map_err(zerr)?;
+        let q_lease = session.declare_queryable(k.lease()).await.map_err(zerr)?;
+        let q_cfg = session.declare_queryable(k.config()).await.map_err(zerr)?;
         let q_urdf = session
             .declare_queryable(k.robot_description())
             .await
@@ -473,8 +474,7 @@ impl Net {
             .declare_queryable(reset_key(&k))
             .await
             .map_err(zerr)?;
-        let (ev_tx, mut ev_rx) =
-            tokio::sync::mpsc::channel::<(EventKind, String, String)>(256);
+        let (ev_tx, mut ev_rx) = tokio::sync::mpsc::channel::<(EventKind, String, String)>(256);
 
         let i = inner.clone();
         let etx = ev_tx.clone();
@@ -594,8 +594,7 @@ impl Net {
         // Publisher: feedback at feedback_hz, status at status_hz and on change, events.
         let i = inner.clone();
         tasks.push(tokio::spawn(async move {
-            let mut tick =
-                tokio::time::interval(Duration::from_secs_f64(1.0 / i.info.feedback_hz));
+            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / i.info.feedback_hz));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
             let status_every_ns = (1e9 / i.info.status_hz) as u64;
             let mut last_status = 0u64;
@@ -619,9 +618,15 @@ impl Net {
                 let expired = lock(&i.lease).expire(now);
                 if let Some(op) = expired {
                     i.shared.request(Request::Hold(HoldReason::LeaseLost));
-                    publish_event(&i, &p_ev, EventKind::Lease, "lease_expired",
-                                  &format!("lease of {op} expired"),
-                                  last_state.unwrap_or(SiteState::Idle)).await;
+                    publish_event(
+                        &i,
+                        &p_ev,
+                        EventKind::Lease,
+                        "lease_expired",
+                        &format!("lease of {op} expired"),
+                        last_state.unwrap_or(SiteState::Idle),
+                    )
+                    .await;
                 }
                 let (_, _, action) = i.update_speed_scale();
                 if action == LatencyAction::Hold {
