@@ -1,5 +1,7 @@
 //! Golden JSON from DESIGN §5: outside tools rely on these exact field names.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
 use teleop_protocol::messages::*;
 use teleop_protocol::{decode, decode_valid, encode};
 

@@ -1,5 +1,7 @@
 //! Property tests of the codec: arbitrary bytes never panic, valid messages round-trip.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
 use proptest::prelude::*;
 use teleop_protocol::messages::*;
 use teleop_protocol::{Validate, decode, decode_valid, encode};

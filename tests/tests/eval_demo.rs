@@ -1,6 +1,8 @@
 //! The offline evaluator and the one-command demo: determinism, the DESIGN §9 JSON fields, and a
 //! short demo whose recording `metrics` and the independent Python `mcap` reader both accept.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
 use teleop_operator::tasks::TaskName;
 use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::eval::{RunSpec, Variant, parse_variants, run_eval, run_one};

@@ -1,6 +1,8 @@
 //! End-to-end: a real site (embedded simulator over real UDP, real Zenoh) driven by scripted
 //! operators in other Zenoh sessions. Multicast off, explicit loopback endpoints.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;

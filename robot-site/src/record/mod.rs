@@ -85,6 +85,9 @@ pub enum JsonTopic {
 }
 
 /// One item for the writer.
+// Boxing the large variant would allocate on the control thread every cycle; the queue's slots
+// are fixed-size anyway, so the size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Record {
     /// A control cycle.
