@@ -1,0 +1,44 @@
+#!/usr/bin/env python3
+"""Summarise `teleop-robot-site eval --json` output (stdin) as the README's Markdown tables."""
+import json
+import statistics as st
+import sys
+from collections import defaultdict
+
+runs = json.load(sys.stdin)["runs"]
+g = defaultdict(list)
+for r in runs:
+    g[r["filter"]].append(r)
+
+
+def mean(rs, k):
+    v = [r[k] for r in rs if r.get(k) is not None]
+    return st.mean(v) if v else float("nan")
+
+
+print("| filter | runs | runs with faults | faults | RMS (mm) | RMS lag-comp (mm) | lag (ms) "
+      "| Comm. jerk | Exe. jerk | exe/comm | SPARC | peak q'/limit |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+for f in ["none", "paper", "paper+safety", "smooth"]:
+    rs = g.get(f, [])
+    if not rs:
+        continue
+    print(f"| {f} | {len(rs)} | {sum(1 for r in rs if r['faults'] > 0)} | "
+          f"{sum(r['faults'] for r in rs)} | {mean(rs, 'rms_mm'):.1f} | "
+          f"{mean(rs, 'rms_lagcomp_mm'):.1f} | {mean(rs, 'lag_ms'):.0f} | "
+          f"{mean(rs, 'jerk_cmd'):.2e} | {mean(rs, 'jerk_exe'):.2e} | "
+          f"{mean(rs, 'jerk_exe') / mean(rs, 'jerk_cmd'):.3f} | {mean(rs, 'sparc_exe'):.2f} | "
+          f"{mean(rs, 'peak_joint_speed_frac'):.2f} |")
+if g.get("paper") and g.get("smooth"):
+    print()
+    print("| task | RMS paper → smooth (mm) | ratio | RMS lag-comp paper → smooth (mm) | ratio "
+          "| Exe. jerk paper → smooth |")
+    print("|---|---|---|---|---|---|")
+    for t in sorted({r["task"] for r in runs}):
+        p = [r for r in g["paper"] if r["task"] == t]
+        s = [r for r in g["smooth"] if r["task"] == t]
+        print(f"| {t} | {mean(p, 'rms_mm'):.1f} → {mean(s, 'rms_mm'):.1f} | "
+              f"{mean(s, 'rms_mm') / mean(p, 'rms_mm'):.2f} | "
+              f"{mean(p, 'rms_lagcomp_mm'):.1f} → {mean(s, 'rms_lagcomp_mm'):.1f} | "
+              f"{mean(s, 'rms_lagcomp_mm') / mean(p, 'rms_lagcomp_mm'):.2f} | "
+              f"{mean(p, 'jerk_exe'):.2e} → {mean(s, 'jerk_exe'):.2e} |")
