@@ -91,8 +91,8 @@ fn bench_pipeline(filter: FilterKind) -> Result<Stats, Box<dyn std::error::Error
         let out = p.step(t_ns, black_box(&meas), &[0.0; 6], 1.0);
         *slot = t0.elapsed().as_nanos() as u64;
         black_box(&out);
-        for i in 0..6 {
-            meas[i] += (out.q_cmd[i] - meas[i]) * (DT / 0.05);
+        for (m, q) in meas.iter_mut().zip(out.q_cmd.iter()) {
+            *m += (q - *m) * (DT / 0.05);
         }
     }
     let c = p.counters();
