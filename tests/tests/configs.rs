@@ -16,6 +16,11 @@ fn every_config_in_configs_validates() {
     for entry in std::fs::read_dir(configs_dir()).unwrap() {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().to_string();
+        if name.ends_with(".json5") {
+            zenoh::Config::from_file(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+            seen += 1;
+            continue;
+        }
         if !name.ends_with(".toml") {
             continue;
         }
