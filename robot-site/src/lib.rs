@@ -2,6 +2,7 @@
 //!
 //! Layout:
 //! - [`melfa`]: Mxt packet codec (pure), UDP driver thread, controller simulator.
+//! - [`check`]: the preflight checklist (`teleop-robot-site check`).
 //! - [`demo`]: the one-command demo (simulator + site + synthetic operator over Zenoh).
 //! - [`eval`]: offline lockstep evaluation (operator, pipeline, simulator on one clock).
 //! - [`kinematics`]: RV-5AS chain from URDF; FK, Jacobian, IK (fixed-size, no allocation per call).
@@ -13,6 +14,7 @@
 //! Invariant: the controller exchange runs on its own named thread and never awaits, blocks on a
 //! lock, allocates or logs per cycle.
 
+pub mod check;
 pub mod cli;
 pub mod config;
 pub mod demo;

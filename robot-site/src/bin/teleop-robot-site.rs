@@ -32,25 +32,25 @@ struct RunArgs {
     #[arg(long, global = true)]
     cell: Option<String>,
     /// Real MELFA controller address (Mxt UDP), e.g. 192.168.0.20:10000.
-    #[arg(long, conflicts_with = "sim")]
+    #[arg(long, global = true)]
     robot: Option<std::net::SocketAddr>,
     /// Use the embedded controller simulator (the default without --robot).
-    #[arg(long)]
+    #[arg(long, global = true)]
     sim: bool,
     /// Motion filter.
     #[arg(long, global = true)]
     filter: Option<FilterKind>,
     /// Record every channel to this MCAP file.
-    #[arg(long)]
+    #[arg(long, global = true)]
     record: Option<PathBuf>,
     /// Zenoh listen endpoint (repeatable), e.g. tcp/0.0.0.0:7447.
-    #[arg(long)]
+    #[arg(long, global = true)]
     listen: Vec<String>,
     /// Zenoh connect endpoint (repeatable).
-    #[arg(long)]
+    #[arg(long, global = true)]
     connect: Vec<String>,
     /// Zenoh session mode.
-    #[arg(long)]
+    #[arg(long, global = true)]
     mode: Option<ZenohMode>,
 }
 
@@ -130,6 +130,9 @@ fn load(args: &RunArgs) -> anyhow::Result<SiteConfig> {
     };
     if let Some(c) = &args.cell {
         cfg.cell = c.parse().with_context(|| format!("--cell {c:?}"))?;
+    }
+    if args.robot.is_some() && args.sim {
+        anyhow::bail!("--robot and --sim exclude each other");
     }
     if let Some(r) = args.robot {
         cfg.controller.kind = ControllerChoice::Melfa;
@@ -255,8 +258,26 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Check => {
-            eprintln!("not built yet: see README status table");
-            Ok(ExitCode::from(2))
+            let origin = cli
+                .run
+                .config
+                .as_ref()
+                .map_or_else(|| "defaults".to_owned(), |p| p.display().to_string());
+            let cfg = match load(&cli.run) {
+                Ok(c) => c,
+                Err(e) => {
+                    println!("FAIL  config: {e:#}");
+                    println!("      fix: correct the named key (print-config shows the defaults)");
+                    return Ok(ExitCode::FAILURE);
+                }
+            };
+            let report = teleop_robot_site::check::run_check(&cfg, &origin);
+            report.print(&mut std::io::stdout().lock())?;
+            Ok(if report.failed() {
+                ExitCode::FAILURE
+            } else {
+                ExitCode::SUCCESS
+            })
         }
     }
 }
