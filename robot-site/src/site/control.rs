@@ -18,7 +18,7 @@ use teleop_protocol::messages::{DeltaCommand, SiteState};
 use teleop_protocol::pose::iso_to_pose;
 
 use crate::kinematics::Joints;
-use crate::melfa::driver::{DriverEvent, DriverHandle, JointCommand};
+use crate::melfa::driver::{DriverEvent, DriverHandle, JointCommand, LinkState};
 use crate::melfa::mono_now_ns;
 use crate::pipeline::intake::Reject;
 use crate::pipeline::supervisor::{FaultReason, HoldReason, PipelineEvent};
@@ -241,6 +241,8 @@ impl Control {
             .name("site-control".into())
             .spawn(move || {
                 let mut l = Loop {
+                    awaiting_restore: false,
+                    reset_on_fresh: false,
                     pipeline,
                     driver,
                     shared: s,
@@ -290,6 +292,11 @@ fn sleep_until_ns(deadline_ns: u64) {
 }
 
 struct Loop {
+    /// A reset was requested while the link was down: wait for the re-handshake.
+    awaiting_restore: bool,
+    /// The link is back after a requested reset: reset on the next fresh encoder reading, so
+    /// the pipeline re-seeds from where the arm really is (it may have braked after the alarm).
+    reset_on_fresh: bool,
     pipeline: Pipeline,
     driver: DriverHandle,
     shared: Arc<ControlShared>,
@@ -336,6 +343,11 @@ impl Loop {
                 self.shared
                     .cycles_without_feedback
                     .fetch_add(1, Ordering::Relaxed);
+            } else if self.reset_on_fresh {
+                self.reset_on_fresh = false;
+                if let Some(e) = self.pipeline.reset(now) {
+                    self.shared.emit(ControlEvent::Pipeline(e));
+                }
             }
             while let Some(inb) = self.shared.inbox.pop() {
                 if let Err(reject) = self.pipeline.offer(&inb.cmd, inb.age_ns, now) {
@@ -357,11 +369,16 @@ impl Loop {
                 Some(g) if g >= 0.5 => 1,
                 _ => 0,
             };
-            self.driver.set_command(JointCommand {
-                q_rad: out.q_cmd,
-                hand_out,
-                seq: cycle,
-            });
+            // In `fault` nothing is published: after a re-handshake the driver holds the encoder
+            // position until a newer command arrives, and the first one comes from a pipeline
+            // re-seeded from fresh feedback — never a pre-fault set-point.
+            if out.state != SiteState::Fault {
+                self.driver.set_command(JointCommand {
+                    q_rad: out.q_cmd,
+                    hand_out,
+                    seq: cycle,
+                });
+            }
             if let Some(e) = out.event {
                 self.shared.emit(ControlEvent::Pipeline(e));
             }
@@ -434,6 +451,10 @@ impl Loop {
             }
             DriverEvent::LinkRestored => {
                 *connected = true;
+                if self.awaiting_restore {
+                    self.awaiting_restore = false;
+                    self.reset_on_fresh = true;
+                }
                 self.shared
                     .emit(ControlEvent::LinkRestored { t_ns: t_wall });
             }
@@ -446,16 +467,21 @@ impl Loop {
             Request::Hold(reason) => self.pipeline.hold(reason, now),
             Request::Estop => self.pipeline.estop(now),
             Request::Fault(f) => self.pipeline.fault(f, now),
-            Request::Reset => {
-                // Clearing the controller's alarm is slow I/O (R3 over TCP); it is rare and
-                // operator-initiated, and the arm is at rest in fault/e-stop, so the cycle may
-                // stretch here. The driver re-handshakes and re-seeds from the encoders.
+            Request::Reset if self.driver.link_state() == LinkState::Lost => {
+                // The controller program stopped (alarm) or the link dropped. Clearing the alarm
+                // is slow I/O (R3 over TCP); it is rare, operator-initiated, and nothing moves in
+                // `fault`, so the cycle may stretch here. Then re-handshake; the pipeline resets
+                // only once fresh feedback arrives (see `reset_on_fresh`).
                 if self.driver.reset_controller().is_err() {
                     self.shared.emit(ControlEvent::ResetFailed { t_ns: t_wall });
                 }
-                // The pipeline re-seeds from the next encoder reading.
-                self.pipeline.reset(now)
+                self.driver.reconnect();
+                self.awaiting_restore = true;
+                None
             }
+            // Link up (e-stop, or a fault raised by the site): reset now; the pipeline re-seeds
+            // from the next encoder reading.
+            Request::Reset => self.pipeline.reset(now),
         };
         if let Some(e) = e {
             self.shared.emit(ControlEvent::Pipeline(e));
