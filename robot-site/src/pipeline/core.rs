@@ -293,9 +293,14 @@ impl Pipeline {
         })
     }
 
-    /// Forgets an operator's sequence counter (its session ended: liveliness or lease lost).
+    /// Forgets an operator's sequence counter and, if it was the driving operator, its epoch
+    /// (its session ended or restarted: liveliness lost, lease freshly acquired). A restarted
+    /// operator counts `seq` and `epoch` from 1 again; its next clutch-in is a new epoch.
     pub fn forget_operator(&mut self, op: &str) {
         self.intake.forget(op);
+        if self.active_op == Some(OpKey::new(op)) {
+            self.active_op = None;
+        }
     }
 
     /// External hold (liveliness lost, latency too high, lease lost, …). Only acts while

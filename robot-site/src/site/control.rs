@@ -127,6 +127,9 @@ pub struct ControlShared {
     pub spent: ArrayQueue<Inbound>,
     /// Requests.
     pub requests: ArrayQueue<Request>,
+    /// Operators whose session ended or restarted: forget their sequence counters (a restarted
+    /// operator counts from 1 again). Rare; not on the per-cycle path.
+    pub forget: ArrayQueue<String>,
     /// Events out (counted drops when full).
     pub events: ArrayQueue<ControlEvent>,
     /// Newest snapshot (capacity 1, newest wins).
@@ -148,6 +151,7 @@ impl ControlShared {
             inbox: ArrayQueue::new(64),
             spent: ArrayQueue::new(64),
             requests: ArrayQueue::new(32),
+            forget: ArrayQueue::new(16),
             events: ArrayQueue::new(1024),
             snapshot: ArrayQueue::new(1),
             speed_scale_bits: AtomicU64::new(0.25f64.to_bits()),
@@ -330,6 +334,9 @@ impl Loop {
             }
             while let Some(r) = self.shared.requests.pop() {
                 self.on_request(r, now, t_wall);
+            }
+            while let Some(op) = self.shared.forget.pop() {
+                self.pipeline.forget_operator(&op);
             }
             let mut fresh = false;
             while let Some(fb) = self.driver.pop_feedback() {

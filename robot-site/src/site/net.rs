@@ -240,6 +240,8 @@ impl Inner {
             LeaseOutcome::Granted { changed, .. } => {
                 let ev = changed.then(|| {
                     lock(&self.clocks).entry(op.clone()).or_default().clear();
+                    // A fresh session may count its seq from 1 again.
+                    let _ = self.shared.forget.force_push(op.to_string());
                     (
                         EventKind::Lease,
                         "lease_granted".to_owned(),
@@ -547,6 +549,7 @@ impl Net {
                     continue;
                 };
                 lock(&i.clocks).remove(&op);
+                let _ = i.shared.forget.force_push(op.to_string());
                 if lock(&i.lease).revoke_if(&op) {
                     i.shared.request(Request::Hold(HoldReason::LivelinessLost));
                     let _ = etx.try_send((
