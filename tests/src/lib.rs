@@ -4,6 +4,8 @@
 
 use std::time::Duration;
 
+pub mod proxy;
+
 use teleop_protocol::messages::*;
 use teleop_protocol::time::unix_now_ns;
 use teleop_protocol::{CellId, Keys, OperatorId, decode, encode};
@@ -26,6 +28,22 @@ pub async fn session_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     c.insert_json5("scouting/multicast/enabled", "false")
         .map_err(e)?;
     c.insert_json5("listen/endpoints", "[]").map_err(e)?;
+    c.insert_json5(
+        "connect/endpoints",
+        &serde_json::json!([endpoint]).to_string(),
+    )
+    .map_err(e)?;
+    zenoh::open(c).await.map_err(e)
+}
+
+/// A client-mode session to `endpoint` (clients never auto-connect to gossiped locators, so a
+/// proxy in the path stays in the path).
+pub async fn client_session_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    c.insert_json5("mode", r#""client""#).map_err(e)?;
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(e)?;
     c.insert_json5(
         "connect/endpoints",
         &serde_json::json!([endpoint]).to_string(),
@@ -57,7 +75,15 @@ pub struct ScriptedOperator {
 impl ScriptedOperator {
     /// Connects as `op` to cell `cell` via `endpoint`.
     pub async fn connect(endpoint: &str, cell: &str, op: &str) -> anyhow::Result<Self> {
-        let session = session_to(endpoint).await?;
+        Self::with_session(session_to(endpoint).await?, cell, op).await
+    }
+
+    /// Same, over an existing session (e.g. a client through a proxy).
+    pub async fn with_session(
+        session: zenoh::Session,
+        cell: &str,
+        op: &str,
+    ) -> anyhow::Result<Self> {
         let keys = Keys::new(&CellId::new(cell)?);
         let op = OperatorId::new(op)?;
         let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
