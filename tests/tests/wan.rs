@@ -66,12 +66,18 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
     }
     let st = site.status();
     drop(ee);
-    let ee = obs.declare_subscriber("teleop/cell1/site/ee_pose").await.unwrap();
+    let ee = obs
+        .declare_subscriber("teleop/cell1/site/ee_pose")
+        .await
+        .unwrap();
     let p1 = decode::<EePose>(&ee.recv_async().await.unwrap().payload().to_bytes())
         .unwrap()
         .measured
         .p;
-    assert!((p1[1] - p0[1] - 0.03).abs() < 0.005, "{p0:?} → {p1:?} {st:?}");
+    assert!(
+        (p1[1] - p0[1] - 0.03).abs() < 0.005,
+        "{p0:?} → {p1:?} {st:?}"
+    );
     assert!(st.clock_synced, "{st:?}");
     let lat = st.latency_ms.expect("latency measured");
     assert!(lat.p50 > 25.0 && lat.p50 < 120.0, "one-way latency {lat:?}");
