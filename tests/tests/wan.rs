@@ -49,7 +49,7 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
     let renew = op.spawn_renewer();
     tokio::time::sleep(Duration::from_millis(1500)).await; // clock sync samples
 
-    for k in 0..=270 {
+    for k in 0..=180 {
         let s = (k as f64 / 180.0).min(1.0);
         op.send(
             1,
@@ -64,19 +64,44 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
         .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
     }
-    let st = site.status();
+    // Keep holding the goal (as a hand would) until the arm arrives; slower over a WAN, but it
+    // must arrive. Up to 6 s.
     drop(ee);
     let ee = obs
         .declare_subscriber("teleop/cell1/site/ee_pose")
         .await
         .unwrap();
-    let p1 = decode::<EePose>(&ee.recv_async().await.unwrap().payload().to_bytes())
-        .unwrap()
-        .measured
-        .p;
-    assert!(
-        (p1[1] - p0[1] - 0.03).abs() < 0.005,
-        "{p0:?} → {p1:?} {st:?}"
+    let mut p1 = p0;
+    let mut arrived_after_s = None;
+    for k in 0..540 {
+        op.send(
+            1,
+            true,
+            Delta {
+                p: [0.0, 0.03, 0.0],
+                r: [0.0; 3],
+            },
+            None,
+        )
+        .await
+        .unwrap();
+        tokio::time::sleep(Duration::from_millis(11)).await;
+        while let Ok(Some(x)) = ee.try_recv() {
+            p1 = decode::<EePose>(&x.payload().to_bytes())
+                .unwrap()
+                .measured
+                .p;
+        }
+        if (p1[1] - p0[1] - 0.03).abs() < 0.003 {
+            arrived_after_s = Some(k as f64 * 0.011);
+            break;
+        }
+    }
+    let st = site.status();
+    assert!(arrived_after_s.is_some(), "{p0:?} → {p1:?} {st:?}");
+    eprintln!(
+        "WAN: arrived {:.2} s after the end of the ramp",
+        arrived_after_s.unwrap_or(0.0)
     );
     assert!(st.clock_synced, "{st:?}");
     let lat = st.latency_ms.expect("latency measured");
