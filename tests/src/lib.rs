@@ -214,3 +214,25 @@ pub fn run_python(script: &str, args: &[&str]) -> anyhow::Result<serde_json::Val
     }
     Ok(serde_json::from_str(stdout.trim())?)
 }
+
+/// Starts a site on the embedded simulator, listening on a free loopback port (multicast off);
+/// returns it with the endpoint to connect to.
+pub async fn start_site() -> anyhow::Result<(teleop_robot_site::site::RunningSite, String)> {
+    let port = free_port();
+    let mut cfg = teleop_robot_site::config::SiteConfig::defaults()?;
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.zenoh.multicast = false;
+    let site = teleop_robot_site::site::start(&cfg, std::collections::BTreeMap::new()).await?;
+    Ok((site, format!("tcp/127.0.0.1:{port}")))
+}
+
+/// The measured tool position (m, base frame) from the next `ee_pose` of a fresh subscription.
+pub async fn measured_position(s: &zenoh::Session, cell: &str) -> anyhow::Result<[f64; 3]> {
+    let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    let sub = s
+        .declare_subscriber(format!("teleop/{cell}/site/ee_pose"))
+        .await
+        .map_err(e)?;
+    let x = sub.recv_async().await.map_err(e)?;
+    Ok(decode::<EePose>(&x.payload().to_bytes())?.measured.p)
+}

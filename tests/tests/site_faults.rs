@@ -4,14 +4,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 use teleop_protocol::decode;
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
-use teleop_robot_site::config::SiteConfig;
-use teleop_tests::{ScriptedOperator, free_port, session_to};
+use teleop_tests::{ScriptedOperator, session_to};
 
 async fn status(s: &zenoh::Session) -> SiteStatus {
     let sub = s
@@ -35,27 +33,9 @@ async fn wait_state(s: &zenoh::Session, want: SiteState) -> SiteStatus {
     panic!("never reached {want:?}");
 }
 
-async fn measured(s: &zenoh::Session) -> [f64; 3] {
-    let sub = s
-        .declare_subscriber("teleop/cell1/site/ee_pose")
-        .await
-        .unwrap();
-    let x = sub.recv_async().await.unwrap();
-    decode::<EePose>(&x.payload().to_bytes())
-        .unwrap()
-        .measured
-        .p
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
-    let port = free_port();
-    let mut cfg = SiteConfig::defaults().unwrap();
-    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
-    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
-        .await
-        .unwrap();
-    let ep = format!("tcp/127.0.0.1:{port}");
+    let (site, ep) = teleop_tests::start_site().await.unwrap();
     let obs = session_to(&ep).await.unwrap();
     wait_state(&obs, SiteState::Idle).await;
     let events = obs
@@ -83,7 +63,9 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
         .unwrap();
     assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
     let renew = alice.spawn_renewer();
-    let before = measured(&obs).await;
+    let before = teleop_tests::measured_position(&obs, "cell1")
+        .await
+        .unwrap();
 
     // Reset over Zenoh: R3 RSTALRM + restart, re-handshake, re-seed from the encoders.
     let r = obs
@@ -96,7 +78,9 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
     assert_eq!(body["accepted"], true);
     wait_state(&obs, SiteState::Idle).await;
     assert_eq!(site.sim().unwrap().alarm(), None, "alarm cleared");
-    let at_reset = measured(&obs).await;
+    let at_reset = teleop_tests::measured_position(&obs, "cell1")
+        .await
+        .unwrap();
     let d = |a: [f64; 3], b: [f64; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
@@ -119,7 +103,9 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
             .unwrap();
         tokio::time::sleep(Duration::from_millis(11)).await;
     }
-    let after = measured(&obs).await;
+    let after = teleop_tests::measured_position(&obs, "cell1")
+        .await
+        .unwrap();
     assert!(
         (after[1] - at_reset[1] - 0.02).abs() < 0.004,
         "{at_reset:?} → {after:?}"

@@ -4,26 +4,11 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
-use teleop_protocol::decode;
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
-use teleop_robot_site::config::SiteConfig;
-use teleop_tests::{ScriptedOperator, free_port, session_to};
-
-async fn measured(s: &zenoh::Session) -> [f64; 3] {
-    let sub = s
-        .declare_subscriber("teleop/cell1/site/ee_pose")
-        .await
-        .unwrap();
-    let x = sub.recv_async().await.unwrap();
-    decode::<EePose>(&x.payload().to_bytes())
-        .unwrap()
-        .measured
-        .p
-}
+use teleop_tests::{ScriptedOperator, session_to};
 
 async fn drive(op: &mut ScriptedOperator, dy_m: f64) {
     for k in 0..=160 {
@@ -59,15 +44,11 @@ async fn drive(op: &mut ScriptedOperator, dy_m: f64) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_restarted_operator_drives_again() {
-    let port = free_port();
-    let mut cfg = SiteConfig::defaults().unwrap();
-    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
-    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
+    let (site, ep) = teleop_tests::start_site().await.unwrap();
+    let obs = session_to(&ep).await.unwrap();
+    let p0 = teleop_tests::measured_position(&obs, "cell1")
         .await
         .unwrap();
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let obs = session_to(&ep).await.unwrap();
-    let p0 = measured(&obs).await;
 
     let mut a1 = ScriptedOperator::connect(&ep, "cell1", "alice")
         .await
@@ -75,7 +56,9 @@ async fn a_restarted_operator_drives_again() {
     assert!(a1.lease(LeaseAction::Acquire).await.unwrap().granted);
     let r1 = a1.spawn_renewer();
     drive(&mut a1, 0.02).await;
-    let p1 = measured(&obs).await;
+    let p1 = teleop_tests::measured_position(&obs, "cell1")
+        .await
+        .unwrap();
     assert!((p1[1] - p0[1] - 0.02).abs() < 0.004, "{p0:?} → {p1:?}");
     // The operator process dies: its session (and liveliness token) goes away.
     r1.abort();
@@ -90,7 +73,9 @@ async fn a_restarted_operator_drives_again() {
     assert!(a2.lease(LeaseAction::Acquire).await.unwrap().granted);
     let r2 = a2.spawn_renewer();
     drive(&mut a2, 0.02).await;
-    let p2 = measured(&obs).await;
+    let p2 = teleop_tests::measured_position(&obs, "cell1")
+        .await
+        .unwrap();
     assert!((p2[1] - p1[1] - 0.02).abs() < 0.004, "{p1:?} → {p2:?}");
     let st = site.status();
     assert_eq!(site.sim().unwrap().alarm(), None);
