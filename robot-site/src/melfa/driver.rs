@@ -14,8 +14,10 @@
 //! 1. sleep until the deadline; if more than one period late, count an overrun and re-anchor
 //!    the schedule (no burst of catch-up packets);
 //! 2. drain replies that arrived after their window (counted `late`, still used as feedback);
-//! 3. take the newest command; clamp each joint's increment relative to the last command *sent*
-//!    to `max_step_rad`; send MOVE (joint), echoing j7/j8 from feedback, with the hand IO window;
+//! 3. take the newest command; shape each joint's increment relative to the last command *sent*
+//!    (speed bound `max_step_rad`, acceleration bound `max_acc_rad_s2`, coast when no fresh
+//!    command came: see [`super::shaper`]); send MOVE (joint), echoing j7/j8 from feedback,
+//!    with the hand IO window;
 //! 4. wait for the reply until the next deadline; a cycle without one counts `missed`;
 //!    `link_lost_after` consecutive misses raise [`DriverEvent::LinkLost`] and stop streaming
 //!    until [`DriverHandle::reconnect`] repeats the handshake.
@@ -23,6 +25,7 @@
 use super::packet::{self, Command, DataType, IoType, PACKET_LEN, Packet, Payload, PoseSi};
 use super::r3::{R3Client, R3Error};
 use super::rt;
+use super::shaper::{ShaperLimits, StepShaper};
 use super::stats::{CounterSnapshot, DriverCounters, Histogram, HistogramSummary};
 use super::{Alarm, CYCLE_CR800_NS, R3_PORT, RV5AS_LIMITS};
 use crossbeam_queue::ArrayQueue;
@@ -194,7 +197,13 @@ pub struct DriverConfig {
     pub speed_limit_rad_s: [f64; 6],
     /// Largest per-cycle increment per joint relative to the last command sent (rad).
     pub max_step_rad: [f64; 6],
-    /// Apply the step clamp. Only tests and evaluation switch it off.
+    /// Largest joint acceleration of the sent command (rad/s²), enforced by the step shaper
+    /// relative to the increment sent the cycle before. Default twice the published MoveIt
+    /// limits: above the pipeline's own 0.9× (so a healthy pipeline passes untouched), well
+    /// below what trips the controller.
+    pub max_acc_rad_s2: [f64; 6],
+    /// Apply the step clamp and the acceleration shaping. Only tests that must provoke a
+    /// controller alarm switch it off.
     pub clamp_steps: bool,
     /// Send intervals longer than this count as stalls (`long_intervals`); default cycle × 10/7
     /// (5 ms at 3.5 ms), where the controller has surely run a cycle without a fresh command.
@@ -237,6 +246,7 @@ impl DriverConfig {
             hand_io: HandIo::default(),
             speed_limit_rad_s: speed,
             max_step_rad: Self::default_max_step_rad(cycle, &speed),
+            max_acc_rad_s2: RV5AS_LIMITS.max_acc_rad_s2.map(|a| 2.0 * a),
             clamp_steps: true,
             stall_threshold: cycle * 10 / 7,
             link_lost_after: 20,
@@ -299,6 +309,10 @@ impl DriverConfig {
             let v = self.speed_limit_rad_s[i];
             if !(v.is_finite() && v > 0.0) {
                 return bad("speed_limit_rad_s", format!("J{}: {v} is not > 0", i + 1));
+            }
+            let a = self.max_acc_rad_s2[i];
+            if !(a.is_finite() && a > 0.0) {
+                return bad("max_acc_rad_s2", format!("J{}: {a} is not > 0", i + 1));
             }
             let s = self.max_step_rad[i];
             if !(s.is_finite() && s > 0.0) {
@@ -395,6 +409,9 @@ struct Shared {
     reconnect: AtomicBool,
     /// Test hook: sleep this long once, inside the next cycle.
     stall_ns: AtomicU64,
+    /// CLOCK_MONOTONIC of the newest MOVE sent (0 before the first): the phase other threads
+    /// lock to, so their set-point is ready well before the next send.
+    last_send_mono_ns: AtomicU64,
 }
 
 /// Entry point.
@@ -452,6 +469,10 @@ struct Rt {
     last_sent_q: [f64; 6],
     extra_q: [f32; 2],
     newest: Option<JointCommand>,
+    /// A command newer than the last one sent arrived this cycle.
+    fresh: bool,
+    shaper: StepShaper,
+    limits: ShaperLimits,
     /// Highest `seq` seen; commands must exceed it after a (re)handshake.
     seq_floor: Option<u64>,
     hand_out: u16,
@@ -569,6 +590,9 @@ impl Rt {
                 && let Some(fb) = reply.monitor(DataType::FbJoint)
             {
                 self.last_sent_q = fb.joint6_rad();
+                // At rest at the encoder position; no set-point yet.
+                self.shaper.reset();
+                self.fresh = false;
                 // Commands published before this point are stale.
                 if let Some(c) = self.shared.cell.take() {
                     self.seq_floor = Some(self.seq_floor.map_or(c.seq, |f| f.max(c.seq)));
@@ -614,6 +638,7 @@ impl Rt {
                     continue;
                 }
                 self.newest = Some(c);
+                self.fresh = true;
             }
         }
     }
@@ -655,20 +680,27 @@ impl Rt {
                 self.consecutive_missed = 0;
             }
         }
+        self.fresh = false;
         self.take_newest();
-        let (q, hand) = match &self.newest {
-            Some(c) => {
-                let (q, clamped) = if self.cfg.clamp_steps {
-                    clamp_step(&self.last_sent_q, &c.q_rad, &self.cfg.max_step_rad)
-                } else {
-                    (c.q_rad, false)
-                };
-                if clamped {
-                    DriverCounters::bump(&self.shared.counters.clamped);
-                }
-                (q, c.hand_out)
+        let hand = self.newest.map_or(self.hand_out, |c| c.hand_out);
+        let q = if self.cfg.clamp_steps {
+            let target = self.newest.as_ref().map(|c| &c.q_rad);
+            let (q, o) = self
+                .shaper
+                .step(&self.last_sent_q, target, self.fresh, &self.limits);
+            let c = &self.shared.counters;
+            if o.speed_limited {
+                DriverCounters::bump(&c.clamped);
             }
-            None => (self.last_sent_q, self.hand_out),
+            if o.accel_limited {
+                DriverCounters::bump(&c.shaped);
+            }
+            if o.coasting {
+                DriverCounters::bump(&c.coasted);
+            }
+            q
+        } else {
+            self.newest.map_or(self.last_sent_q, |c| c.q_rad)
         };
         let mut p = self.base_packet(Command::Move);
         p.send_type = DataType::Joint;
@@ -686,8 +718,13 @@ impl Rt {
         let t_send = rt::mono_now_ns();
         if self.send(&p) {
             // What the controller received, at wire precision.
-            self.last_sent_q = std::array::from_fn(|i| f64::from(j[i]));
+            let sent = std::array::from_fn(|i| f64::from(j[i]));
+            self.shaper.sent(&self.last_sent_q, &sent);
+            self.last_sent_q = sent;
             self.hand_out = hand;
+        } else {
+            // Nothing left: the controller holds the previous command, so did we.
+            self.shaper.sent(&self.last_sent_q, &self.last_sent_q);
         }
         if let Some(prev) = self.last_send_ns {
             let dt = t_send.saturating_sub(prev);
@@ -697,6 +734,9 @@ impl Rt {
             }
         }
         self.last_send_ns = Some(t_send);
+        self.shared
+            .last_send_mono_ns
+            .store(t_send, Ordering::Release);
         self.cycle += 1;
         self.next_deadline_ns += self.period_ns;
         if self.await_reply(self.next_deadline_ns, false).is_some() {
@@ -823,6 +863,7 @@ impl Driver {
             stop: AtomicBool::new(false),
             reconnect: AtomicBool::new(false),
             stall_ns: AtomicU64::new(0),
+            last_send_mono_ns: AtomicU64::new(0),
         });
         let mut rt_state = Rt {
             sock,
@@ -839,6 +880,13 @@ impl Driver {
             last_sent_q: [0.0; 6],
             extra_q: [0.0; 2],
             newest: None,
+            fresh: false,
+            shaper: StepShaper::default(),
+            limits: ShaperLimits::new(
+                cfg.max_step_rad,
+                &cfg.max_acc_rad_s2,
+                cfg.cycle.as_secs_f64(),
+            ),
             seq_floor: None,
             hand_out: 0,
             wrench: None,
@@ -915,6 +963,11 @@ impl DriverHandle {
     /// Current link state.
     pub fn link_state(&self) -> LinkState {
         LinkState::from_code(self.shared.state.load(Ordering::Acquire))
+    }
+
+    /// CLOCK_MONOTONIC (ns, [`super::mono_now_ns`]) of the newest MOVE sent; 0 before the first.
+    pub fn last_send_mono_ns(&self) -> u64 {
+        self.shared.last_send_mono_ns.load(Ordering::Acquire)
     }
 
     /// Encoder joints from the start-up handshake (rad).

@@ -14,10 +14,14 @@
 //! Owns everything that speaks the Mxt wire. Must never run on a tokio task, and its per-cycle
 //! path must never allocate, await, block on a lock or log.
 //!
-//! Safety invariant of the driver: it never invents motion. Each cycle it sends the newest
-//! command, with the increment relative to the last command *sent* clamped per joint to
-//! `max_step_rad` (default 90 % of the speed limit × cycle). The clamp never depends on elapsed
-//! wall time, so a stall of the PC never turns into a catch-up jump.
+//! - [`shaper`]: the per-joint step shaper (speed and acceleration bounds, coast), pure.
+//!
+//! Safety invariant of the driver: it never invents motion and never steps velocity. Each cycle
+//! it sends the newest command through the [`shaper`]: the increment relative to the last
+//! command *sent* is bounded per joint to `max_step_rad` (default 90 % of the speed limit ×
+//! cycle) and its change to `max_acc_rad_s2 · cycle²`; a cycle without a fresh command coasts
+//! down at that deceleration instead of stopping dead. Nothing depends on elapsed wall time, so
+//! a stall of the PC never turns into a catch-up jump.
 
 pub mod driver;
 #[cfg(test)]
@@ -25,6 +29,7 @@ mod link_tests;
 pub mod packet;
 pub mod r3;
 mod rt;
+pub mod shaper;
 pub mod sim;
 pub mod stats;
 

@@ -140,8 +140,12 @@ pub struct DriverCounters {
     pub malformed: AtomicU64,
     /// Cycles that started more than one period after their deadline (schedule re-anchored).
     pub overruns: AtomicU64,
-    /// Cycles in which at least one joint increment was clamped.
+    /// Cycles in which at least one joint increment was cut to the speed bound.
     pub clamped: AtomicU64,
+    /// Cycles in which the acceleration bound (step shaper) cut at least one joint.
+    pub shaped: AtomicU64,
+    /// Cycles without a fresh command while moving (the shaper coasted down).
+    pub coasted: AtomicU64,
     /// Send intervals longer than the configured stall threshold (default 5 ms).
     pub long_intervals: AtomicU64,
     /// Commands refused (non-finite values).
@@ -169,6 +173,10 @@ pub struct CounterSnapshot {
     pub overruns: u64,
     /// See [`DriverCounters::clamped`].
     pub clamped: u64,
+    /// See [`DriverCounters::shaped`].
+    pub shaped: u64,
+    /// See [`DriverCounters::coasted`].
+    pub coasted: u64,
     /// See [`DriverCounters::long_intervals`].
     pub long_intervals: u64,
     /// See [`DriverCounters::rejected`].
@@ -197,6 +205,8 @@ impl DriverCounters {
             malformed: l(&self.malformed),
             overruns: l(&self.overruns),
             clamped: l(&self.clamped),
+            shaped: l(&self.shaped),
+            coasted: l(&self.coasted),
             long_intervals: l(&self.long_intervals),
             rejected: l(&self.rejected),
             link_losses: l(&self.link_losses),

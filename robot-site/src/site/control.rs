@@ -287,6 +287,32 @@ impl Drop for Control {
     }
 }
 
+/// Where in the driver's cycle the control thread runs: 40 % after a MOVE went out, when that
+/// cycle's reply has normally arrived, leaving 60 % of the cycle for the step before the next
+/// send takes the set-point.
+const PHASE_NUM: u64 = 2;
+const PHASE_DEN: u64 = 5;
+
+/// The next wake-up, phase-locked to the driver: the first instant `last_send + phase + n·cycle`
+/// at least half a cycle after the previous wake-up. Two free-running 3.5 ms loops drift, and
+/// near the crossing the driver would see zero set-points one cycle and two the next; locked,
+/// it takes exactly one per cycle. Before the first send it free-runs.
+fn next_wake_ns(prev_wake_ns: u64, last_send_ns: u64, cycle_ns: u64) -> u64 {
+    if last_send_ns == 0 {
+        return prev_wake_ns + cycle_ns;
+    }
+    let anchor = last_send_ns + cycle_ns * PHASE_NUM / PHASE_DEN;
+    let earliest = prev_wake_ns + cycle_ns / 2;
+    if anchor >= earliest {
+        // The driver is ahead of us (we stalled, or it just re-anchored): never wait more than
+        // one cycle past `earliest`.
+        let behind = (anchor - earliest) / cycle_ns;
+        anchor - behind * cycle_ns
+    } else {
+        anchor + (earliest - anchor).div_ceil(cycle_ns) * cycle_ns
+    }
+}
+
 /// Sleeps until the monotonic deadline (returns at once if it has passed).
 fn sleep_until_ns(deadline_ns: u64) {
     let now = mono_now_ns();
@@ -320,11 +346,11 @@ impl Loop {
         let dt_s = self.cycle_ns as f64 * 1e-9;
         let mut next = mono_now_ns();
         while !self.shared.stop.load(Ordering::Acquire) {
-            next += self.cycle_ns;
+            next = next_wake_ns(next, self.driver.last_send_mono_ns(), self.cycle_ns);
             sleep_until_ns(next);
             let now = mono_now_ns();
-            if now > next + 10 * self.cycle_ns {
-                next = now; // a long stall: do not try to catch up with a burst of cycles
+            if now > next + self.cycle_ns / 2 {
+                next = now; // a stall: never catch up with a burst of cycles; re-lock next time
             }
             let t_wall = self.clock.wall_ns(now);
             cycle += 1;
@@ -493,5 +519,50 @@ impl Loop {
         if let Some(e) = e {
             self.shared.emit(ControlEvent::Pipeline(e));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The phase lock to the driver's send schedule.
+    use super::next_wake_ns;
+
+    const C: u64 = 3_500_000;
+
+    #[test]
+    fn wakes_at_a_fixed_phase_after_the_driver_send_once_per_cycle() {
+        let send = 10 * C + 123_456;
+        let phase = C * 2 / 5;
+        // From any previous wake-up, the next one is at the phase, half to one and a half cycles on.
+        for prev in (9 * C..12 * C).step_by(97_001) {
+            let next = next_wake_ns(prev, send, C);
+            assert_eq!(
+                (next + 10 * C - send - phase) % C,
+                0,
+                "prev {prev}: not at the phase"
+            );
+            assert!(
+                next >= prev + C / 2 && next < prev + C + C / 2,
+                "prev {prev} next {next}"
+            );
+        }
+        // Locked: successive wake-ups are exactly one cycle apart while the driver keeps time.
+        let mut w = 5 * C;
+        let mut s = 5 * C + 1_000_000;
+        let mut wakes = vec![];
+        for _ in 0..10 {
+            w = next_wake_ns(w, s, C);
+            wakes.push(w);
+            s += C;
+        }
+        assert!(
+            wakes.windows(2).skip(1).all(|p| p[1] - p[0] == C),
+            "{wakes:?}"
+        );
+    }
+
+    #[test]
+    fn free_runs_before_the_first_send() {
+        assert_eq!(next_wake_ns(7, 0, C), 7 + C);
     }
 }
