@@ -138,6 +138,9 @@ pub struct ControllerConfig {
     pub hand_bit_top: u16,
     /// F/T monitor datagram address (unconfirmed on real hardware; simulator: automatic).
     pub ft_monitor: Option<SocketAddr>,
+    /// R3 text-protocol address for alarm text and reset (default: the controller's IP, port
+    /// 10001). Set it for a controller simulator run as its own process.
+    pub r3: Option<SocketAddr>,
 }
 
 impl Default for ControllerConfig {
@@ -149,6 +152,7 @@ impl Default for ControllerConfig {
             realtime: false,
             hand_bit_top: 900,
             ft_monitor: None,
+            r3: None,
         }
     }
 }

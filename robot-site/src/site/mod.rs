@@ -103,8 +103,13 @@ pub async fn start(
     if let Some(h) = &sim {
         dcfg.r3_addr = h.r3_addr();
         dcfg.ft_addr = h.ft_addr();
-    } else if cfg.controller.ft_monitor.is_some() {
-        dcfg.ft_addr = cfg.controller.ft_monitor;
+    } else {
+        if cfg.controller.ft_monitor.is_some() {
+            dcfg.ft_addr = cfg.controller.ft_monitor;
+        }
+        if cfg.controller.r3.is_some() {
+            dcfg.r3_addr = cfg.controller.r3;
+        }
     }
     let driver = Driver::start(dcfg)?;
     let pipeline = Pipeline::new(cfg.pipeline.clone(), chain.clone())?;
