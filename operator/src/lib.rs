@@ -6,6 +6,7 @@
 //! - [`tasks`]: synthetic operator for the paper's 8 tasks (seeded, human-like).
 //! - [`replay`]: recording and replay of raw VR input.
 
+pub mod check;
 pub mod config;
 pub mod input;
 pub mod link;

@@ -616,7 +616,9 @@ async fn fetch_text(session: Session, key: String, timeout: Duration) -> Result<
     }
 }
 
-async fn lease_query(
+/// One lease query (`acquire`, `renew` or `release`) for `op`; the first valid reply, or `None`
+/// when nothing answered within `timeout` (also used by [`crate::check`]).
+pub async fn lease_query(
     session: &Session,
     keys: &Keys,
     op: &OperatorId,

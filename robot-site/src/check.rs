@@ -1,20 +1,40 @@
-//! `teleop-robot-site check`: the cell-PC preflight checklist. Each line is pass, warn or fail,
-//! with the fix for a failure. It never commands motion: the controller line sends Mxt NULL
-//! packets only (no MOVE, no END), so running it next to a live arm is harmless.
+//! `teleop-robot-site check`: the cell-PC preflight checklist. Each line is pass, info, warn or
+//! fail, with the fix for a failure. It never commands motion: the controller line sends Mxt NULL
+//! packets only (no MOVE, no END), so running it next to a live arm is harmless. It never starts
+//! the control loop or the site's Zenoh side: the operator lines open a plain Zenoh session on
+//! the site's endpoints that declares no token and no queryable, and only queries an operator's
+//! clock queryable (read-only).
+//!
+//! Operator lines: `operator liveliness` waits up to [`CheckOptions::operator_wait`] for any
+//! `teleop/{cell}/alive/operator/*` token. None is INFO, not a failure: a site is normally started
+//! before any operator. For each operator seen, `operator clock` runs NTP-style exchanges with
+//! its clock queryable (`ClockExchange`, the same min-RTT estimate the site uses) and judges half
+//! the median RTT, the estimated one-way latency, against the pipeline's latency limits and
+//! stale gate.
 
 use std::io::Write;
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::time::Duration;
 
-use crate::config::{ControllerChoice, SiteConfig};
+use teleop_protocol::messages::ClockReply;
+use teleop_protocol::time::{ClockExchange, unix_now_ns};
+use teleop_protocol::{Keys, OperatorId, decode};
+use zenoh::Wait;
+use zenoh::sample::SampleKind;
+
+use crate::config::{ControllerChoice, SiteConfig, ZenohConfig};
 use crate::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet};
 use crate::melfa::sim::{SimServer, SimServerConfig};
+use crate::pipeline::latency::{self, LatencyAction};
+use crate::site::clock::ClockSync;
 
 /// Outcome of one line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Outcome {
     /// Fine.
     Pass,
+    /// Informational: nothing to fix.
+    Info,
     /// Worth knowing; does not fail the check.
     Warn,
     /// Must be fixed; the check exits non-zero.
@@ -61,11 +81,12 @@ impl Report {
         for l in &self.lines {
             let tag = match l.outcome {
                 Outcome::Pass => "PASS",
+                Outcome::Info => "INFO",
                 Outcome::Warn => "WARN",
                 Outcome::Fail => "FAIL",
             };
             writeln!(out, "{tag}  {}: {}", l.what, l.detail)?;
-            if let (Some(f), false) = (&l.fix, l.outcome == Outcome::Pass) {
+            if let (Some(f), Outcome::Warn | Outcome::Fail) = (&l.fix, l.outcome) {
                 writeln!(out, "      fix: {f}")?;
             }
         }
@@ -144,8 +165,40 @@ fn endpoint_addr(ep: &str) -> Option<(String, String)> {
     Some((proto.to_owned(), hostport.to_owned()))
 }
 
-/// Runs the checklist for `cfg` (already loaded and validated — that is the first line).
+/// How long the operator lines wait and how much they measure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckOptions {
+    /// Wait for an operator's liveliness token. The default, 4.5 s, outlasts Zenoh's longest
+    /// connect-retry period (4 s), so an operator agent already retrying towards this PC's
+    /// listen endpoint is seen.
+    pub operator_wait: Duration,
+    /// Clock exchanges per operator (after one uncounted warm-up).
+    pub clock_exchanges: usize,
+    /// Timeout of one clock exchange.
+    pub clock_timeout: Duration,
+    /// Operators measured at most.
+    pub max_operators: usize,
+}
+
+impl Default for CheckOptions {
+    fn default() -> Self {
+        Self {
+            operator_wait: Duration::from_millis(4500),
+            clock_exchanges: 8,
+            clock_timeout: Duration::from_secs(1),
+            max_operators: 4,
+        }
+    }
+}
+
+/// Runs the checklist for `cfg` (already loaded and validated — that is the first line) with
+/// the default [`CheckOptions`].
 pub fn run_check(cfg: &SiteConfig, origin: &str) -> Report {
+    run_check_with(cfg, origin, &CheckOptions::default())
+}
+
+/// Runs the checklist for `cfg` with `opts`.
+pub fn run_check_with(cfg: &SiteConfig, origin: &str, opts: &CheckOptions) -> Report {
     let mut r = Report::default();
     r.push(
         "config",
@@ -234,10 +287,14 @@ pub fn run_check(cfg: &SiteConfig, origin: &str) -> Report {
     }
 
     // Zenoh endpoints: listen ports free, connect endpoints reachable.
+    let mut free_listen = Vec::new();
     for ep in &cfg.zenoh.listen {
         match endpoint_addr(ep) {
             Some((p, hp)) if p == "tcp" || p == "tls" => match TcpListener::bind(&hp) {
-                Ok(_) => r.push("zenoh listen", Outcome::Pass, format!("{ep} is free"), None),
+                Ok(_) => {
+                    r.push("zenoh listen", Outcome::Pass, format!("{ep} is free"), None);
+                    free_listen.push(ep.clone());
+                }
                 Err(e) => r.push(
                     "zenoh listen",
                     Outcome::Fail,
@@ -289,6 +346,26 @@ pub fn run_check(cfg: &SiteConfig, origin: &str) -> Report {
         );
     }
 
+    // Operators, on a session of our own (never the site's token or queryables).
+    let z = ZenohConfig {
+        listen: free_listen,
+        ..cfg.zenoh.clone()
+    };
+    let max_age_s = cfg.pipeline.intake.max_age_s;
+    let (keys, o) = (Keys::new(&cfg.cell), opts.clone());
+    let lines = std::thread::Builder::new()
+        .name("check-operators".into())
+        .spawn(move || operator_lines(&z, &keys, max_age_s, &o))
+        .map_err(|e| e.to_string())
+        .and_then(|h| {
+            h.join()
+                .map_err(|_| "the operator check panicked".to_owned())
+        });
+    match lines {
+        Ok(lines) => r.lines.extend(lines),
+        Err(e) => r.push("operator liveliness", Outcome::Warn, e, None),
+    }
+
     // Real-time scheduling.
     let (rt_ok, detail) = rt_available();
     let outcome = match (rt_ok, cfg.controller.realtime) {
@@ -303,4 +380,250 @@ pub fn run_check(cfg: &SiteConfig, origin: &str) -> Report {
         Some("run as a unit with LimitRTPRIO=90 and LimitMEMLOCK=infinity (deploy/), or set realtime = false"),
     );
     r
+}
+
+fn line(what: &str, outcome: Outcome, detail: String, fix: Option<&str>) -> Line {
+    Line {
+        what: what.to_owned(),
+        outcome,
+        detail,
+        fix: fix.map(str::to_owned),
+    }
+}
+
+/// The operator lines. Blocking (zenoh's `Wait` API): runs on a thread of its own so that it
+/// works whether or not the caller is inside an async runtime.
+fn operator_lines(z: &ZenohConfig, keys: &Keys, max_age_s: f64, o: &CheckOptions) -> Vec<Line> {
+    const WHAT: &str = "operator liveliness";
+    if z.listen.is_empty() && z.connect.is_empty() && !z.multicast {
+        return vec![line(
+            WHAT,
+            Outcome::Info,
+            "not checked: no free listen endpoint and no connect endpoint to meet an operator on"
+                .into(),
+            None,
+        )];
+    }
+    let session = match crate::site::net::zenoh_config(z)
+        .map_err(|e| e.to_string())
+        .and_then(|c| zenoh::open(c).wait().map_err(|e| e.to_string()))
+    {
+        Ok(s) => s,
+        Err(e) => {
+            return vec![line(
+                WHAT,
+                Outcome::Warn,
+                format!("not checked: cannot open a Zenoh session on the site's endpoints: {e}"),
+                Some("fix the zenoh section (see the listen/connect lines above)"),
+            )];
+        }
+    };
+    let ops = wait_operators(&session, keys, o.operator_wait);
+    let mut lines = Vec::new();
+    if ops.is_empty() {
+        lines.push(line(
+            WHAT,
+            Outcome::Info,
+            format!(
+                "none visible ({}) within {:.1} s — informational, not a failure: a site is \
+                 normally started before any operator; start teleop-operator (zenoh.connect = \
+                 this PC's listen endpoint) and re-run to measure its clock sync and latency",
+                keys.alive_operator_all(),
+                o.operator_wait.as_secs_f64()
+            ),
+            None,
+        ));
+    } else {
+        let names: Vec<&str> = ops.iter().map(OperatorId::as_str).collect();
+        lines.push(line(
+            WHAT,
+            Outcome::Pass,
+            format!(
+                "{} visible ({})",
+                names.join(", "),
+                keys.alive_operator_all()
+            ),
+            None,
+        ));
+        for op in ops.iter().take(o.max_operators) {
+            lines.push(clock_line(&session, keys, op, max_age_s, o));
+        }
+    }
+    if let Err(e) = session.close().wait() {
+        tracing::debug!(error = %e, "closing the check session failed");
+    }
+    lines
+}
+
+/// Operators whose token appears within `wait` (sorted); after the first one, the others alive
+/// at that moment.
+fn wait_operators(session: &zenoh::Session, keys: &Keys, wait: Duration) -> Vec<OperatorId> {
+    let mut ops = Vec::new();
+    let Ok(sub) = session
+        .liveliness()
+        .declare_subscriber(keys.alive_operator_all())
+        .history(true)
+        .wait()
+    else {
+        return ops;
+    };
+    let deadline = std::time::Instant::now() + wait;
+    while let Ok(Some(s)) = sub.recv_deadline(deadline) {
+        if s.kind() != SampleKind::Put {
+            continue;
+        }
+        if let Some(op) = keys.operator_of(s.key_expr().as_str()) {
+            ops.push(op);
+            break;
+        }
+    }
+    if !ops.is_empty() {
+        if let Ok(replies) = session
+            .liveliness()
+            .get(keys.alive_operator_all())
+            .timeout(Duration::from_millis(300))
+            .wait()
+        {
+            while let Ok(reply) = replies.recv() {
+                if let Some(op) = reply
+                    .result()
+                    .ok()
+                    .and_then(|s| keys.operator_of(s.key_expr().as_str()))
+                {
+                    ops.push(op);
+                }
+            }
+        }
+    }
+    let _ = sub.undeclare().wait();
+    ops.sort_by(|a, b| a.as_str().cmp(b.as_str()));
+    ops.dedup();
+    ops
+}
+
+/// One NTP-style exchange with `key`; `None` without a valid reply.
+fn clock_exchange(session: &zenoh::Session, key: &str, timeout: Duration) -> Option<ClockExchange> {
+    let t0 = unix_now_ns();
+    let replies = session.get(key).timeout(timeout).wait().ok()?;
+    while let Ok(reply) = replies.recv() {
+        let t2 = unix_now_ns();
+        if let Ok(sample) = reply.result() {
+            if let Ok(c) = decode::<ClockReply>(&sample.payload().to_bytes()) {
+                return Some(ClockExchange {
+                    t0_site_ns: t0,
+                    t1_remote_ns: c.t_ns,
+                    t2_site_ns: t2,
+                });
+            }
+        }
+    }
+    None
+}
+
+fn clock_line(
+    session: &zenoh::Session,
+    keys: &Keys,
+    op: &OperatorId,
+    max_age_s: f64,
+    o: &CheckOptions,
+) -> Line {
+    const WHAT: &str = "operator clock";
+    let key = keys.clock(op);
+    let mut sync = ClockSync::new();
+    let mut rtts_ns = Vec::with_capacity(o.clock_exchanges);
+    // One uncounted warm-up: an operator's token can arrive before its clock queryable is
+    // declared here, and the first query of a key also pays for its routing.
+    let _ = clock_exchange(session, &key, o.clock_timeout);
+    for _ in 0..o.clock_exchanges {
+        if let Some(x) = clock_exchange(session, &key, o.clock_timeout) {
+            rtts_ns.push(x.rtt_ns());
+            sync.add(x);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let Some(best) = sync.estimate() else {
+        return line(
+            WHAT,
+            Outcome::Fail,
+            format!(
+                "{op}: no reply from {key} in {} tries: without clock sync the site cannot \
+                 judge command age and drives at speed scale {}",
+                o.clock_exchanges,
+                latency::MIN_SCALE
+            ),
+            Some(&format!(
+                "let the site's queries reach the operator PC: router ACLs must pass queries on \
+                 {key}; check that the operator agent is a current teleop-operator"
+            )),
+        );
+    };
+    rtts_ns.sort_unstable();
+    let n = rtts_ns.len();
+    let median_ns = if n % 2 == 1 {
+        rtts_ns[n / 2]
+    } else {
+        (rtts_ns[n / 2 - 1] + rtts_ns[n / 2]) / 2
+    };
+    let one_way_s = median_ns as f64 * 0.5e-9;
+    let offset_ms = best.offset_ns as f64 * 1e-6;
+    let measured = format!(
+        "{op}: {n} of {} exchanges with {key} answered: RTT min/median/max {:.2}/{:.2}/{:.2} ms; estimated \
+         one-way latency {:.2} ms (half the median RTT); operator clock − site clock {:+.1} ms \
+         (± {:.1} ms, best exchange)",
+        o.clock_exchanges,
+        rtts_ns[0] as f64 * 1e-6,
+        median_ns as f64 * 1e-6,
+        rtts_ns[n - 1] as f64 * 1e-6,
+        one_way_s * 1e3,
+        offset_ms,
+        best.rtt_ns as f64 * 0.5e-6
+    );
+    const LATENCY_FIX: &str = "shorten the path (same LAN, a router nearer the cell, QUIC on \
+lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
+    if one_way_s > max_age_s {
+        return line(
+            WHAT,
+            Outcome::Fail,
+            format!(
+                "{measured}: above intake.max_age_s = {:.0} ms, every command would be dropped \
+                 as stale",
+                max_age_s * 1e3
+            ),
+            Some(LATENCY_FIX),
+        );
+    }
+    match latency::speed_scale(Some(one_way_s)) {
+        LatencyAction::Hold => line(
+            WHAT,
+            Outcome::Fail,
+            format!(
+                "{measured}: above {:.0} ms the site holds",
+                latency::HOLD_LATENCY_S * 1e3
+            ),
+            Some(LATENCY_FIX),
+        ),
+        LatencyAction::Scale(s) if s < 1.0 => line(
+            WHAT,
+            Outcome::Warn,
+            format!("{measured}: the site will scale speed to {s:.2}"),
+            Some(LATENCY_FIX),
+        ),
+        LatencyAction::Scale(_) if offset_ms.abs() > 100.0 => line(
+            WHAT,
+            Outcome::Warn,
+            format!("{measured}: full speed; clocks differ by more than 100 ms"),
+            Some(
+                "the site corrects for the offset, but enable NTP (chrony, systemd-timesyncd) on both PCs so logs and recordings line up",
+            ),
+        ),
+        LatencyAction::Scale(_) => line(
+            WHAT,
+            Outcome::Pass,
+            format!(
+                "{measured}: ≤ {:.0} ms, full speed",
+                latency::FULL_SPEED_LATENCY_S * 1e3
+            ),
+            None,
+        ),
+    }
 }

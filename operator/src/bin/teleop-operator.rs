@@ -6,13 +6,16 @@
 //!                       [--listen EP]… [--rosbridge ADDR] [--task NAME [--seed N] | --replay FILE]
 //! teleop-operator estop [--config …] [--cell ID] [--connect EP]… [--reason TEXT]
 //! teleop-operator print-config [--config …] [overrides…]
+//! teleop-operator check [--config …] [overrides…] [--site-wait-ms MS]   preflight checklist
 //! ```
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
+use teleop_operator::check::{self, CheckSettings};
 use teleop_operator::config::{Config, RawConfig};
 use teleop_operator::link::{self, Mode};
 use teleop_operator::replay::Replay;
@@ -42,6 +45,9 @@ enum Cmd {
     Estop(EstopArgs),
     /// Print the effective configuration (file + overrides, defaults filled) as TOML.
     PrintConfig(Common),
+    /// Preflight checklist: PASS/INFO/WARN/FAIL lines with fixes; exit status 1 on any FAIL.
+    /// Acquires and releases the lease once; never sends a command.
+    Check(CheckArgs),
 }
 
 #[derive(Args, Debug, Default)]
@@ -112,6 +118,15 @@ struct EstopArgs {
     /// How long to wait for the site to be reachable before publishing, ms.
     #[arg(long, default_value_t = 2000)]
     wait_ms: u64,
+}
+
+#[derive(Args, Debug)]
+struct CheckArgs {
+    #[command(flatten)]
+    common: Common,
+    /// How long to wait for the site's liveliness token, ms.
+    #[arg(long, default_value_t = 3000)]
+    site_wait_ms: u64,
 }
 
 fn load(c: &Common) -> Result<RawConfig> {
@@ -199,20 +214,48 @@ fn source(args: &RunArgs) -> Result<Option<Box<dyn VrSource + Send>>> {
 }
 
 #[tokio::main(flavor = "multi_thread")]
-async fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .init();
+async fn main() -> Result<ExitCode> {
     let cli = Cli::parse();
+    // The checklist owns stdout: logs go to stderr, warnings only unless RUST_LOG says more.
+    let checking = matches!(cli.cmd, Some(Cmd::Check(_)));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(if checking { "warn" } else { "info" })
+    });
+    if checking {
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .init();
+    } else {
+        tracing_subscriber::fmt().with_env_filter(filter).init();
+    }
     match cli.cmd {
+        Some(Cmd::Check(c)) => {
+            let origin = c
+                .common
+                .config
+                .as_ref()
+                .map_or_else(|| "defaults".to_owned(), |p| p.display().to_string());
+            let settings = CheckSettings {
+                site_wait: Duration::from_millis(c.site_wait_ms),
+                ..CheckSettings::default()
+            };
+            let report = match load(&c.common).and_then(|raw| Ok(Config::from_raw(raw)?)) {
+                Ok(config) => check::run_check(&config, &origin, &settings).await,
+                Err(e) => check::Report::config_error(&origin, &format!("{e:#}")),
+            };
+            report.print(&mut std::io::stdout().lock())?;
+            Ok(if report.failed() {
+                ExitCode::FAILURE
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
         Some(Cmd::PrintConfig(c)) => {
             let raw = load(&c)?;
             Config::from_raw(raw.clone())?;
             print!("{}", raw.to_toml());
-            Ok(())
+            Ok(ExitCode::SUCCESS)
         }
         Some(Cmd::Estop(e)) => {
             let config = Config::from_raw(load(&e.common)?)?;
@@ -235,10 +278,10 @@ async fn main() -> Result<()> {
                 );
             }
             println!("e-stop sent to cell {}", config.cell);
-            Ok(())
+            Ok(ExitCode::SUCCESS)
         }
-        Some(Cmd::Run(args)) => run_agent(args).await,
-        None => run_agent(cli.run).await,
+        Some(Cmd::Run(args)) => run_agent(args).await.map(|()| ExitCode::SUCCESS),
+        None => run_agent(cli.run).await.map(|()| ExitCode::SUCCESS),
     }
 }
 
