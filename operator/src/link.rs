@@ -287,11 +287,19 @@ impl Shared {
     }
 }
 
-/// Drops samples arriving faster than a rate.
+/// Caps the average rate of the samples passed (GCRA, i.e. a token bucket): at most `hz` on
+/// average, with up to [`RATE_BURST`] samples back to back. A gate on the gap between two
+/// samples would drop a stream well below the limit whenever scheduling or batching delivers
+/// two of them close together (measured: ~3 % of a 286 Hz stream lost at a 1000 Hz limit,
+/// operator/benches/fanout.rs).
 struct RateGate {
     period: Duration,
-    last: Mutex<Option<Instant>>,
+    /// When the next sample would be due if every passed sample had been exactly on time.
+    due: Mutex<Option<Instant>>,
 }
+
+/// Samples a [`RateGate`] lets through back to back after a pause.
+const RATE_BURST: u32 = 3;
 
 impl RateGate {
     fn new(hz: f64) -> Self {
@@ -302,18 +310,19 @@ impl RateGate {
         };
         Self {
             period,
-            last: Mutex::new(None),
+            due: Mutex::new(None),
         }
     }
     fn pass(&self) -> bool {
-        let now = Instant::now();
-        let mut last = lock(&self.last);
-        // Allow a little early arrival so a source at exactly the limit is not halved.
-        let slack = self.period / 10;
-        if last.is_some_and(|t| now.duration_since(t) + slack < self.period) {
+        self.pass_at(Instant::now())
+    }
+    fn pass_at(&self, now: Instant) -> bool {
+        let mut due = lock(&self.due);
+        let next = due.map_or(now, |d| d.max(now));
+        if next > now + self.period * (RATE_BURST - 1) {
             return false;
         }
-        *last = Some(now);
+        *due = Some(next + self.period);
         true
     }
 }
@@ -811,4 +820,44 @@ where
         })
         .await
         .map_err(zerr("subscribing to site feedback"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Passes of `gate` over arrivals at these offsets (µs) from a common start.
+    fn passes(gate: &RateGate, arrivals_us: impl Iterator<Item = u64>) -> usize {
+        let t0 = Instant::now();
+        arrivals_us
+            .filter(|us| gate.pass_at(t0 + Duration::from_micros(*us)))
+            .count()
+    }
+
+    #[test]
+    fn jittered_stream_below_the_limit_passes_whole() {
+        // 286 Hz with every 10th sample 3 ms late, so it lands 0.5 ms before the next one.
+        let arrivals = (0..10_000u64).map(|k| k * 3500 + if k % 10 == 5 { 3000 } else { 0 });
+        assert_eq!(passes(&RateGate::new(1000.0), arrivals), 10_000);
+    }
+
+    #[test]
+    fn faster_stream_is_capped_at_the_average_rate() {
+        // 286 Hz for 35 s through a 60 Hz gate: 60 Hz on average (+ the initial burst).
+        let n = passes(&RateGate::new(60.0), (0..10_000u64).map(|k| k * 3500));
+        let expected = 35.0 * 60.0;
+        assert!(
+            (n as f64 - expected).abs() <= f64::from(RATE_BURST) + 1.0,
+            "{n} passed, expected about {expected}"
+        );
+    }
+
+    #[test]
+    fn burst_is_bounded() {
+        let gate = RateGate::new(10.0);
+        assert_eq!(
+            passes(&gate, std::iter::repeat_n(0, 20)),
+            RATE_BURST as usize
+        );
+    }
 }

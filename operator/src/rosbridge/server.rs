@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{Map, Value};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::{TcpListener, TcpSocket, TcpStream};
 use tokio::sync::{Notify, mpsc};
 use tokio::task::{JoinHandle, JoinSet};
 use tokio_tungstenite::tungstenite::Message;
@@ -213,13 +213,10 @@ impl BridgeServer {
         fetch_param: ParamFetcher,
         events: mpsc::Sender<ClientEvent>,
     ) -> Result<Self, BridgeError> {
-        let listener =
-            TcpListener::bind(settings.bind)
-                .await
-                .map_err(|source| BridgeError::Bind {
-                    addr: settings.bind,
-                    source,
-                })?;
+        let listener = listen(settings.bind).map_err(|source| BridgeError::Bind {
+            addr: settings.bind,
+            source,
+        })?;
         let addr = listener.local_addr().map_err(|source| BridgeError::Bind {
             addr: settings.bind,
             source,
@@ -260,6 +257,25 @@ impl Drop for BridgeServer {
     fn drop(&mut self) {
         self.task.abort();
     }
+}
+
+/// Kernel send buffer of each client socket, bytes (Linux doubles the figure for bookkeeping).
+/// Set on the listener, so every accepted socket inherits it and send-buffer autotuning is off:
+/// otherwise a client that reads slower than the feed has megabytes queued in the kernel
+/// (seconds of stale messages) before its newest-wins [`Outbox`] ever drops anything.
+pub const CLIENT_SEND_BUFFER_BYTES: u32 = 16 * 1024;
+
+fn listen(addr: SocketAddr) -> std::io::Result<TcpListener> {
+    let socket = if addr.is_ipv4() {
+        TcpSocket::new_v4()?
+    } else {
+        TcpSocket::new_v6()?
+    };
+    // As `TcpListener::bind` does on Unix: a restarted operator can rebind at once.
+    socket.set_reuseaddr(true)?;
+    socket.set_send_buffer_size(CLIENT_SEND_BUFFER_BYTES)?;
+    socket.bind(addr)?;
+    socket.listen(1024)
 }
 
 async fn accept_loop(
