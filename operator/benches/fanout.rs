@@ -1,10 +1,11 @@
 //! Fan-out: the site's `JointState` at 286 Hz through the operator agent to 8 WebSocket
 //! clients, against a minimal Zenoh → WebSocket forwarder in the same run.
 //!
-//! `cargo bench -p teleop-operator --bench fanout [-- SECONDS]` (default 60). Harness-free,
-//! `std::time::Instant`. One process: the bench thread publishes, the operator agent runs on
-//! its own 2-worker tokio runtime (like the binary on this machine), the WebSocket clients on a
-//! second 2-worker runtime. Zenoh sessions are peers over `tcp/127.0.0.1:<free port>`,
+//! `cargo bench -p teleop-operator --bench fanout [-- SECONDS [JOINTS]]` (default 60 s and the
+//! six joints of DESIGN §5; 12 joints make the frame ~750 B, above ROS#'s 457 B Nagle cliff,
+//! reference/anchors.md §3). Harness-free, `std::time::Instant`. One process: the bench thread
+//! publishes, the operator agent runs on its own 2-worker tokio runtime (like the binary on
+//! this machine), the WebSocket clients on a second 2-worker runtime. Zenoh sessions are peers over `tcp/127.0.0.1:<free port>`,
 //! multicast scouting off.
 //!
 //! - **Publisher**: a bare Zenoh session puts a realistic `JointState` (DESIGN §5: six joints,
@@ -146,8 +147,13 @@ impl Sent {
     }
 }
 
-fn publish(publisher: &zenoh::pubsub::Publisher<'_>, clock: Clock, run: Duration) -> Res<Sent> {
-    let names: Vec<String> = (1..=6).map(|i| format!("j{i}")).collect();
+fn publish(
+    publisher: &zenoh::pubsub::Publisher<'_>,
+    clock: Clock,
+    run: Duration,
+    joints: u32,
+) -> Res<Sent> {
+    let names: Vec<String> = (1..=joints).map(|i| format!("j{i}")).collect();
     let total = WARM + run;
     let mut stamps = Vec::with_capacity((total.as_secs_f64() / PERIOD.as_secs_f64()) as usize + 8);
     let mut warm = None;
@@ -176,10 +182,10 @@ fn publish(publisher: &zenoh::pubsub::Publisher<'_>, clock: Clock, run: Duration
             t_ns: stamp,
             seq: stamps.len() as u64,
             name: names.clone(),
-            position: (0..6)
+            position: (0..joints)
                 .map(|i| 0.8 * (0.7 * t_s + f64::from(i)).sin())
                 .collect(),
-            velocity: (0..6)
+            velocity: (0..joints)
                 .map(|i| 0.56 * (0.7 * t_s + f64::from(i)).cos())
                 .collect(),
         };
@@ -604,10 +610,12 @@ async fn mini_server(listener: tokio::net::TcpListener, senders: Senders) {
 }
 
 fn main() -> Res<()> {
-    let secs: f64 = std::env::args()
+    let nums: Vec<f64> = std::env::args()
         .skip(1)
-        .find_map(|a| a.parse().ok())
-        .unwrap_or(60.0);
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    let secs = nums.first().copied().unwrap_or(60.0);
+    let joints = nums.get(1).map_or(6, |j| j.clamp(1.0, 64.0) as u32);
     let run = Duration::from_secs_f64(secs.max(1.0));
     let short = run.min(Duration::from_secs(20));
     let agent_rt = tokio::runtime::Builder::new_multi_thread()
@@ -624,7 +632,7 @@ fn main() -> Res<()> {
     let cell = CellId::new("cell1")?;
     let key = Keys::new(&cell).joint_states();
     println!(
-        "fanout: {} cores, load {}; JointState every {} us on {key}; {} s per agent phase, {} s baseline and slow-client phases, 1 s warm-up each",
+        "fanout: {} cores, load {}; JointState ({joints} joints) every {} us on {key}; {} s per agent phase, {} s baseline and slow-client phases, 1 s warm-up each",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
         load(),
         PERIOD.as_micros(),
@@ -680,7 +688,7 @@ fn main() -> Res<()> {
         senders.lock().map_or(0, |v| v.len()) == CLIENTS
     })?;
     let c0 = cpu_s();
-    let sent = publish(&publisher, clock, short)?;
+    let sent = publish(&publisher, clock, short, joints)?;
     let cpu = (cpu_s() - c0) / sent.wall_s * 100.0;
     std::thread::sleep(Duration::from_millis(300));
     stop_tx.send(true)?;
@@ -766,7 +774,7 @@ fn main() -> Res<()> {
         wait_for("agent clients", || bridge.stats().clients == CLIENTS)?;
         let d0 = bridge.stats().dropped;
         let c0 = cpu_s();
-        let sent = publish(&publisher, clock, dur)?;
+        let sent = publish(&publisher, clock, dur, joints)?;
         let cpu = (cpu_s() - c0) / sent.wall_s * 100.0;
         std::thread::sleep(Duration::from_millis(300));
         let drops = bridge.stats().dropped - d0;

@@ -2,8 +2,10 @@
 //! client, and [`Bridge::publish`] for the feedback path.
 //!
 //! Every accepted socket gets `TCP_NODELAY` (ROS# collapses to ~23 Hz above 457-byte messages
-//! under Nagle). Inbound frames go through the pure [`handle_frame`]; typed inputs are handed
-//! to the operator as [`ClientEvent`]s. Outbound messages are pushed into each subscriber's
+//! under Nagle) and a small fixed kernel send buffer ([`CLIENT_SEND_BUFFER_BYTES`]), so what a
+//! slow client cannot take piles up in its newest-wins [`Outbox`], not in the kernel. Inbound
+//! frames go through the pure [`handle_frame`]; typed inputs are handed to the operator as
+//! [`ClientEvent`]s. Outbound messages are pushed into each subscriber's
 //! [`Outbox`] (bounded, newest wins) and never awaited, so a slow or stuck client cannot slow
 //! the Zenoh callbacks or the other clients. Everything sent is a text frame (roslibpy refuses
 //! binary frames); text and binary frames are both accepted (ROS# sends binary).
