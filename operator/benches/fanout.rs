@@ -824,6 +824,9 @@ fn main() -> Res<()> {
         row("  of which forwarding (agent session -> client)", f);
     }
     row("operator agent, the 7 beside a slow client", &s.pooled);
+    if let Some(f) = &s.fwd {
+        row("  of which forwarding (agent session -> client)", f);
+    }
     let fwd_p99_ms = a.fwd.as_ref().map_or(f64::NAN, |f| f.p99_us / 1e3);
     println!(
         "target: added latency p99 <= 2 ms: forwarding only (agent session -> client) p99 {fwd_p99_ms:.3} ms; whole path publish -> client p99 {:.3} ms (bare Zenoh alone {:.3} ms): {}",
@@ -851,9 +854,15 @@ fn main() -> Res<()> {
             "NOT met"
         }
     );
+    let fwd_p99 = |r: &PhaseResult| r.fwd.as_ref().map_or(f64::NAN, |f| f.p99_us);
     println!(
-        "slow client: the other 7 p99 {:.1} us (8 normal clients: {:.1} us), lost {}, min received/sent per window {:.4}",
-        s.pooled.p99_us, a.pooled.p99_us, s.lost, s.min_rate_ratio
+        "slow client: the other 7 forwarding p99 {:.1} us (8 normal clients: {:.1} us), whole path p99 {:.1} us ({:.1} us), lost {}, min received/sent per window {:.4}",
+        fwd_p99(&s),
+        fwd_p99(&a),
+        s.pooled.p99_us,
+        a.pooled.p99_us,
+        s.lost,
+        s.min_rate_ratio
     );
 
     agent_rt.block_on(async {
