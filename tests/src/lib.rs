@@ -327,3 +327,34 @@ impl Drop for ChildGuard {
         let _ = self.0.wait();
     }
 }
+
+/// The next `status` of cell `cell` from a fresh subscription (≤ 3 s).
+pub async fn site_status(s: &zenoh::Session, cell: &str) -> anyhow::Result<SiteStatus> {
+    let e = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    let sub = s
+        .declare_subscriber(format!("teleop/{cell}/site/status"))
+        .await
+        .map_err(e)?;
+    let x = tokio::time::timeout(Duration::from_secs(3), sub.recv_async())
+        .await
+        .map_err(|_| anyhow::anyhow!("no status from {cell} within 3 s"))?
+        .map_err(e)?;
+    Ok(decode(&x.payload().to_bytes())?)
+}
+
+/// Waits (up to 60 status messages) until cell `cell` reports `want`.
+pub async fn wait_state(
+    s: &zenoh::Session,
+    cell: &str,
+    want: SiteState,
+) -> anyhow::Result<SiteStatus> {
+    let mut last = None;
+    for _ in 0..60 {
+        let st = site_status(s, cell).await?;
+        if st.state == want {
+            return Ok(st);
+        }
+        last = Some(st);
+    }
+    anyhow::bail!("never reached {want:?}; last status {last:?}")
+}

@@ -16,25 +16,13 @@
 
 use std::time::{Duration, Instant};
 
+use teleop_protocol::encode;
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
 use teleop_protocol::time::unix_now_ns;
-use teleop_protocol::{decode, encode};
 use teleop_tests::{ScriptedOperator, session_to};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
-
-async fn status(s: &zenoh::Session) -> SiteStatus {
-    let sub = s
-        .declare_subscriber("teleop/cell1/site/status")
-        .await
-        .unwrap();
-    let x = tokio::time::timeout(Duration::from_secs(3), sub.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    decode(&x.payload().to_bytes()).unwrap()
-}
 
 /// Mallory's three kinds of message, by index.
 fn hostile(i: u64) -> Vec<u8> {
@@ -81,7 +69,10 @@ async fn a_10_khz_flood_is_counted_exactly_and_never_reaches_the_driver() {
     let start = teleop_tests::measured_position(&obs, "cell1")
         .await
         .unwrap();
-    let before = status(&obs).await.counters;
+    let before = teleop_tests::site_status(&obs, "cell1")
+        .await
+        .unwrap()
+        .counters;
     let sim = site.sim().unwrap();
     let moves_before = sim.stats().moves;
 
@@ -141,7 +132,7 @@ async fn a_10_khz_flood_is_counted_exactly_and_never_reaches_the_driver() {
     let elapsed = t_flood.elapsed();
     let st = loop {
         // Settle: all of Mallory's messages counted (reliable, so they all arrive).
-        let st = status(&obs).await;
+        let st = teleop_tests::site_status(&obs, "cell1").await.unwrap();
         let got = (st.counters.unauthorized - before.unauthorized)
             + (st.counters.invalid - before.invalid);
         if got >= mallory_sent || t_flood.elapsed() > Duration::from_secs(20) {

@@ -44,28 +44,6 @@ fn spawn_sim(bin: &std::path::Path, mxt: SocketAddr, r3: SocketAddr) -> ChildGua
     )
 }
 
-async fn status(s: &zenoh::Session) -> SiteStatus {
-    let sub = s
-        .declare_subscriber("teleop/cell1/site/status")
-        .await
-        .unwrap();
-    let x = tokio::time::timeout(Duration::from_secs(3), sub.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    decode(&x.payload().to_bytes()).unwrap()
-}
-
-async fn wait_state(s: &zenoh::Session, want: SiteState) -> SiteStatus {
-    for _ in 0..60 {
-        let st = status(s).await;
-        if st.state == want {
-            return st;
-        }
-    }
-    panic!("never reached {want:?}");
-}
-
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
@@ -97,7 +75,9 @@ async fn killing_the_controller_faults_the_site_and_a_restart_plus_reset_resumes
         }
     };
     let obs = session_to(&ep).await.unwrap();
-    wait_state(&obs, SiteState::Idle).await;
+    teleop_tests::wait_state(&obs, "cell1", SiteState::Idle)
+        .await
+        .unwrap();
     let events = obs
         .declare_subscriber("teleop/cell1/site/events")
         .await
@@ -135,7 +115,9 @@ async fn killing_the_controller_faults_the_site_and_a_restart_plus_reset_resumes
             }
             tokio::time::sleep(Duration::from_millis(11)).await;
         }
-        let st = wait_state(&obs, SiteState::Fault).await;
+        let st = teleop_tests::wait_state(&obs, "cell1", SiteState::Fault)
+            .await
+            .unwrap();
         assert!(!st.controller.connected, "round {round}: {st:?}");
         assert!(st.fault.is_some(), "round {round}: {st:?}");
         let fault = loop {
@@ -168,7 +150,9 @@ async fn killing_the_controller_faults_the_site_and_a_restart_plus_reset_resumes
         let body: serde_json::Value =
             serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
         assert_eq!(body["accepted"], true, "round {round}: {body}");
-        let st = wait_state(&obs, SiteState::Idle).await;
+        let st = teleop_tests::wait_state(&obs, "cell1", SiteState::Idle)
+            .await
+            .unwrap();
         assert!(st.controller.connected, "round {round}: {st:?}");
         // The restarted simulator starts at its home pose: the site re-seeded there.
         let at_reset = teleop_tests::measured_position(&obs, "cell1")

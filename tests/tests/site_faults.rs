@@ -11,33 +11,13 @@ use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
 use teleop_tests::{ScriptedOperator, session_to};
 
-async fn status(s: &zenoh::Session) -> SiteStatus {
-    let sub = s
-        .declare_subscriber("teleop/cell1/site/status")
-        .await
-        .unwrap();
-    let x = tokio::time::timeout(Duration::from_secs(3), sub.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    decode(&x.payload().to_bytes()).unwrap()
-}
-
-async fn wait_state(s: &zenoh::Session, want: SiteState) -> SiteStatus {
-    for _ in 0..60 {
-        let st = status(s).await;
-        if st.state == want {
-            return st;
-        }
-    }
-    panic!("never reached {want:?}");
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
     let (site, ep) = teleop_tests::start_site().await.unwrap();
     let obs = session_to(&ep).await.unwrap();
-    wait_state(&obs, SiteState::Idle).await;
+    teleop_tests::wait_state(&obs, "cell1", SiteState::Idle)
+        .await
+        .unwrap();
     let events = obs
         .declare_subscriber("teleop/cell1/site/events")
         .await
@@ -47,7 +27,9 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
     site.sim()
         .unwrap()
         .with_core(|c| c.inject_alarm(9999, "test alarm"));
-    let st = wait_state(&obs, SiteState::Fault).await;
+    let st = teleop_tests::wait_state(&obs, "cell1", SiteState::Fault)
+        .await
+        .unwrap();
     assert!(st.fault.is_some(), "{st:?}");
     assert!(!st.controller.connected);
     let mut saw_fault_event = false;
@@ -76,7 +58,9 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
     let body: serde_json::Value =
         serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
     assert_eq!(body["accepted"], true);
-    wait_state(&obs, SiteState::Idle).await;
+    teleop_tests::wait_state(&obs, "cell1", SiteState::Idle)
+        .await
+        .unwrap();
     assert_eq!(site.sim().unwrap().alarm(), None, "alarm cleared");
     let at_reset = teleop_tests::measured_position(&obs, "cell1")
         .await
