@@ -3,8 +3,9 @@
 //!
 //! The control thread hands fixed-size [`CycleSample`]s to a bounded queue (no allocation, no
 //! blocking; when the queue is full the sample is dropped and counted); a named writer thread
-//! serialises them and finishes a chunk at least every second, so a killed process leaves a file
-//! readable up to the last chunk. This module never blocks its producers.
+//! serialises them and finishes a chunk (and flushes the file) every [`FLUSH_EVERY`], so a killed
+//! process leaves a file readable up to the last chunk and loses at most about that much time
+//! (tests/tests/recorder_kill.rs measures it). This module never blocks its producers.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -23,8 +24,10 @@ mod schemas;
 
 /// Samples the queue holds before dropping (about 7 s of cycles at 286 Hz plus headroom).
 pub const QUEUE_CAPACITY: usize = 4096;
-/// Longest time between finished chunks.
-pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
+/// Longest time between finished chunks: the recording a SIGKILL can lose. A quarter second keeps
+/// the loss well under the 1 s budget even when the writer thread is scheduled late, at the cost
+/// of about 4 chunks (and their message indexes, a few hundred bytes each) per second.
+pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
 
 /// Recorder failures.
 #[derive(Debug, thiserror::Error)]
@@ -412,6 +415,32 @@ mod tests {
         }
         assert_eq!(counts["/site/target"], 50);
         assert_eq!(counts["/site/joint_states"], 100);
+    }
+
+    #[test]
+    fn chunks_reach_the_file_without_finish() {
+        // What a SIGKILL leaves behind: the file as it is while the recorder still runs.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.mcap");
+        let rec = Recorder::start(&path, BTreeMap::new()).unwrap();
+        let sink = rec.sink();
+        for i in 0..10 {
+            assert!(sink.push(Record::Cycle(sample(i))));
+        }
+        let readable = |bytes: &[u8]| {
+            mcap::MessageStream::new(bytes)
+                .map(|s| s.take_while(Result::is_ok).count())
+                .unwrap_or(0)
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut n = 0;
+        while n < 55 && Instant::now() < deadline {
+            std::thread::sleep(FLUSH_EVERY / 2);
+            n = readable(&std::fs::read(&path).unwrap());
+        }
+        // 10 cycles × (commanded, measured, 2 joint channels, wrench) + 5 targets.
+        assert_eq!(n, 55, "messages readable before finish");
+        rec.finish().unwrap();
     }
 
     #[test]

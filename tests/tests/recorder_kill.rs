@@ -1,0 +1,309 @@
+//! Recorder under SIGKILL: the real `teleop-robot-site` binary, recording while an operator
+//! drives it, is killed with SIGKILL; the independent Python `mcap` reader (non-seeking, the
+//! file has no footer) reads it up to the last complete chunk, every message valid against its
+//! schema, and the last message is at most 1 s older than the kill. A site stopped with SIGTERM
+//! closes its file: the seeking reader reads it through the summary.
+//!
+//! The recorder stamps messages with the site's wall clock (`CycleSample::t_ns`, Unix ns), the
+//! same clock this test reads at the kill, so the loss is measured directly.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use teleop_protocol::keys::LeaseAction;
+use teleop_protocol::messages::Delta;
+use teleop_protocol::time::unix_now_ns;
+use teleop_tests::{ScriptedOperator, free_port, run_python};
+
+/// Largest acceptable loss of recorded time at a SIGKILL (issue 7).
+const MAX_LOSS_MS: f64 = 1000.0;
+
+/// Newest modification time of the files under `dir` (recursively).
+fn newest_mtime(dir: &Path) -> std::time::SystemTime {
+    let mut newest = std::time::SystemTime::UNIX_EPOCH;
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return newest;
+    };
+    for e in entries.flatten() {
+        let path = e.path();
+        let t = if path.is_dir() {
+            newest_mtime(&path)
+        } else {
+            e.metadata()
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
+        };
+        newest = newest.max(t);
+    }
+    newest
+}
+
+/// The site binary of the profile this test was built with, built first if it is missing or
+/// older than any source it is made from.
+///
+/// `cargo test --workspace` has just built it (robot-site's integration tests need it), so there
+/// it is used as is; with `cargo test -p teleop-tests` it may be stale and is rebuilt here (cargo
+/// releases its build lock before running tests). Rebuilding unconditionally would cost a full
+/// robot-site compile per run: a bare `cargo build -p teleop-robot-site` unifies features
+/// differently from the test build.
+fn site_binary() -> PathBuf {
+    // This test runs from <target>/<profile>/deps/; the binary lands in <target>/<profile>/.
+    let exe = std::env::current_exe().unwrap();
+    let profile_dir = exe.parent().unwrap().parent().unwrap().to_owned();
+    let target_dir = profile_dir.parent().unwrap();
+    let bin = profile_dir.join("teleop-robot-site");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let built = std::fs::metadata(&bin).and_then(|m| m.modified()).ok();
+    // What the binary is made of (not tests or benches, which cargo would not relink it for).
+    let sources = [
+        "protocol/src",
+        "robot-site/src",
+        "robot-site/assets",
+        "operator/src",
+    ]
+    .iter()
+    .map(|d| newest_mtime(&root.join(d)))
+    .chain(
+        [
+            "Cargo.toml",
+            "Cargo.lock",
+            "protocol/Cargo.toml",
+            "robot-site/Cargo.toml",
+            "operator/Cargo.toml",
+        ]
+        .iter()
+        .map(|f| {
+            std::fs::metadata(root.join(f))
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
+        }),
+    )
+    .max()
+    .unwrap();
+    if built.is_some_and(|b| b >= sources) {
+        return bin;
+    }
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| env!("CARGO").to_owned());
+    let mut build = Command::new(cargo);
+    build
+        .args(["build", "--quiet", "-p", "teleop-robot-site", "--bin"])
+        .arg("teleop-robot-site")
+        .arg("--target-dir")
+        .arg(target_dir)
+        .current_dir(env!("CARGO_MANIFEST_DIR"));
+    match profile_dir.file_name().and_then(|n| n.to_str()) {
+        Some("debug") => {}
+        // Every other profile builds into a directory of its own name.
+        Some(other) => {
+            build.args(["--profile", other]);
+        }
+        None => panic!("unexpected test location {}", exe.display()),
+    }
+    let status = build.status().unwrap();
+    assert!(status.success(), "building teleop-robot-site failed");
+    assert!(bin.exists(), "{} missing", bin.display());
+    bin
+}
+
+/// A site process, killed (SIGKILL) if the test ends while it still runs.
+struct Site(Child);
+
+impl Drop for Site {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// Starts the site on the embedded simulator, recording to `record`; returns it with its
+/// endpoint once the endpoint accepts connections. A site that exits before listening (its
+/// free port was taken in the meantime) is started again on another port, twice at most.
+fn spawn_site(bin: &Path, record: &Path, cell: &str, log: &Path) -> (Site, String) {
+    for _attempt in 0..3 {
+        let port = free_port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut site = Site(
+            Command::new(bin)
+                .args(["run", "--sim", "--cell", cell, "--listen", &endpoint])
+                .arg("--record")
+                .arg(record)
+                .env("RUST_LOG", "info,zenoh=warn")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(std::fs::File::create(log).unwrap())
+                .spawn()
+                .unwrap(),
+        );
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+                return (site, endpoint);
+            }
+            let text = || std::fs::read_to_string(log).unwrap_or_default();
+            if let Some(status) = site.0.try_wait().unwrap() {
+                eprintln!("site exited ({status}) before listening:\n{}", text());
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "site did not listen within 30 s:\n{}",
+                text()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    panic!("the site did not start in three attempts");
+}
+
+/// Waits for the child to exit, at most `limit`.
+fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "site still running after {limit:?}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// 0..300 ms from the clock's sub-second digits: enough variation for a kill phase.
+fn rand_phase_ms() -> u32 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_micros() % 300)
+        .unwrap_or(0)
+}
+
+fn check(file: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![file.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    run_python("check_mcap.py", &args).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigkill_loses_at_most_a_second_and_sigterm_closes_the_file() {
+    let t0 = Instant::now();
+    let bin = site_binary();
+    eprintln!(
+        "site binary ready after {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let cell = format!("rk{}", std::process::id());
+
+    // --- SIGKILL while an operator drives the arm.
+    let killed = dir.path().join("killed.mcap");
+    let log = dir.path().join("killed.log");
+    let (mut site, endpoint) = spawn_site(&bin, &killed, &cell, &log);
+    let mut op = ScriptedOperator::connect(&endpoint, &cell, "rk")
+        .await
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        match op.lease(LeaseAction::Acquire).await {
+            Ok(r) if r.granted => break,
+            other => assert!(Instant::now() < deadline, "no lease: {other:?}"),
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let renewer = op.spawn_renewer();
+    // 3 s plus a phase that varies from run to run, so that over many runs the kill lands
+    // anywhere in the recorder's flush period (a fixed duration lands at the same phase).
+    let drive = Duration::from_millis(3000 + u64::from(rand_phase_ms()));
+    let start = Instant::now();
+    while start.elapsed() < drive {
+        let t = start.elapsed().as_secs_f64();
+        let delta = Delta {
+            p: [0.02 * (t * 2.0).sin(), 0.01 * t.min(1.0), 0.0],
+            r: [0.0; 3],
+        };
+        op.send(1, true, delta, None).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(11)).await;
+    }
+    let kill_ns = unix_now_ns();
+    site.0.kill().unwrap(); // SIGKILL on unix
+    wait_exit(&mut site.0, Duration::from_secs(10));
+    renewer.abort();
+    let _ = op.session.close().await;
+
+    let r = check(&killed, &["--truncated-ok"]);
+    let site_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        r["errors"].as_array().unwrap().is_empty(),
+        "{r}\n{site_log}"
+    );
+    assert_eq!(
+        r["reader"], "stream",
+        "a killed recorder cannot have written a footer: {r}"
+    );
+    assert_eq!(r["complete"], false, "{r}");
+    assert_eq!(r["metadata"]["filter"], "smooth", "{r}");
+    let last_ns = r["last_log_time_ns"].as_u64().unwrap();
+    let first_ns = r["first_log_time_ns"].as_u64().unwrap();
+    let loss_ms = (kill_ns as f64 - last_ns as f64) * 1e-6;
+    eprintln!(
+        "SIGKILL: {:.0} ms recorded, last message {loss_ms:.1} ms before the kill; counts {}",
+        (last_ns - first_ns) as f64 * 1e-6,
+        r["counts"]
+    );
+    assert!(
+        (-10.0..=MAX_LOSS_MS).contains(&loss_ms),
+        "lost {loss_ms:.1} ms at SIGKILL (limit {MAX_LOSS_MS} ms): {r}"
+    );
+    // What was read is a complete prefix: every control cycle up to the last chunk, no gaps.
+    assert_eq!(r["joint_state_seq_gaps"], 0, "{r}");
+    let cycles = r["counts"]["/site/joint_states"].as_u64().unwrap();
+    let span_s = (r["last_log_time_by_topic"]["/site/joint_states"]
+        .as_u64()
+        .unwrap()
+        - first_ns) as f64
+        * 1e-9;
+    assert!(
+        cycles as f64 >= 0.9 * span_s / 0.0035,
+        "{cycles} cycles over {span_s:.2} s: {r}"
+    );
+    let cmds = r["counts"]["/operator/cmd"].as_u64().unwrap();
+    assert!(cmds > 100, "operator commands recorded: {r}");
+
+    eprintln!(
+        "SIGKILL phase done after {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+
+    // --- SIGTERM: the site shuts down and closes the recording (summary and footer).
+    let closed = dir.path().join("closed.mcap");
+    let log = dir.path().join("closed.log");
+    let (mut site, _endpoint) = spawn_site(&bin, &closed, &cell, &log);
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let term = Command::new("kill")
+        .args(["-TERM", &site.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let status = wait_exit(&mut site.0, Duration::from_secs(20));
+    let site_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "{status}\n{site_log}");
+    let idle = "/site/commanded,/site/measured,/site/joint_command,/site/joint_states,\
+                /site/wrench,/site/status";
+    let r = check(&closed, &["--require", idle]);
+    assert!(
+        r["errors"].as_array().unwrap().is_empty(),
+        "{r}\n{site_log}"
+    );
+    assert_eq!(r["reader"], "seeking", "{r}");
+    assert_eq!(r["complete"], true, "{r}");
+    assert!(r["counts"]["/site/measured"].as_u64().unwrap() > 100, "{r}");
+    eprintln!(
+        "SIGTERM phase done after {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+}
