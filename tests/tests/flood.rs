@@ -199,14 +199,8 @@ async fn a_10_khz_flood_is_counted_exactly_and_never_reaches_the_driver() {
         Duration::from_nanos(teleop_robot_site::melfa::CYCLE_CR800_NS),
         &teleop_robot_site::melfa::RV5AS_LIMITS.max_vel_rad_s,
     );
-    for i in 0..6 {
-        assert!(
-            stats.max_increment_rad[i] <= max_step[i] + 1e-6,
-            "J{} step {} > {}",
-            i + 1,
-            stats.max_increment_rad[i],
-            max_step[i]
-        );
+    for (i, (step, bound)) in stats.max_increment_rad.iter().zip(max_step).enumerate() {
+        assert!(*step <= bound + 1e-6, "J{} step {step} > {bound}", i + 1);
     }
     renew.abort();
     site.shutdown().await.unwrap();
