@@ -1,0 +1,679 @@
+//! Security (issue 7, docs/SECURITY.md): a Zenoh router with TLS and an ACL between a real
+//! site and the test's operator and observer sessions, certificates made at test time
+//! (rcgen). The router, site and client configurations are the files of configs/secure/ with
+//! only the host directory (`/etc/teleop/`), the addresses and the credentials substituted,
+//! so the documented recipe is the tested one.
+//!
+//! Checked, for mutual TLS and for TLS + user/password alike: a client without a CA-signed
+//! certificate, or with wrong or missing credentials, never gets a session; an authenticated
+//! observer reads everything and may press the e-stop, but its commands (even forged under the
+//! lease holder's id), lease queries and liveliness tokens never reach the site; a second
+//! operator cannot take the lease; the operator does move the arm. A control run without the
+//! ACL shows that the same forgery drives the arm, so the ACL is what stops it.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use rcgen::{
+    BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose, IsCa,
+    KeyPair, KeyUsagePurpose,
+};
+use teleop_operator::link::{Mode, ZenohSettings};
+use teleop_protocol::keys::LeaseAction;
+use teleop_protocol::messages::*;
+use teleop_protocol::time::unix_now_ns;
+use teleop_protocol::{decode, encode};
+use teleop_robot_site::config::{SiteConfig, ZenohMode};
+use teleop_robot_site::site::RunningSite;
+use teleop_tests::{ScriptedOperator, free_port};
+
+/// The tests that run a site take turns: each has a control thread on a 3.5 ms cycle, and
+/// the machine may have two cores.
+static HEAVY: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// The host directory the example files name; certificates live in its `tls/`.
+const HOST_DIR: &str = "/etc/teleop/";
+
+/// The directory of the example configurations under test.
+fn secure_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/secure")
+}
+
+/// A free UDP port on 127.0.0.1 (for quic/).
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .unwrap()
+}
+
+fn set(c: &mut zenoh::Config, key: &str, v: serde_json::Value) {
+    c.insert_json5(key, &v.to_string())
+        .unwrap_or_else(|e| panic!("{key}: {e}"));
+}
+
+/// The test password of a user.
+fn password(user: &str) -> String {
+    format!("{user}-pw-7f3a")
+}
+
+/// A certificate authority and the per-host directories (each one host's `/etc/teleop/`).
+struct Pki {
+    root: tempfile::TempDir,
+    ca: CertifiedIssuer<'static, KeyPair>,
+}
+
+impl Pki {
+    fn new(name: &str) -> Pki {
+        let mut p = CertificateParams::new(Vec::<String>::new()).unwrap();
+        p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        p.distinguished_name.push(DnType::CommonName, name);
+        p.key_usages = vec![
+            KeyUsagePurpose::KeyCertSign,
+            KeyUsagePurpose::CrlSign,
+            KeyUsagePurpose::DigitalSignature,
+        ];
+        Pki {
+            root: tempfile::tempdir().unwrap(),
+            ca: CertifiedIssuer::self_signed(p, KeyPair::generate().unwrap()).unwrap(),
+        }
+    }
+
+    /// `<host>/` with `tls/ca.pem` (this CA).
+    fn host(&self, host: &str) -> PathBuf {
+        let dir = self.root.path().join(host);
+        std::fs::create_dir_all(dir.join("tls")).unwrap();
+        std::fs::write(dir.join("tls/ca.pem"), self.ca.pem()).unwrap();
+        dir
+    }
+
+    /// Issues `<host>/tls/<file>.pem` and `<file>-key.pem` with common name `cn`: a server
+    /// certificate for `sans`, or a client certificate when `sans` is empty.
+    fn issue(&self, host_dir: &Path, file: &str, cn: &str, sans: &[&str]) {
+        let mut p =
+            CertificateParams::new(sans.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap();
+        p.distinguished_name.push(DnType::CommonName, cn);
+        p.use_authority_key_identifier_extension = true;
+        p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+        p.extended_key_usages = vec![if sans.is_empty() {
+            ExtendedKeyUsagePurpose::ClientAuth
+        } else {
+            ExtendedKeyUsagePurpose::ServerAuth
+        }];
+        let key = KeyPair::generate().unwrap();
+        let cert = p.signed_by(&key, &self.ca).unwrap();
+        let tls = host_dir.join("tls");
+        std::fs::write(tls.join(format!("{file}.pem")), cert.pem()).unwrap();
+        std::fs::write(tls.join(format!("{file}-key.pem")), key.serialize_pem()).unwrap();
+    }
+}
+
+/// `configs/secure/<name>` with `/etc/teleop/` replaced by `host_dir` and each `(from, to)` of
+/// `more` applied (each must occur), written into `host_dir`; returns the written file.
+fn substituted(name: &str, host_dir: &Path, more: &[(&str, String)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(secure_dir().join(name)).unwrap();
+    assert!(text.contains(HOST_DIR), "{name} names no {HOST_DIR}");
+    text = text.replace(HOST_DIR, &format!("{}/", host_dir.display()));
+    for (from, to) in more {
+        assert!(text.contains(from), "{name} has no {from}");
+        text = text.replace(from, to);
+    }
+    let out = host_dir.join(name);
+    std::fs::write(&out, text).unwrap();
+    out
+}
+
+/// How clients prove who they are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Auth {
+    /// router-acl.json5: mutual TLS, the certificate's CN is the identity.
+    Mtls,
+    /// router-usrpwd.json5: TLS verifies the router, usrpwd the client.
+    UsrPwd,
+}
+
+/// Identities the router knows (certificates are issued on demand; these are the users of
+/// the usrpwd dictionary).
+const USERS: [&str; 5] = ["cell1-site", "alice", "bob", "observer-1", "observer-2"];
+
+/// A router from configs/secure/ on loopback tls/ and quic/.
+struct Router {
+    pki: Pki,
+    auth: Auth,
+    session: zenoh::Session,
+    tls: String,
+    quic: String,
+}
+
+impl Router {
+    async fn start(auth: Auth, acl: bool) -> Router {
+        let pki = Pki::new("teleop test CA");
+        let dir = pki.host("router");
+        pki.issue(&dir, "router", "router", &["127.0.0.1", "localhost"]);
+        let file = match auth {
+            Auth::Mtls => "router-acl.json5",
+            Auth::UsrPwd => {
+                let dict: String = USERS
+                    .iter()
+                    .map(|u| format!("{u}:{}\n", password(u)))
+                    .collect();
+                std::fs::write(dir.join("zenoh-users.txt"), dict).unwrap();
+                "router-usrpwd.json5"
+            }
+        };
+        let mut c = zenoh::Config::from_file(substituted(file, &dir, &[])).unwrap();
+        let tls = format!("tls/127.0.0.1:{}", free_port());
+        let quic = format!("quic/127.0.0.1:{}", free_udp_port());
+        set(&mut c, "listen/endpoints", serde_json::json!([tls, quic]));
+        if !acl {
+            set(&mut c, "access_control/enabled", serde_json::json!(false));
+        }
+        let session = zenoh::open(c).await.expect("router starts");
+        Router {
+            pki,
+            auth,
+            session,
+            tls,
+            quic,
+        }
+    }
+
+    /// The host directory of client `id` with its client config file (CN or user `id`).
+    fn client_file(&self, id: &str) -> PathBuf {
+        self.client_file_as(id, id, &password(id))
+    }
+
+    /// Same with explicit usrpwd credentials (ignored under mTLS).
+    fn client_file_as(&self, id: &str, user: &str, pw: &str) -> PathBuf {
+        let dir = self.pki.host(id);
+        match self.auth {
+            Auth::Mtls => {
+                let site = id == "cell1-site";
+                self.pki
+                    .issue(&dir, if site { "site" } else { "client" }, id, &[]);
+                let file = if site {
+                    "site-client-tls.json5"
+                } else {
+                    "operator-client-tls.json5"
+                };
+                substituted(file, &dir, &[])
+            }
+            Auth::UsrPwd => substituted(
+                "client-usrpwd.json5",
+                &dir,
+                &[
+                    (r#"user: "alice""#, format!("user: {user:?}")),
+                    (r#"password: "change-me""#, format!("password: {pw:?}")),
+                ],
+            ),
+        }
+    }
+
+    /// A client config through the operator agent's own code path (`teleop_operator::link`).
+    fn client_config(file: PathBuf, endpoint: &str) -> zenoh::Config {
+        teleop_operator::link::zenoh_config(&ZenohSettings {
+            mode: Mode::Client,
+            connect: vec![endpoint.to_owned()],
+            listen: vec![],
+            multicast: false,
+            config_file: Some(file),
+        })
+        .unwrap()
+    }
+
+    async fn client(&self, id: &str, endpoint: &str) -> zenoh::Session {
+        zenoh::open(Self::client_config(self.client_file(id), endpoint))
+            .await
+            .unwrap_or_else(|e| panic!("{id} connects over {endpoint}: {e}"))
+    }
+
+    /// The site as a client of this router (over quic/), with no listener of its own.
+    async fn start_site(&self) -> RunningSite {
+        let mut cfg = SiteConfig::defaults().unwrap();
+        cfg.zenoh.mode = ZenohMode::Client;
+        cfg.zenoh.connect = vec![self.quic.clone()];
+        cfg.zenoh.listen = vec![];
+        cfg.zenoh.multicast = false;
+        cfg.zenoh.config_file = Some(self.client_file("cell1-site"));
+        teleop_robot_site::site::start(&cfg, BTreeMap::new())
+            .await
+            .expect("site starts behind the router")
+    }
+}
+
+/// Collects the site's status and measured pose as an observer sees them.
+struct Watch {
+    status: Arc<Mutex<Option<SiteStatus>>>,
+    ee: Arc<Mutex<Option<EePose>>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Watch {
+    async fn start(s: &zenoh::Session) -> Watch {
+        let status = Arc::new(Mutex::new(None));
+        let ee = Arc::new(Mutex::new(None));
+        let (a, b) = (status.clone(), ee.clone());
+        let sub = s
+            .declare_subscriber("teleop/**")
+            .callback(move |x| {
+                let key = x.key_expr().as_str();
+                if key.ends_with("/site/status") {
+                    *a.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap());
+                } else if key.ends_with("/site/ee_pose") {
+                    *b.lock().unwrap() = Some(decode(&x.payload().to_bytes()).unwrap());
+                }
+            })
+            .await
+            .unwrap();
+        let w = Watch {
+            status,
+            ee,
+            _sub: sub,
+        };
+        w.wait_for(
+            "status and pose at the observer",
+            Duration::from_secs(10),
+            |w| w.status().is_some() && w.ee.lock().unwrap().is_some(),
+        )
+        .await;
+        w
+    }
+
+    fn status(&self) -> Option<SiteStatus> {
+        self.status.lock().unwrap().clone()
+    }
+
+    fn measured(&self) -> [f64; 3] {
+        self.ee.lock().unwrap().as_ref().unwrap().measured.p
+    }
+
+    async fn wait_for(&self, what: &str, timeout: Duration, f: impl Fn(&Watch) -> bool) {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if f(self) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        panic!(
+            "timed out waiting for {what}; last status {:?}",
+            self.status()
+        );
+    }
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Sends `n` engaged commands (epoch 1) 11 ms apart, all with translation `p`.
+async fn drive(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
+    for _ in 0..n {
+        op.send(1, true, Delta { p, r: [0.0; 3] }, None)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(11)).await;
+    }
+}
+
+/// A lease query as `op` with a short timeout; `None` when no reply came.
+async fn try_lease(s: &zenoh::Session, op: &str) -> Option<LeaseReply> {
+    let replies = s
+        .get(format!("teleop/cell1/site/lease?op={op};action=acquire"))
+        .timeout(Duration::from_millis(800))
+        .await
+        .unwrap();
+    let reply = replies.recv_async().await.ok()?;
+    Some(decode(&reply.result().ok()?.payload().to_bytes()).unwrap())
+}
+
+/// Whether `zenoh::open` of `c` fails (the router refused the client).
+async fn refused(c: zenoh::Config) -> bool {
+    match zenoh::open(c).await {
+        Err(_) => true,
+        Ok(s) => {
+            s.close().await.unwrap();
+            false
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mtls_refuses_clients_without_a_ca_signed_certificate() {
+    let r = Router::start(Auth::Mtls, true).await;
+    for ep in [&r.tls, &r.quic] {
+        // Control: a CA-signed client certificate connects.
+        let c = Router::client_config(r.client_file("observer-1"), ep);
+        assert!(
+            !refused(c).await,
+            "a CA-signed client was refused over {ep}"
+        );
+
+        // No client certificate (`enable_mtls: false`: Zenoh then sends none).
+        let mut c = Router::client_config(r.client_file("nobody"), ep);
+        set(
+            &mut c,
+            "transport/link/tls/enable_mtls",
+            serde_json::json!(false),
+        );
+        assert!(
+            refused(c).await,
+            "a client without a certificate got a session over {ep}"
+        );
+    }
+
+    // A certificate with an operator's CN from another CA (trusting our router's CA).
+    let rogue = Pki::new("rogue CA");
+    let dir = rogue.host("rogue");
+    rogue.issue(&dir, "client", "alice", &[]);
+    std::fs::write(dir.join("tls/ca.pem"), r.pki.ca.pem()).unwrap();
+    let file = substituted("operator-client-tls.json5", &dir, &[]);
+    for ep in [&r.tls, &r.quic] {
+        let c = Router::client_config(file.clone(), ep);
+        assert!(
+            refused(c).await,
+            "a foreign-CA certificate got a session over {ep}"
+        );
+    }
+
+    // A client that trusts only another CA refuses our router (it could be an impostor).
+    let file = r.client_file("observer-2");
+    std::fs::write(file.parent().unwrap().join("tls/ca.pem"), rogue.ca.pem()).unwrap();
+    assert!(refused(Router::client_config(file, &r.tls)).await);
+
+    // Plain TCP to the TLS port.
+    let c = teleop_operator::link::zenoh_config(&ZenohSettings {
+        mode: Mode::Client,
+        connect: vec![r.tls.replace("tls/", "tcp/")],
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(refused(c).await, "plain tcp got a session");
+
+    // A router whose certificate is valid, from our CA, but not for the address connected to.
+    let dir = r.pki.host("router-elsewhere");
+    r.pki
+        .issue(&dir, "router", "router", &["router.example.org"]);
+    let mut c = zenoh::Config::from_file(substituted("router-acl.json5", &dir, &[])).unwrap();
+    let other = format!("tls/127.0.0.1:{}", free_port());
+    set(&mut c, "listen/endpoints", serde_json::json!([other]));
+    let elsewhere = zenoh::open(c).await.unwrap();
+    let c = Router::client_config(r.client_file("observer-1"), &other);
+    assert!(
+        refused(c).await,
+        "verify_name_on_connect let a wrong name pass"
+    );
+    elsewhere.close().await.unwrap();
+    r.session.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn usrpwd_refuses_wrong_or_missing_credentials() {
+    let r = Router::start(Auth::UsrPwd, true).await;
+    for ep in [&r.tls, &r.quic] {
+        let c = Router::client_config(r.client_file("alice"), ep);
+        assert!(
+            !refused(c).await,
+            "alice with her password was refused over {ep}"
+        );
+        let c = Router::client_config(r.client_file_as("a1", "alice", "wrong"), ep);
+        assert!(refused(c).await, "a wrong password got a session over {ep}");
+        let c = Router::client_config(r.client_file_as("a2", "mallory", "x"), ep);
+        assert!(refused(c).await, "an unknown user got a session over {ep}");
+        // No credentials at all: TLS (the router's certificate checks out) without usrpwd.
+        let dir = r.pki.host("anonymous");
+        let c = Router::client_config(substituted("operator-client-tls.json5", &dir, &[]), ep);
+        let mut c = c;
+        set(
+            &mut c,
+            "transport/link/tls/enable_mtls",
+            serde_json::json!(false),
+        );
+        assert!(
+            refused(c).await,
+            "a client without credentials got a session over {ep}"
+        );
+    }
+    r.session.close().await.unwrap();
+}
+
+/// Whether a liveliness token under `key` becomes visible from `s` within `within`.
+async fn token_seen(s: &zenoh::Session, key: &str, within: Duration) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        let replies = s
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_millis(200))
+            .await
+            .unwrap();
+        if replies.recv_async().await.is_ok() {
+            return true;
+        }
+    }
+    false
+}
+
+/// One router (with its ACL) and one site; the assertions of the issue's security tests.
+///
+/// Everything that carries a stream runs over quic/: in Zenoh 1.10.2 a tls/ link that reads
+/// and writes at the same time can fail with "handshake not complete" and reconnect
+/// (eclipse-zenoh/zenoh#2557, seen here within seconds), which would make the counts below
+/// depend on luck. tls/ is checked for admission above and for reading here.
+async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
+    let _turn = HEAVY.lock().await;
+    let r = Router::start(auth, true).await;
+    let site = r.start_site().await;
+
+    // An authenticated observer reads the site's feedback through the router (and a second
+    // one over tls/).
+    let observer = r.client("observer-1", &r.quic).await;
+    let w = Watch::start(&observer).await;
+    let start = w.measured();
+    assert_eq!(w.status().unwrap().state, SiteState::Idle);
+    drop(Watch::start(&r.client("observer-2", &r.tls).await).await);
+
+    // The operator alice takes the lease.
+    let alice_s = r.client("alice", &r.quic).await;
+    let mut alice = ScriptedOperator::with_session(alice_s, "cell1", "alice")
+        .await
+        .unwrap();
+    let lr = alice.lease(LeaseAction::Acquire).await.unwrap();
+    assert!(lr.granted, "{lr:?}");
+    let renewer = alice.spawn_renewer();
+    tokio::time::sleep(Duration::from_millis(800)).await; // clock sync with alice
+
+    // (b) The observer forges alice's commands (she holds the lease, so the site alone would
+    // accept them: see the control test), sends commands under its own id, asks for the
+    // lease and declares a liveliness token as an operator.
+    let before = site.status().counters;
+    {
+        let mut forged = ScriptedOperator::with_session(observer.clone(), "cell1", "alice")
+            .await
+            .unwrap();
+        drive(&mut forged, 60, [0.05, 0.0, 0.0]).await;
+        let mut own = ScriptedOperator::with_session(observer.clone(), "cell1", "mallory")
+            .await
+            .unwrap();
+        drive(&mut own, 20, [0.05, 0.0, 0.0]).await;
+        for op in ["mallory", "alice"] {
+            let lr = try_lease(&observer, op).await;
+            assert!(
+                lr.is_none(),
+                "the observer's lease query reached the site: {lr:?}"
+            );
+        }
+        assert!(
+            !token_seen(
+                &alice.session,
+                "teleop/cell1/alive/operator/mallory",
+                Duration::from_millis(600)
+            )
+            .await,
+            "the observer's operator liveliness token got through"
+        );
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = site.status();
+    // None of it reached the site: not even counted as unauthorized or invalid.
+    assert_eq!(s.counters.accepted, before.accepted, "{:?}", s.counters);
+    assert_eq!(
+        s.counters.unauthorized, before.unauthorized,
+        "{:?}",
+        s.counters
+    );
+    assert_eq!(s.counters.invalid, before.invalid, "{:?}", s.counters);
+    assert_eq!(s.state, SiteState::Idle);
+    assert_eq!(s.lease.as_ref().map(|l| l.holder.as_str()), Some("alice"));
+    assert!(
+        dist(w.measured(), start) < 1e-4,
+        "the observer moved the arm"
+    );
+
+    // (c) bob, a genuine operator, cannot take the lease; his commands pass the ACL, reach
+    // the site and are refused there.
+    let bob_s = r.client("bob", &r.quic).await;
+    let mut bob = ScriptedOperator::with_session(bob_s, "cell1", "bob")
+        .await
+        .unwrap();
+    let rb = bob.lease(LeaseAction::Acquire).await.unwrap();
+    assert!(!rb.granted, "{rb:?}");
+    assert_eq!(rb.holder.as_deref(), Some("alice"), "{rb:?}");
+    assert!(
+        rb.reason.as_deref().unwrap_or("").contains("alice"),
+        "{rb:?}"
+    );
+    drive(&mut bob, 20, [0.05, 0.0, 0.0]).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = site.status();
+    assert_eq!(
+        s.counters.unauthorized,
+        before.unauthorized + 20,
+        "{:?}",
+        s.counters
+    );
+    assert_eq!(s.counters.accepted, before.accepted, "{:?}", s.counters);
+    assert!(dist(w.measured(), start) < 1e-4, "bob moved the arm");
+
+    // (e) alice does move the arm: +3 cm in x, ramped, then held until it arrives (≤ 5 s).
+    for k in 0..=90 {
+        drive(&mut alice, 1, [0.03 * k as f64 / 90.0, 0.0, 0.0]).await;
+    }
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(5) && (w.measured()[0] - start[0] - 0.03).abs() > 0.003
+    {
+        drive(&mut alice, 5, [0.03, 0.0, 0.0]).await;
+    }
+    let reached = w.measured();
+    assert!(
+        (reached[0] - start[0] - 0.03).abs() < 0.003,
+        "arm at {reached:?} from {start:?}; {:?}",
+        site.status()
+    );
+    assert!(site.status().counters.accepted > before.accepted + 50);
+
+    // (d) The observer's e-stop stops the site and revokes the lease …
+    let estop = EStop {
+        source: "observer-1".into(),
+        reason: "security test".into(),
+        t_ns: unix_now_ns(),
+    };
+    observer
+        .put("teleop/cell1/estop", encode(&estop).unwrap())
+        .await
+        .unwrap();
+    w.wait_for("e-stop at the observer", Duration::from_secs(3), |w| {
+        w.status()
+            .is_some_and(|s| s.state == SiteState::Estop && s.lease.is_none())
+    })
+    .await;
+    renewer.abort();
+    let lr = alice.lease(LeaseAction::Renew).await.unwrap();
+    assert!(!lr.granted, "lease revoked by the e-stop: {lr:?}");
+    // … and the observer cannot reset it.
+    let reset = observer
+        .get("teleop/cell1/site/reset")
+        .timeout(Duration::from_millis(800))
+        .await
+        .unwrap();
+    assert!(
+        reset.recv_async().await.is_err(),
+        "the observer's reset reached the site"
+    );
+    assert_eq!(site.status().state, SiteState::Estop);
+    assert_eq!(site.sim().unwrap().alarm(), None);
+
+    drop((alice, bob, w));
+    site.shutdown().await.unwrap();
+    r.session.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mtls_acl_lets_only_the_operator_drive_and_anyone_stop() {
+    only_the_operator_drives_and_anyone_stops(Auth::Mtls).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn usrpwd_acl_lets_only_the_operator_drive_and_anyone_stop() {
+    only_the_operator_drives_and_anyone_stops(Auth::UsrPwd).await;
+}
+
+/// Control: the same router without its ACL. Authentication alone does not stop an observer
+/// from forging the lease holder's commands: the site cannot tell them apart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn without_the_acl_an_authenticated_observer_could_drive() {
+    let _turn = HEAVY.lock().await;
+    let r = Router::start(Auth::Mtls, false).await;
+    let site = r.start_site().await;
+    let observer = r.client("observer-1", &r.quic).await;
+    let w = Watch::start(&observer).await;
+    let start = w.measured();
+    let alice_s = r.client("alice", &r.quic).await;
+    let alice = ScriptedOperator::with_session(alice_s, "cell1", "alice")
+        .await
+        .unwrap();
+    assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
+    let renewer = alice.spawn_renewer();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+
+    let before = site.status().counters;
+    let mut forged = ScriptedOperator::with_session(observer.clone(), "cell1", "alice")
+        .await
+        .unwrap();
+    drive(&mut forged, 90, [0.05, 0.0, 0.0]).await;
+    let lr = try_lease(&observer, "mallory").await;
+    assert!(
+        lr.as_ref().is_some_and(|l| !l.granted),
+        "without the ACL the query reaches the site (and is refused there): {lr:?}"
+    );
+    let _own = ScriptedOperator::with_session(observer.clone(), "cell1", "mallory")
+        .await
+        .unwrap();
+    assert!(
+        token_seen(
+            &alice.session,
+            "teleop/cell1/alive/operator/mallory",
+            Duration::from_secs(2)
+        )
+        .await
+    );
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = site.status();
+    let moved = dist(w.measured(), start);
+    assert!(
+        s.counters.accepted >= before.accepted + 80,
+        "{:?}",
+        s.counters
+    );
+    assert!(moved > 0.02, "forged commands moved the arm only {moved} m");
+    eprintln!("without the ACL, forged commands moved the arm {moved:.4} m");
+
+    renewer.abort();
+    drop((alice, forged, w));
+    site.shutdown().await.unwrap();
+    r.session.close().await.unwrap();
+}
