@@ -1,4 +1,4 @@
-//! WAN profile (50 ± 20 ms one way, through a delaying TCP proxy): teleoperation still works,
+//! WAN profile (50 ± 20 ms one way, through the fault proxy's delay): teleoperation still works,
 //! the site measures the latency with its own clock sync, reports `speed_scale` < 1, and the
 //! simulator never alarms.
 
@@ -11,7 +11,7 @@ use teleop_protocol::decode;
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
 use teleop_robot_site::config::SiteConfig;
-use teleop_tests::proxy::DelayProxy;
+use teleop_tests::proxy::FaultProxy;
 use teleop_tests::{ScriptedOperator, client_session_to, free_port, session_to};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -22,13 +22,12 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
     let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
         .await
         .unwrap();
-    let proxy = DelayProxy::start(
-        format!("127.0.0.1:{port}").parse().unwrap(),
-        Duration::from_millis(50),
-        Duration::from_millis(20),
-    )
-    .await
-    .unwrap();
+    let proxy = FaultProxy::start(format!("127.0.0.1:{port}").parse().unwrap())
+        .await
+        .unwrap();
+    proxy
+        .ctl()
+        .set_delay(Duration::from_millis(50), Duration::from_millis(20));
     let obs = session_to(&format!("tcp/127.0.0.1:{port}")).await.unwrap();
     let ee = obs
         .declare_subscriber("teleop/cell1/site/ee_pose")
@@ -39,9 +38,7 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
         .measured
         .p;
 
-    let s = client_session_to(&format!("tcp/{}", proxy.addr))
-        .await
-        .unwrap();
+    let s = client_session_to(&proxy.endpoint()).await.unwrap();
     let mut op = ScriptedOperator::with_session(s, "cell1", "wan")
         .await
         .unwrap();
