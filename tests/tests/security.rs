@@ -213,16 +213,26 @@ impl Router {
         }
     }
 
-    /// A client config through the operator agent's own code path (`teleop_operator::link`).
+    /// A client config as the operator agent builds it: configs/secure/operator.toml's
+    /// `[zenoh]` through `teleop_operator::link`, with `file` as its Zenoh config file and the
+    /// test router's `endpoint`.
     fn client_config(file: PathBuf, endpoint: &str) -> zenoh::Config {
-        teleop_operator::link::zenoh_config(&ZenohSettings {
-            mode: Mode::Client,
-            connect: vec![endpoint.to_owned()],
-            listen: vec![],
-            multicast: false,
-            config_file: Some(file),
-        })
-        .unwrap()
+        let path = secure_dir().join("operator.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let raw = teleop_operator::config::RawConfig::from_toml(&text, &path).unwrap();
+        let mut z = teleop_operator::config::Config::from_raw(raw)
+            .unwrap()
+            .zenoh;
+        assert_eq!(z.mode, Mode::Client);
+        assert!(!z.multicast && z.listen.is_empty());
+        let named = z.config_file.as_ref().and_then(|f| f.file_name()).unwrap();
+        assert!(
+            ["operator-client-tls.json5", "client-usrpwd.json5"].contains(&named.to_str().unwrap()),
+            "operator.toml names {named:?}"
+        );
+        z.connect = vec![endpoint.to_owned()];
+        z.config_file = Some(file);
+        teleop_operator::link::zenoh_config(&z).unwrap()
     }
 
     async fn client(&self, id: &str, endpoint: &str) -> zenoh::Session {
@@ -231,13 +241,22 @@ impl Router {
             .unwrap_or_else(|e| panic!("{id} connects over {endpoint}: {e}"))
     }
 
-    /// The site as a client of this router (over quic/), with no listener of its own.
+    /// The site from configs/secure/cell.toml as a client of this router (over quic/), on
+    /// the embedded simulator instead of the configured controller.
     async fn start_site(&self) -> RunningSite {
-        let mut cfg = SiteConfig::defaults().unwrap();
-        cfg.zenoh.mode = ZenohMode::Client;
+        let mut cfg = SiteConfig::load(&secure_dir().join("cell.toml")).unwrap();
+        assert_eq!(cfg.zenoh.mode, ZenohMode::Client);
+        assert!(
+            cfg.zenoh.listen.is_empty(),
+            "a site listener bypasses the router"
+        );
+        assert!(!cfg.zenoh.multicast);
+        assert_eq!(
+            cfg.zenoh.config_file.as_deref(),
+            Some(Path::new("/etc/teleop/site-client-tls.json5"))
+        );
+        cfg.controller = SiteConfig::defaults().unwrap().controller;
         cfg.zenoh.connect = vec![self.quic.clone()];
-        cfg.zenoh.listen = vec![];
-        cfg.zenoh.multicast = false;
         cfg.zenoh.config_file = Some(self.client_file("cell1-site"));
         teleop_robot_site::site::start(&cfg, BTreeMap::new())
             .await
