@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use teleop_operator::tasks::TaskName;
 use teleop_protocol::decode;
 use teleop_protocol::messages::{SiteState, SiteStatus};
-use teleop_tests::proxy::DelayProxy;
+use teleop_tests::proxy::FaultProxy;
 use teleop_tests::{ChildGuard, free_port, session_to, workspace_binary};
 
 fn rss_kib(pid: u32) -> Option<u64> {
@@ -58,14 +58,13 @@ async fn main() {
     );
     let site_pid = site.0.id();
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let proxy = DelayProxy::start(
-        format!("127.0.0.1:{port}").parse().unwrap(),
-        Duration::from_millis(50),
-        Duration::from_millis(20),
-    )
-    .await
-    .unwrap();
-    let proxy_ep = format!("tcp/{}", proxy.addr);
+    let proxy = FaultProxy::start(format!("127.0.0.1:{port}").parse().unwrap())
+        .await
+        .unwrap();
+    proxy
+        .ctl()
+        .set_delay(Duration::from_millis(50), Duration::from_millis(20));
+    let proxy_ep = proxy.endpoint();
     let obs = session_to(&ep).await.unwrap();
     println!(
         "soak: {minutes} min; site pid {site_pid}; operator via {} (50 ± 20 ms); machine: {} cores; {}",
