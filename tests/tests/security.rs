@@ -460,6 +460,24 @@ async fn usrpwd_refuses_wrong_or_missing_credentials() {
     r.session.close().await.unwrap();
 }
 
+/// How many replies the site gets to a clock query of `op` (each operator session that serves
+/// `teleop/cell1/operator/{op}/clock`).
+async fn clock_replies(site: &RunningSite, op: &str) -> usize {
+    let replies = site
+        .session()
+        .get(format!("teleop/cell1/operator/{op}/clock"))
+        // Count every reply (the default consolidation keeps one per key).
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_millis(500))
+        .await
+        .unwrap();
+    let mut n = 0;
+    while replies.recv_async().await.is_ok() {
+        n += 1;
+    }
+    n
+}
+
 /// Whether a liveliness token under `key` becomes visible from `s` within `within`.
 async fn token_seen(s: &zenoh::Session, key: &str, within: Duration) -> bool {
     let t0 = Instant::now();
@@ -519,6 +537,12 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
             .await
             .unwrap();
         drive(&mut own, 20, [0.05, 0.0, 0.0]).await;
+        // Its clock queryable under alice's key would race alice's answers to the site.
+        assert_eq!(
+            clock_replies(&site, "alice").await,
+            1,
+            "a forged clock answered"
+        );
         for op in ["mallory", "alice"] {
             let lr = try_lease(&observer, op).await;
             assert!(
@@ -569,12 +593,10 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     drive(&mut bob, 20, [0.05, 0.0, 0.0]).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let s = site.status();
-    assert_eq!(
-        s.counters.unauthorized,
-        before.unauthorized + 20,
-        "{:?}",
-        s.counters
-    );
+    // Commands go with congestion control Drop (DESIGN §4): on a loaded machine the router
+    // may drop one, so not all 20 need arrive; every one that does is refused.
+    let refused = s.counters.unauthorized - before.unauthorized;
+    assert!((15..=20).contains(&refused), "{:?}", s.counters);
     assert_eq!(s.counters.accepted, before.accepted, "{:?}", s.counters);
     assert!(dist(w.measured(), start) < 1e-4, "bob moved the arm");
 
@@ -664,6 +686,11 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
         .await
         .unwrap();
     drive(&mut forged, 90, [0.05, 0.0, 0.0]).await;
+    assert_eq!(
+        clock_replies(&site, "alice").await,
+        2,
+        "alice's and the forged clock"
+    );
     let lr = try_lease(&observer, "mallory").await;
     assert!(
         lr.as_ref().is_some_and(|l| !l.granted),
