@@ -7,9 +7,12 @@
 //! Checked, for mutual TLS and for TLS + user/password alike: a client without a CA-signed
 //! certificate, or with wrong or missing credentials, never gets a session; an authenticated
 //! observer reads everything and may press the e-stop, but its commands (even forged under the
-//! lease holder's id), lease queries and liveliness tokens never reach the site; a second
-//! operator cannot take the lease; the operator does move the arm. A control run without the
-//! ACL shows that the same forgery drives the arm, so the ACL is what stops it.
+//! lease holder's id), lease queries, clock answers and liveliness tokens never reach the
+//! site; a second operator's `acquire` is refused naming the holder; the operator does move
+//! the arm. A control run without the ACL shows that the same forgery drives the arm, so the
+//! ACL is what stops it. Not covered because it is an open gap (docs/SECURITY.md): another
+//! operator identity can `release` the holder's lease, since the ACL cannot see the selector's
+//! `op=` parameter.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
