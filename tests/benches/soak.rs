@@ -42,8 +42,8 @@ async fn main() {
         .skip(1)
         .find_map(|a| a.parse().ok())
         .unwrap_or(30.0);
-    let site_bin = workspace_binary("teleop-robot-site", "teleop-robot-site").unwrap();
-    let op_bin = workspace_binary("teleop-operator", "teleop-operator").unwrap();
+    let site_bin = workspace_binary("teleop-robot-site").unwrap();
+    let op_bin = workspace_binary("teleop-operator").unwrap();
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let site = ChildGuard(

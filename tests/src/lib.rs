@@ -237,83 +237,49 @@ pub async fn measured_position(s: &zenoh::Session, cell: &str) -> anyhow::Result
     Ok(decode::<EePose>(&x.payload().to_bytes())?.measured.p)
 }
 
-/// Newest modification time of the files under `dir` (recursively).
-fn newest_mtime(dir: &std::path::Path) -> std::time::SystemTime {
-    let mut newest = std::time::SystemTime::UNIX_EPOCH;
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return newest;
-    };
-    for e in entries.flatten() {
-        let path = e.path();
-        let t = if path.is_dir() {
-            newest_mtime(&path)
-        } else {
-            e.metadata()
-                .and_then(|m| m.modified())
-                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
-        };
-        newest = newest.max(t);
-    }
-    newest
-}
-
-/// The path of workspace binary `bin` (package `package`) for the profile these tests were built
-/// with, built first if it is missing or older than any source it is made from.
+/// The path of workspace binary `bin` for the profile these tests were built with
+/// (`<target>/<profile>/`, next to the `deps/` directory the test runs from).
 ///
-/// `cargo test --workspace` builds it (robot-site and operator have integration tests, which makes
-/// cargo build their binaries), so there it is used as is; after `cargo test -p teleop-tests` it
-/// may be stale and is rebuilt here (cargo has released its build lock while tests run).
-pub fn workspace_binary(package: &str, bin: &str) -> anyhow::Result<std::path::PathBuf> {
-    // Tests run from <target>/<profile>/deps/; binaries land in <target>/<profile>/.
+/// It never builds: `cargo test --workspace` builds both agent binaries (robot-site and operator
+/// have integration tests, which makes cargo build their binaries), and a nested
+/// `cargo build -p …` resolves features differently, rebuilding Zenoh into the same target
+/// directory under a running test suite. A binary older than the workspace's libraries is used
+/// with a warning; a missing one is an error that says what to run.
+pub fn workspace_binary(bin: &str) -> anyhow::Result<std::path::PathBuf> {
     let exe = std::env::current_exe()?;
-    let profile_dir = exe
+    let dir = exe
         .parent()
         .and_then(|d| d.parent())
-        .ok_or_else(|| anyhow::anyhow!("unexpected test location {}", exe.display()))?
-        .to_owned();
-    let target_dir = profile_dir
-        .parent()
-        .ok_or_else(|| anyhow::anyhow!("no target dir above {}", profile_dir.display()))?;
-    let path = profile_dir.join(bin);
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let built = std::fs::metadata(&path).and_then(|m| m.modified()).ok();
-    let sources = ["protocol", "robot-site", "operator"]
-        .iter()
-        .map(|c| newest_mtime(&root.join(c)))
-        .chain(["Cargo.toml", "Cargo.lock"].iter().map(|f| {
-            std::fs::metadata(root.join(f))
-                .and_then(|m| m.modified())
-                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
-        }))
-        .max()
-        .unwrap_or(std::time::SystemTime::UNIX_EPOCH);
-    if built.is_some_and(|b| b >= sources) {
-        return Ok(path);
+        .ok_or_else(|| anyhow::anyhow!("unexpected test location {}", exe.display()))?;
+    let path = dir.join(bin);
+    anyhow::ensure!(
+        path.is_file(),
+        "{} is missing: run `cargo test --workspace` (or `cargo build --workspace --bins`) first",
+        path.display()
+    );
+    let mtime = |p: &std::path::Path| p.metadata().and_then(|m| m.modified()).ok();
+    let built = mtime(&path).unwrap_or(std::time::SystemTime::UNIX_EPOCH);
+    let newest_lib = std::fs::read_dir(dir.join("deps"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let n = p.file_name().unwrap_or_default().to_string_lossy();
+            n.ends_with(".rlib")
+                && ["teleop_robot_site", "teleop_operator", "teleop_protocol"]
+                    .iter()
+                    .any(|l| n.starts_with(&format!("lib{l}-")))
+        })
+        .filter_map(|p| mtime(&p))
+        .max();
+    if newest_lib.is_some_and(|l| l > built) {
+        eprintln!(
+            "warning: {} is older than the workspace libraries; run `cargo test --workspace` \
+             to test the current code",
+            path.display()
+        );
     }
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_owned());
-    let mut build = std::process::Command::new(cargo);
-    build
-        .args([
-            "build",
-            "--quiet",
-            "-p",
-            package,
-            "--bin",
-            bin,
-            "--target-dir",
-        ])
-        .arg(target_dir)
-        .current_dir(env!("CARGO_MANIFEST_DIR"));
-    match profile_dir.file_name().and_then(|n| n.to_str()) {
-        Some("debug") => {}
-        Some(other) => {
-            build.args(["--profile", other]);
-        }
-        None => anyhow::bail!("unexpected profile dir {}", profile_dir.display()),
-    }
-    let status = build.status()?;
-    anyhow::ensure!(status.success(), "building {bin} failed");
-    anyhow::ensure!(path.exists(), "{} missing after the build", path.display());
     Ok(path)
 }
 

@@ -9,125 +9,26 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::Delta;
 use teleop_protocol::time::unix_now_ns;
-use teleop_tests::{ScriptedOperator, free_port, run_python};
+use teleop_tests::{ChildGuard, ScriptedOperator, free_port, run_python};
 
 /// Largest acceptable loss of recorded time at a SIGKILL (issue 7).
 const MAX_LOSS_MS: f64 = 1000.0;
 
-/// Newest modification time of the files under `dir` (recursively).
-fn newest_mtime(dir: &Path) -> std::time::SystemTime {
-    let mut newest = std::time::SystemTime::UNIX_EPOCH;
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return newest;
-    };
-    for e in entries.flatten() {
-        let path = e.path();
-        let t = if path.is_dir() {
-            newest_mtime(&path)
-        } else {
-            e.metadata()
-                .and_then(|m| m.modified())
-                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
-        };
-        newest = newest.max(t);
-    }
-    newest
-}
-
-/// The site binary of the profile this test was built with, built first if it is missing or
-/// older than any source it is made from.
-///
-/// `cargo test --workspace` has just built it (robot-site's integration tests need it), so there
-/// it is used as is; with `cargo test -p teleop-tests` it may be stale and is rebuilt here (cargo
-/// releases its build lock before running tests). Rebuilding unconditionally would cost a full
-/// robot-site compile per run: a bare `cargo build -p teleop-robot-site` unifies features
-/// differently from the test build.
-fn site_binary() -> PathBuf {
-    // This test runs from <target>/<profile>/deps/; the binary lands in <target>/<profile>/.
-    let exe = std::env::current_exe().unwrap();
-    let profile_dir = exe.parent().unwrap().parent().unwrap().to_owned();
-    let target_dir = profile_dir.parent().unwrap();
-    let bin = profile_dir.join("teleop-robot-site");
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let built = std::fs::metadata(&bin).and_then(|m| m.modified()).ok();
-    // What the binary is made of (not tests or benches, which cargo would not relink it for).
-    let sources = [
-        "protocol/src",
-        "robot-site/src",
-        "robot-site/assets",
-        "operator/src",
-    ]
-    .iter()
-    .map(|d| newest_mtime(&root.join(d)))
-    .chain(
-        [
-            "Cargo.toml",
-            "Cargo.lock",
-            "protocol/Cargo.toml",
-            "robot-site/Cargo.toml",
-            "operator/Cargo.toml",
-        ]
-        .iter()
-        .map(|f| {
-            std::fs::metadata(root.join(f))
-                .and_then(|m| m.modified())
-                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
-        }),
-    )
-    .max()
-    .unwrap();
-    if built.is_some_and(|b| b >= sources) {
-        return bin;
-    }
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| env!("CARGO").to_owned());
-    let mut build = Command::new(cargo);
-    build
-        .args(["build", "--quiet", "-p", "teleop-robot-site", "--bin"])
-        .arg("teleop-robot-site")
-        .arg("--target-dir")
-        .arg(target_dir)
-        .current_dir(env!("CARGO_MANIFEST_DIR"));
-    match profile_dir.file_name().and_then(|n| n.to_str()) {
-        Some("debug") => {}
-        // Every other profile builds into a directory of its own name.
-        Some(other) => {
-            build.args(["--profile", other]);
-        }
-        None => panic!("unexpected test location {}", exe.display()),
-    }
-    let status = build.status().unwrap();
-    assert!(status.success(), "building teleop-robot-site failed");
-    assert!(bin.exists(), "{} missing", bin.display());
-    bin
-}
-
-/// A site process, killed (SIGKILL) if the test ends while it still runs.
-struct Site(Child);
-
-impl Drop for Site {
-    fn drop(&mut self) {
-        if matches!(self.0.try_wait(), Ok(None)) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
 /// Starts the site on the embedded simulator, recording to `record`; returns it with its
 /// endpoint once the endpoint accepts connections. A site that exits before listening (its
 /// free port was taken in the meantime) is started again on another port, twice at most.
-fn spawn_site(bin: &Path, record: &Path, cell: &str, log: &Path) -> (Site, String) {
+fn spawn_site(bin: &Path, record: &Path, cell: &str, log: &Path) -> (ChildGuard, String) {
     for _attempt in 0..3 {
         let port = free_port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
-        let mut site = Site(
+        let mut site = ChildGuard(
             Command::new(bin)
                 .args(["run", "--sim", "--cell", cell, "--listen", &endpoint])
                 .arg("--record")
@@ -192,7 +93,7 @@ fn check(file: &Path, extra: &[&str]) -> serde_json::Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_loses_at_most_a_second_and_sigterm_closes_the_file() {
     let t0 = Instant::now();
-    let bin = site_binary();
+    let bin = teleop_tests::workspace_binary("teleop-robot-site").unwrap();
     eprintln!(
         "site binary ready after {:.1} s",
         t0.elapsed().as_secs_f64()

@@ -50,7 +50,7 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn killing_the_controller_faults_the_site_and_a_restart_plus_reset_resumes() {
-    let bin = workspace_binary("teleop-robot-site", "teleop-robot-site").unwrap();
+    let bin = workspace_binary("teleop-robot-site").unwrap();
     let mxt: SocketAddr = format!("127.0.0.1:{}", free_udp_port()).parse().unwrap();
     let r3: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
     let mut sim = spawn_sim(&bin, mxt, r3);

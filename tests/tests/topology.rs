@@ -26,7 +26,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
 use teleop_protocol::decode;
 use teleop_protocol::messages::{EePose, SiteState, SiteStatus};
@@ -40,49 +40,12 @@ fn configs(name: &str) -> String {
     format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
-/// A binary of another workspace package, from this test's target directory.
-fn workspace_bin(name: &str, libs: &[&str]) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    // target/<profile>/deps/topology-HASH → target/<profile>
-    let dir = exe.parent().and_then(Path::parent).unwrap();
-    let bin = dir.join(name);
-    assert!(
-        bin.is_file(),
-        "{} is missing: run `cargo test --workspace` (or `cargo build --bins`) first",
-        bin.display()
-    );
-    let mtime = |p: &Path| p.metadata().and_then(|m| m.modified()).ok();
-    let built = mtime(&bin).unwrap_or(SystemTime::UNIX_EPOCH);
-    let newest_lib = std::fs::read_dir(dir.join("deps"))
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            let n = p.file_name().unwrap_or_default().to_string_lossy();
-            n.ends_with(".rlib") && libs.iter().any(|l| n.starts_with(&format!("lib{l}-")))
-        })
-        .filter_map(|p| mtime(&p))
-        .max();
-    if newest_lib.is_some_and(|l| l > built) {
-        eprintln!(
-            "warning: {} is older than its libraries; run `cargo build --bins` to test the \
-             current code",
-            bin.display()
-        );
-    }
-    bin
-}
-
 fn site_bin() -> PathBuf {
-    workspace_bin(
-        "teleop-robot-site",
-        &["teleop_robot_site", "teleop_operator", "teleop_protocol"],
-    )
+    teleop_tests::workspace_binary("teleop-robot-site").unwrap()
 }
 
 fn operator_bin() -> PathBuf {
-    workspace_bin("teleop-operator", &["teleop_operator", "teleop_protocol"])
+    teleop_tests::workspace_binary("teleop-operator").unwrap()
 }
 
 /// A child process that is always ended: SIGTERM when dropped, SIGKILL if it lingers.
