@@ -138,6 +138,20 @@ impl Filter {
     }
 }
 
+/// The driving operator as it was when the site forgot it.
+#[derive(Debug, Clone, Copy)]
+struct Forgotten {
+    op: OpKey,
+    last_seq: u64,
+}
+
+impl Forgotten {
+    /// A session that counts `seq` from the start again is a new session, not the old one.
+    fn restarted(&self, seq: u64) -> bool {
+        seq <= self.last_seq
+    }
+}
+
 /// The pipeline. See the module documentation.
 #[derive(Debug, Clone)]
 pub struct Pipeline {
@@ -156,6 +170,9 @@ pub struct Pipeline {
     anchor: Option<Isometry3<f64>>,
     target: Option<Isometry3<f64>>,
     active_op: Option<OpKey>,
+    /// Set when the site forgot the driving operator (liveliness lost, lease granted anew): the
+    /// last `seq` it accepted from it. See [`Pipeline::forget_operator`].
+    forgotten: Option<Forgotten>,
     epoch: u64,
     epoch_ended: bool,
     last_accept_ns: u64,
@@ -191,6 +208,7 @@ impl Pipeline {
             anchor: None,
             target: None,
             active_op: None,
+            forgotten: None,
             epoch: 0,
             epoch_ended: true,
             last_accept_ns: 0,
@@ -230,6 +248,16 @@ impl Pipeline {
         let r = self.gate(cmd, age_ns);
         match &r {
             Ok(_) => {
+                if let Some(f) = self.forgotten
+                    && f.op.matches(&cmd.op)
+                {
+                    // The first command since the site forgot the driving operator decides:
+                    // a restarted session starts afresh; the same session keeps its epoch.
+                    if f.restarted(cmd.seq) {
+                        self.active_op = None;
+                    }
+                    self.forgotten = None;
+                }
                 self.counters.accepted += 1;
                 self.intake.record(&cmd.op, cmd.seq, now_ns);
                 self.last_accept_ns = now_ns;
@@ -266,7 +294,10 @@ impl Pipeline {
         self.intake.check_seq(&cmd.op, cmd.seq)?;
         self.intake.check_age(age_ns)?;
         let key = OpKey::new(&cmd.op);
-        let same_op = self.active_op == Some(key);
+        let restarted = self
+            .forgotten
+            .is_some_and(|f| f.op == key && f.restarted(cmd.seq));
+        let same_op = self.active_op == Some(key) && !restarted;
         if !same_op {
             if self.active_op.is_some()
                 && matches!(self.state, SiteState::Engaged | SiteState::Holding)
@@ -293,14 +324,24 @@ impl Pipeline {
         })
     }
 
-    /// Forgets an operator's sequence counter and, if it was the driving operator, its epoch
-    /// (its session ended or restarted: liveliness lost, lease freshly acquired). A restarted
-    /// operator counts `seq` and `epoch` from 1 again; its next clutch-in is a new epoch.
+    /// Forgets an operator's sequence counter (its session ended or restarted: liveliness lost,
+    /// lease freshly acquired). A restarted operator counts `seq` and `epoch` from 1 again, so
+    /// its next clutch-in is a new epoch whatever its number.
+    ///
+    /// The driving operator's epoch is *not* forgotten with it: the same session, back after a
+    /// lease lapse, continues its `seq` and still holds the clutch of the epoch the site ended
+    /// with a hold. Treating that as a new epoch would anchor at the measured pose and apply the
+    /// whole old delta: motion without a clutch-in. So the first command after the forget
+    /// decides: `seq` above the last one accepted → the same session, bound by its old epoch
+    /// (resuming needs a clutch-out and a new epoch); `seq` at or below it → a restarted session.
     pub fn forget_operator(&mut self, op: &str) {
-        self.intake.forget(op);
-        if self.active_op == Some(OpKey::new(op)) {
-            self.active_op = None;
+        let key = OpKey::new(op);
+        if let Some(last_seq) = self.intake.last_seq(op)
+            && self.active_op == Some(key)
+        {
+            self.forgotten = Some(Forgotten { op: key, last_seq });
         }
+        self.intake.forget(op);
     }
 
     /// External hold (liveliness lost, latency too high, lease lost, …). Only acts while

@@ -102,7 +102,7 @@ impl OpKey {
         }
     }
 
-    fn matches(&self, id: &str) -> bool {
+    pub(crate) fn matches(&self, id: &str) -> bool {
         let b = id.as_bytes();
         b.len().min(MAX_ID_LEN) == usize::from(self.len)
             && self.bytes[..usize::from(self.len)] == b[..usize::from(self.len)]
@@ -201,6 +201,13 @@ impl Intake {
             }
         };
         self.slots[idx] = Some(slot);
+    }
+
+    /// The last sequence number accepted from `op`, if it is remembered.
+    pub fn last_seq(&self, op: &str) -> Option<u64> {
+        self.find(op)
+            .and_then(|i| self.slots[i].as_ref())
+            .map(|s| s.last_seq)
     }
 
     /// Forgets an operator (new session: its `seq` may restart). Called by the site when the

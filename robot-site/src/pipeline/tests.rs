@@ -251,6 +251,92 @@ fn new_epoch_after_stop_continues_from_the_last_command() {
     }
 }
 
+/// Runs `p` until it reports `stopped`; returns the time after the last step.
+fn run_until_stopped(p: &mut Pipeline, meas: &mut Joints, mut t: u64) -> u64 {
+    while p.state() != SiteState::Stopped {
+        let out = p.step(t, meas, &NO_WRENCH, 1.0);
+        lag(meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    t
+}
+
+#[test]
+fn the_same_session_after_a_forget_is_bound_by_its_ended_epoch() {
+    // The partition case: the lease lapses mid-motion (hold), the site forgets the operator
+    // (liveliness lost, then the lease granted anew), and the same session comes back still
+    // holding the clutch of epoch 1 with its whole 0.3 m delta.
+    let (mut p, mut meas, _, _, t) = drive_then_cut(FilterKind::Smooth);
+    let mut t = run_until_stopped(&mut p, &mut meas, t);
+    let seq = 1000; // the same session: above every seq drive_then_cut sent
+    p.forget_operator("alice");
+    p.forget_operator("alice"); // liveliness loss and lease re-grant both forget
+    let held = *p.q_sent();
+    for k in 1..=50 {
+        assert_eq!(
+            p.offer(&cmd(seq + k, 1, true, [0.3, 0.0, 0.0]), 0, t),
+            Err(Reject::EpochEnded { epoch: 1 })
+        );
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Stopped);
+        assert_eq!(out.q_cmd, held, "moved without a clutch-in");
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    // Clutch-out, then a new epoch: engages at the measured pose.
+    p.offer(&cmd(seq + 51, 1, false, [0.3, 0.0, 0.0]), 0, t).unwrap();
+    p.offer(&cmd(seq + 52, 2, true, [0.0; 3]), 0, t).unwrap();
+    let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+    assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
+    let anchor = *p.anchor().unwrap();
+    assert!((pos(&anchor) - pos(&chain().fk_tool(&meas))).norm() < 1e-12);
+}
+
+#[test]
+fn the_same_session_forgotten_while_engaged_keeps_its_anchor() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut t = 0;
+    for seq in 1..=20 {
+        p.offer(&cmd(seq, 1, true, [0.001 * seq as f64, 0.0, 0.0]), 0, t)
+            .unwrap();
+        p.step(t, &HOME, &NO_WRENCH, 1.0);
+        t += DT_NS;
+    }
+    let anchor = *p.anchor().unwrap();
+    p.forget_operator("alice");
+    p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), 0, t).unwrap();
+    let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(out.state, SiteState::Engaged);
+    assert!(out.event.is_none(), "no re-anchoring for the same epoch");
+    assert_eq!(*p.anchor().unwrap(), anchor);
+    // And the counter is live again: a replay is a duplicate.
+    assert!(matches!(
+        p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), 0, t),
+        Err(Reject::Duplicate { .. })
+    ));
+}
+
+#[test]
+fn a_restarted_session_begins_a_new_epoch_from_one() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let mut t = 0;
+    for seq in 1..=30 {
+        let engaged = seq <= 20;
+        p.offer(&cmd(seq, 3, engaged, [0.0; 3]), 0, t).unwrap();
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    let t = run_until_stopped(&mut p, &mut meas, t);
+    p.forget_operator("alice");
+    // seq and epoch count from 1 again.
+    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, t).unwrap();
+    let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+    assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
+    assert_eq!(out.state, SiteState::Engaged);
+}
+
 #[test]
 fn clutch_out_force_and_external_holds() {
     // Clutch-out.
