@@ -1016,6 +1016,87 @@ async fn reset_holds_and_zenoh_reconnects() {
     assert!(moved_new_mm >= 20.0, "new epoch moved {moved_new_mm:.1} mm");
 }
 
+/// The same reset, but the hand keeps the clutch of epoch 1 in throughout: the site forgets the
+/// operator (liveliness lost), the keeper acquires the lease again and the old epoch's commands,
+/// far from where the arm stopped, flow again. The site must refuse them — the same session
+/// still holds an epoch the site ended — until a clutch-out and a new epoch. (Before the fix the
+/// site took the re-granted session for a new one and drove ~100 mm without a clutch-in.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn old_epoch_must_not_move_after_the_lease_is_granted_again() {
+    let _serial = SERIAL.lock().await;
+    let rig = Rig::start("regrant").await;
+    rig.set(Hand::moving(1, [0.0, -0.2, 0.0], 0.15));
+    rig.until(Duration::from_secs(2), "engaged", |s| {
+        s.state == SiteState::Engaged
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(250)).await;
+    rig.proxy.ctl().reset();
+    rig.until(Duration::from_secs(3), "stopped after the reset", |s| {
+        s.state == SiteState::Stopped
+    })
+    .await;
+    rig.until(Duration::from_secs(3), "lease released", |s| {
+        s.lease.is_none()
+    })
+    .await;
+    rig.until(
+        Duration::from_secs(15),
+        "lease held again after the reconnect",
+        |s| s.lease.is_some(),
+    )
+    .await;
+    let (p_regrant, t_regrant) = (rig.tool_m(), unix_now_ns());
+    let accepted_at_regrant = rig.status().counters.accepted;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let st = rig.status();
+    let moved_mm = dist(&rig.tool_m(), &p_regrant) * 1e3;
+    let sent = rig.sent_between(t_regrant, unix_now_ns()).len();
+    assert_eq!(st.state, SiteState::Stopped, "{st:?}");
+    assert!(
+        moved_mm < 0.5,
+        "the old epoch moved the arm {moved_mm:.1} mm after the lease was granted again"
+    );
+    assert!(sent >= 50, "only {sent} old-epoch commands sent after the re-grant");
+    assert_eq!(
+        st.counters.accepted, accepted_at_regrant,
+        "an old-epoch command was accepted after the re-grant"
+    );
+
+    // Clutch-out, then a new epoch drives from where the arm stands.
+    rig.clutch_out();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let p0 = rig.tool_m();
+    rig.set(Hand::moving(2, [0.0, 0.1, 0.0], 0.03));
+    rig.until(Duration::from_secs(3), "the new epoch engages", |s| {
+        s.state == SiteState::Engaged
+    })
+    .await;
+    let t1 = Instant::now();
+    while dist(&rig.tool_m(), &p0) < 0.02 && t1.elapsed() < Duration::from_secs(4) {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let moved_new_mm = dist(&rig.tool_m(), &p0) * 1e3;
+    rig.clutch_out();
+    rig.until(Duration::from_secs(3), "stopped", |s| {
+        s.state == SiteState::Stopped
+    })
+    .await;
+    let rec = rig.finish().await;
+    rec.assert_safe();
+    let refused = rec
+        .rejects
+        .iter()
+        .filter(|r| r.0 >= t_regrant && r.2 == "epoch_ended")
+        .count();
+    eprintln!(
+        "re-grant: {sent} old-epoch commands sent in 1.5 s, {refused} refused as epoch_ended, \
+         arm moved {moved_mm:.2} mm; the new epoch moved {moved_new_mm:.1} mm"
+    );
+    assert!(refused >= 50, "{refused} old-epoch commands refused");
+    assert!(moved_new_mm >= 20.0, "new epoch moved {moved_new_mm:.1} mm");
+}
+
 fn tool_of(chain: &Chain, q: &[f64; 6]) -> [f64; 3] {
     let t = chain.fk_tool(q).translation.vector;
     [t.x, t.y, t.z]
