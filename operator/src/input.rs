@@ -7,7 +7,8 @@
 //! scaled. A clutch-in starts a new `epoch`; so does a re-centre (the site re-anchors on the
 //! measured pose, so the robot does not move) and the return of a pose stream that went stale.
 //! Clutch-out, or a stale stream, yields `release_repeats` commands with `engaged=false` and
-//! then nothing.
+//! then nothing. [`InputMapper::interrupt`] (the lease was lost: the site has ended the epoch) is
+//! a clutch-out that holds until the clutch is released: only a fresh clutch-in engages again.
 //!
 //! Two input modes (DESIGN §7): `target_pose` (the paper's virtual end-effector copy,
 //! published in the base frame, plus engage / gripper topics) and `controller` (the raw
@@ -198,6 +199,8 @@ pub struct InputMapper {
     seq: u64,
     epoch: u64,
     clutch_requested: bool,
+    /// Clutched out by [`InputMapper::interrupt`]; cleared once the clutch is released.
+    latched_out: bool,
     /// Pose at clutch-in of the current epoch, while engaged commands flow.
     at_clutch: Option<Isometry3<f64>>,
     recentre_pending: bool,
@@ -206,6 +209,7 @@ pub struct InputMapper {
     last_delta: Delta,
     release_left: u32,
     prev_buttons: Vec<bool>,
+    bad_poses: u64,
 }
 
 impl InputMapper {
@@ -217,6 +221,7 @@ impl InputMapper {
             seq: 0,
             epoch: 0,
             clutch_requested: false,
+            latched_out: false,
             at_clutch: None,
             recentre_pending: false,
             pose: None,
@@ -224,6 +229,7 @@ impl InputMapper {
             last_delta: Delta::default(),
             release_left: 0,
             prev_buttons: Vec::new(),
+            bad_poses: 0,
         }
     }
 
@@ -250,6 +256,16 @@ impl InputMapper {
     /// Clutch in or out.
     pub fn set_clutch(&mut self, on: bool) {
         self.clutch_requested = on;
+        self.latched_out &= on;
+    }
+
+    /// Ends the current epoch from outside (the lease was lost, so the site has held): clutch
+    /// out now, and stay out while the clutch stays requested. A toggle clutch is toggled off.
+    pub fn interrupt(&mut self) {
+        self.latched_out = self.clutch_requested && !self.cfg.buttons.clutch_toggle;
+        if self.cfg.buttons.clutch_toggle {
+            self.clutch_requested = false;
+        }
     }
 
     /// Gripper 0 open … 1 closed (clamped; non-finite ignored).
@@ -279,6 +295,7 @@ impl InputMapper {
         } else {
             self.clutch_requested = is(b.clutch);
         }
+        self.latched_out &= self.clutch_requested;
         if is(b.recentre) && !was(b.recentre) {
             self.recentre();
         }
@@ -312,14 +329,23 @@ impl InputMapper {
             .pose
             .filter(|(_, t)| now.mono_ns.saturating_sub(*t) <= self.cfg.stale_ns)
             .map(|(p, _)| p);
-        if let (true, Some(pose)) = (self.clutch_requested, fresh) {
+        self.latched_out &= self.clutch_requested;
+        if let (true, Some(pose)) = (self.clutch_requested && !self.latched_out, fresh) {
             if self.at_clutch.is_none() || self.recentre_pending {
                 self.epoch += 1;
                 self.at_clutch = Some(pose);
                 self.recentre_pending = false;
             }
             let at = self.at_clutch.unwrap_or(pose);
-            let delta = self.scaled(&pose_error(&pose, &at));
+            // A pose so far out that the delta is not a number is lost tracking for this tick:
+            // keep the last valid delta (the arm stays; zero would send it back to the anchor).
+            let delta = match self.scaled(&pose_error(&pose, &at)) {
+                Some(d) => d,
+                None => {
+                    self.bad_poses += 1;
+                    self.last_delta
+                }
+            };
             self.last_delta = delta;
             self.release_left = self.cfg.release_repeats;
             return Some(self.command(now, true, delta));
@@ -339,21 +365,32 @@ impl InputMapper {
         self.clutch_requested = false;
     }
 
-    fn scaled(&self, d: &Delta) -> Delta {
+    /// The delta in the base frame, scaled and capped; `None` if it is not finite (then
+    /// neither the delta nor its norm can be trusted: capping an infinite norm gives zero).
+    fn scaled(&self, d: &Delta) -> Option<Delta> {
         let m = self.cfg.frame.map(d);
         let mut p = Vector3::from(m.p) * self.cfg.scale;
         let mut r = Vector3::from(m.r) * self.cfg.rotation_scale;
+        let (np, nr) = (p.norm(), r.norm());
+        if !(np.is_finite() && nr.is_finite()) {
+            return None;
+        }
         // Keep the command valid (DESIGN §5): the site refuses larger deltas outright.
-        if p.norm() > MAX_DELTA_P_M {
-            p *= MAX_DELTA_P_M / p.norm();
+        if np > MAX_DELTA_P_M {
+            p *= MAX_DELTA_P_M / np;
         }
-        if r.norm() > MAX_DELTA_R_RAD {
-            r *= MAX_DELTA_R_RAD / r.norm();
+        if nr > MAX_DELTA_R_RAD {
+            r *= MAX_DELTA_R_RAD / nr;
         }
-        Delta {
+        Some(Delta {
             p: p.into(),
             r: r.into(),
-        }
+        })
+    }
+
+    /// Engaged ticks whose pose gave no finite delta (each kept the last valid delta).
+    pub fn bad_poses(&self) -> u64 {
+        self.bad_poses
     }
 
     fn command(&mut self, now: Now, engaged: bool, delta: Delta) -> DeltaCommand {
@@ -431,6 +468,95 @@ mod tests {
             "delta restarts at the new clutch-in"
         );
         assert_eq!(c.seq, 8, "seq is strictly increasing across epochs");
+    }
+
+    #[test]
+    fn interrupt_clutches_out_until_the_clutch_is_released() {
+        let mut m = InputMapper::new("alice", InputSettings::default());
+        m.set_pose(pose([0.1, 0.2, 0.3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        assert!(m.tick(at(1)).unwrap().engaged);
+        m.set_pose(pose([0.2, 0.2, 0.3], [0.0; 3]), 5);
+        m.interrupt();
+        for i in 0..5 {
+            let c = m.tick(at(10 + i)).unwrap();
+            assert!(!c.engaged, "tick {i} after the interrupt is engaged");
+            assert_eq!(c.epoch, 1);
+        }
+        // The clutch is still held (and re-asserted): nothing engages.
+        m.set_clutch(true);
+        m.set_pose(pose([0.3, 0.2, 0.3], [0.0; 3]), 20);
+        assert_eq!(m.tick(at(20)), None);
+        assert!(!m.engaged());
+        // Released and engaged again: a new epoch from the current pose.
+        m.set_clutch(false);
+        m.set_clutch(true);
+        let c = m.tick(at(30)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.epoch, 2);
+        assert_eq!(c.delta, Delta::default());
+    }
+
+    #[test]
+    fn interrupt_with_a_toggle_clutch_toggles_it_off() {
+        let cfg = InputSettings {
+            mode: InputMode::Controller,
+            buttons: ButtonMap {
+                clutch_toggle: true,
+                ..ButtonMap::default()
+            },
+            ..InputSettings::default()
+        };
+        let clutch = cfg.buttons.clutch;
+        let mut buttons = vec![0; clutch + 1];
+        let mut m = InputMapper::new("alice", cfg);
+        m.set_pose(pose([0.1, 0.2, 0.3], [0.0; 3]), 0);
+        buttons[clutch] = 1;
+        m.set_joy(&[], &buttons);
+        assert!(m.tick(at(1)).unwrap().engaged);
+        m.interrupt();
+        assert!(!m.clutch_requested());
+        assert!(!m.tick(at(2)).unwrap().engaged);
+        // Holding the button is not a new press.
+        m.set_joy(&[], &buttons);
+        assert!(!m.tick(at(3)).unwrap().engaged);
+        buttons[clutch] = 0;
+        m.set_joy(&[], &buttons);
+        buttons[clutch] = 1;
+        m.set_joy(&[], &buttons);
+        let c = m.tick(at(4)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.epoch, 2);
+    }
+
+    #[test]
+    fn a_pose_too_far_out_for_a_finite_delta_keeps_the_last_delta() {
+        use teleop_protocol::Validate;
+        // The fuzzer's case (fuzz/regressions/rosbridge_frame/nonfinite_delta.bin): a finite
+        // tracker pose near f64::MAX; the difference overflows to ±inf, its norm to inf, and
+        // capping by that norm gave [-inf, NaN, NaN].
+        let mut m = InputMapper::new("alice", InputSettings::default());
+        m.set_pose(pose([0.1, 0.2, 0.3], [0.0; 3]), 0);
+        m.set_clutch(true);
+        m.tick(at(1)).unwrap();
+        m.set_pose(pose([0.12, 0.2, 0.3], [0.0; 3]), 2);
+        let good = m.tick(at(2)).unwrap().delta;
+        for (i, p) in [[-1e308, 1e308, 0.0], [1.7e308, -1.7e308, 1.7e308]]
+            .into_iter()
+            .enumerate()
+        {
+            m.set_pose(pose(p, [0.0; 3]), 3 + i as u64);
+            let c = m.tick(at(3 + i as u64)).unwrap();
+            assert!(c.engaged);
+            assert_eq!(c.delta, good, "kept the last valid delta");
+            assert!(c.validate().is_ok());
+        }
+        assert_eq!(m.bad_poses(), 2);
+        // Tracking back: the delta follows again, same epoch.
+        m.set_pose(pose([0.13, 0.2, 0.3], [0.0; 3]), 10);
+        let c = m.tick(at(10)).unwrap();
+        assert!(close(c.delta.p, [0.03, 0.0, 0.0]));
+        assert_eq!(c.epoch, 1);
     }
 
     #[test]

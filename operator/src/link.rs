@@ -208,6 +208,8 @@ impl Default for LinkSettings {
 #[derive(Debug, Default)]
 struct LeaseView {
     held: bool,
+    /// How many times a held lease was lost (refused on renewal, or renewals unanswered).
+    losses: u64,
     holder: Option<String>,
     last_granted: Option<Instant>,
 }
@@ -469,6 +471,12 @@ impl Link {
         lock(&self.shared.lease).held
     }
 
+    /// How many times the held lease has been lost so far. A change means the site has ended
+    /// the clutch epoch: the caller must clutch out ([`crate::input::InputMapper::interrupt`]).
+    pub fn lease_losses(&self) -> u64 {
+        lock(&self.shared.lease).losses
+    }
+
     /// Tells the link whether the clutch is in (shown as `engaged` / `ready`).
     pub fn set_engaged(&self, engaged: bool) {
         if self.shared.engaged.swap(engaged, Ordering::Relaxed) != engaged {
@@ -689,6 +697,7 @@ async fn lease_loop(
                 Some(r) => {
                     if lease.held {
                         tracing::warn!(reason = ?r.reason, holder = ?r.holder, "lease lost");
+                        lease.losses += 1;
                     }
                     lease.held = false;
                     lease.holder = r.holder;
@@ -697,6 +706,7 @@ async fn lease_loop(
                     // No answer: keep the lease until the site's TTL must have expired it.
                     if lease.held && lease.last_granted.is_none_or(|t| t.elapsed() >= ttl) {
                         tracing::warn!("lease renewals unanswered for 1 s; lease considered lost");
+                        lease.losses += 1;
                         lease.held = false;
                         lease.holder = None;
                     }

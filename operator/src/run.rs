@@ -195,6 +195,7 @@ async fn main_loop(
     let mut events_open = true;
     let mut publish_errors = 0u64;
     let mut source_done = false;
+    let mut lease_losses = link.lease_losses();
     loop {
         tokio::select! {
             _ = stop.changed() => break,
@@ -237,7 +238,20 @@ async fn main_loop(
                         mapper.set_gripper(s.gripper);
                     }
                 }
-                if let Some(cmd) = mapper.tick(now()) {
+                let losses = link.lease_losses();
+                if losses != lease_losses {
+                    lease_losses = losses;
+                    if mapper.clutch_requested() {
+                        tracing::warn!("lease lost: clutch out until the clutch is released and engaged again");
+                        mapper.interrupt();
+                    }
+                }
+                let bad_before = mapper.bad_poses();
+                let cmd = mapper.tick(now());
+                if mapper.bad_poses() != bad_before && mapper.bad_poses().is_power_of_two() {
+                    tracing::warn!(count = mapper.bad_poses(), "pose too far out for a finite delta; kept the last delta");
+                }
+                if let Some(cmd) = cmd {
                     if let Err(e) = link.publish_cmd(&cmd).await {
                         publish_errors += 1;
                         if publish_errors.is_power_of_two() {

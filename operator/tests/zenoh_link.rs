@@ -294,3 +294,105 @@ async fn estop_subcommand_path_reaches_the_site() {
     op_session.close().await.unwrap();
     site.close().await.unwrap();
 }
+
+/// The lease lost while the clutch is held (the site refused a renewal, as after a lapse):
+/// the operator clutches out at once and stays out, even after it acquires the lease again,
+/// until the clutch is released — the site has ended that epoch, and the hand never let go.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_lost_lease_clutches_out_until_the_clutch_is_released() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let site = session(Some(&ep), None).await;
+    let op_session = session(None, Some(&ep)).await;
+    let keys = Keys::new(&CellId::default());
+    let _alive = site
+        .liveliness()
+        .declare_token(keys.alive_site())
+        .await
+        .unwrap();
+    let grant = Arc::new(AtomicBool::new(true));
+    let g = grant.clone();
+    let _lease = site
+        .declare_queryable(keys.lease())
+        .callback(move |q| {
+            use zenoh::Wait;
+            let granted = g.load(Ordering::Relaxed);
+            let reply = LeaseReply {
+                granted,
+                holder: granted.then(|| "alice".to_owned()),
+                expires_ns: granted.then(|| unix_now_ns() + 1_000_000_000),
+                reason: (!granted).then(|| "lease expired".to_owned()),
+            };
+            let _ = q
+                .reply(q.key_expr().clone(), encode(&reply).unwrap())
+                .wait();
+        })
+        .await
+        .unwrap();
+    let cmds = site.declare_subscriber(keys.cmd_all()).await.unwrap();
+    let mut raw = RawConfig::default();
+    raw.operator.id = "alice".into();
+    raw.rosbridge.bind = "127.0.0.1:0".into();
+    let config = Config::from_raw(raw).unwrap();
+    let handle = run::start(op_session.clone(), &config, Some(Box::new(Slide)))
+        .await
+        .unwrap();
+    let next = || async {
+        let s = within("a command", cmds.recv_async()).await.unwrap();
+        decode_valid::<DeltaCommand>(&s.payload().to_bytes())
+            .unwrap()
+            .into_inner()
+    };
+    within("the lease", async {
+        while !handle.lease_held() {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+    let c = next().await;
+    assert!(c.engaged && c.epoch == 1, "{c:?}");
+
+    // The site refuses the next renewal: the operator lets go of the epoch.
+    grant.store(false, Ordering::Relaxed);
+    let t_refused = tokio::time::Instant::now();
+    let released = loop {
+        let c = next().await;
+        if !c.engaged {
+            break c;
+        }
+        assert_eq!(c.epoch, 1);
+        assert!(
+            t_refused.elapsed() < Duration::from_secs(3),
+            "still engaged 3 s after the lease was refused"
+        );
+    };
+    assert_eq!(released.epoch, 1);
+    grant.store(true, Ordering::Relaxed);
+    within("the lease again", async {
+        while !handle.lease_held() {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+    // Lease held again, the source still holds the clutch: nothing engaged for 1.5 s.
+    let mut after = Vec::new();
+    let t0 = tokio::time::Instant::now();
+    while let Ok(Ok(s)) =
+        tokio::time::timeout_at(t0 + Duration::from_millis(1500), cmds.recv_async()).await
+    {
+        after.push(
+            decode_valid::<DeltaCommand>(&s.payload().to_bytes())
+                .unwrap()
+                .into_inner(),
+        );
+    }
+    assert!(
+        after.iter().all(|c| !c.engaged),
+        "engaged again without a clutch-in: {:?}",
+        after.iter().find(|c| c.engaged)
+    );
+    assert!(handle.lease_held());
+    handle.shutdown().await.unwrap();
+    op_session.close().await.unwrap();
+    site.close().await.unwrap();
+}

@@ -1057,7 +1057,10 @@ async fn old_epoch_must_not_move_after_the_lease_is_granted_again() {
         moved_mm < 0.5,
         "the old epoch moved the arm {moved_mm:.1} mm after the lease was granted again"
     );
-    assert!(sent >= 50, "only {sent} old-epoch commands sent after the re-grant");
+    assert!(
+        sent >= 50,
+        "only {sent} old-epoch commands sent after the re-grant"
+    );
     assert_eq!(
         st.counters.accepted, accepted_at_regrant,
         "an old-epoch command was accepted after the re-grant"

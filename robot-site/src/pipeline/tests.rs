@@ -284,7 +284,8 @@ fn the_same_session_after_a_forget_is_bound_by_its_ended_epoch() {
         t += DT_NS;
     }
     // Clutch-out, then a new epoch: engages at the measured pose.
-    p.offer(&cmd(seq + 51, 1, false, [0.3, 0.0, 0.0]), 0, t).unwrap();
+    p.offer(&cmd(seq + 51, 1, false, [0.3, 0.0, 0.0]), 0, t)
+        .unwrap();
     p.offer(&cmd(seq + 52, 2, true, [0.0; 3]), 0, t).unwrap();
     let out = p.step(t, &meas, &NO_WRENCH, 1.0);
     assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
