@@ -1,6 +1,13 @@
-//! Key-expression builders for every key of DESIGN §4, plus the wildcard subscriptions.
+//! Key-expression builders for every key of DESIGN §4, plus the wildcard subscriptions, and
+//! the parsers of inbound keys and lease selectors.
 //!
 //! Keys are built only from validated ids, so no caller can produce a key that escapes its cell.
+//!
+//! The lease has two forms. The DESIGN §4 one, `teleop/{cell}/site/lease?op=ID;action=ACTION`,
+//! names the operator in a selector parameter, which Zenoh's access control cannot see. The
+//! keyed form, `teleop/{cell}/site/lease/{op}?action=ACTION` (an addition to DESIGN §4), puts
+//! the operator in the key, so a router ACL can grant each identity its own lease key only
+//! (docs/SECURITY.md).
 
 use crate::ids::{CellId, OperatorId, check_id};
 
@@ -81,6 +88,63 @@ impl Keys {
             action.as_str()
         )
     }
+    /// `teleop/{cell}/site/lease/{op}`: operator `op`'s own lease key (keyed form, an addition
+    /// to DESIGN §4).
+    pub fn lease_of(&self, op: &OperatorId) -> String {
+        format!("{}/{}", self.lease(), op.as_str())
+    }
+    /// `teleop/{cell}/site/lease/*`: the site's queryable over every operator's lease key.
+    pub fn lease_all(&self) -> String {
+        format!("{}/*", self.lease())
+    }
+    /// Selector for a keyed lease query: `teleop/{cell}/site/lease/{op}?action=ACTION`.
+    pub fn keyed_lease_selector(&self, op: &OperatorId, action: LeaseAction) -> String {
+        format!("{}?action={}", self.lease_of(op), action.as_str())
+    }
+    /// The key a lease query of `op` goes to in `form`: [`Self::lease`] or [`Self::lease_of`].
+    pub fn lease_key_in(&self, form: LeaseForm, op: &OperatorId) -> String {
+        match form {
+            LeaseForm::Legacy => self.lease(),
+            LeaseForm::Keyed => self.lease_of(op),
+        }
+    }
+    /// The selector of a lease query in `form`: [`Self::lease_selector`] or
+    /// [`Self::keyed_lease_selector`].
+    pub fn lease_selector_in(
+        &self,
+        form: LeaseForm,
+        op: &OperatorId,
+        action: LeaseAction,
+    ) -> String {
+        match form {
+            LeaseForm::Legacy => self.lease_selector(op, action),
+            LeaseForm::Keyed => self.keyed_lease_selector(op, action),
+        }
+    }
+    /// Parses a keyed lease query: the operator from `key` (`teleop/{cell}/site/lease/{op}` of
+    /// this cell), the action from `params` (`action=ACTION`). An `op=` parameter is allowed
+    /// only if it names the key's operator.
+    pub fn parse_keyed_lease(
+        &self,
+        key: &str,
+        params: &str,
+    ) -> Result<(OperatorId, LeaseAction), LeaseParamsError> {
+        let not_lease = || LeaseParamsError::NotLeaseKey(key.to_owned());
+        let id = key
+            .strip_prefix(self.lease().as_str())
+            .and_then(|r| r.strip_prefix('/'))
+            .filter(|id| !id.contains('/'))
+            .ok_or_else(not_lease)?;
+        let op = OperatorId::new(id)?;
+        let p = LeaseParams::parse(params);
+        if let Some(other) = p.ops.iter().find(|o| **o != op.as_str()) {
+            return Err(LeaseParamsError::OpMismatch {
+                key: op.to_string(),
+                param: (*other).to_owned(),
+            });
+        }
+        Ok((op, p.action()?))
+    }
     /// `teleop/{cell}/site/config`: the effective-configuration queryable.
     pub fn config(&self) -> String {
         self.site("config")
@@ -150,6 +214,16 @@ impl LeaseAction {
     }
 }
 
+/// Which lease key an operator queries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LeaseForm {
+    /// DESIGN §4: `teleop/{cell}/site/lease?op=ID;action=ACTION`.
+    #[default]
+    Legacy,
+    /// `teleop/{cell}/site/lease/{op}?action=ACTION` (lets an ACL bind the lease to an identity).
+    Keyed,
+}
+
 /// Why lease-query parameters are unusable.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
@@ -166,28 +240,61 @@ pub enum LeaseParamsError {
     /// The action is not one of the three.
     #[error("lease action {0:?} is not one of acquire, renew, release")]
     BadAction(String),
+    /// A keyed lease query on a key that is not `teleop/{cell}/site/lease/{op}` of this cell.
+    #[error("{0} is not a lease key teleop/{{cell}}/site/lease/{{op}} of this cell")]
+    NotLeaseKey(String),
+    /// A keyed lease query whose `op=` parameter names someone other than its key.
+    #[error("lease query on the key of {key} names op={param:?}; the operator comes from the key")]
+    OpMismatch {
+        /// The operator of the key.
+        key: String,
+        /// The `op=` parameter given.
+        param: String,
+    },
+}
+
+/// The `op=` and `action=` parameters of a lease selector, as given.
+struct LeaseParams<'a> {
+    /// Every `op=` value, in order.
+    ops: Vec<&'a str>,
+    /// The last `action=` value.
+    action: Option<&'a str>,
+}
+
+impl<'a> LeaseParams<'a> {
+    /// Splits `;`-separated (or `&`-separated) `key=value` pairs; other keys are ignored.
+    fn parse(params: &'a str) -> Self {
+        let mut p = LeaseParams {
+            ops: Vec::new(),
+            action: None,
+        };
+        for pair in params.split([';', '&']).filter(|p| !p.is_empty()) {
+            let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+            match k {
+                "op" => p.ops.push(v),
+                "action" => p.action = Some(v),
+                _ => {}
+            }
+        }
+        p
+    }
+
+    fn action(&self) -> Result<LeaseAction, LeaseParamsError> {
+        match self.action.ok_or(LeaseParamsError::MissingAction)? {
+            "acquire" => Ok(LeaseAction::Acquire),
+            "renew" => Ok(LeaseAction::Renew),
+            "release" => Ok(LeaseAction::Release),
+            other => Err(LeaseParamsError::BadAction(other.to_owned())),
+        }
+    }
 }
 
 /// Parses Zenoh selector parameters `op=ID;action=ACTION` (`;`-separated, `&` also accepted).
+/// The last `op=` is the one that counts (as it always has in this form).
 pub fn parse_lease_params(params: &str) -> Result<(OperatorId, LeaseAction), LeaseParamsError> {
-    let mut op = None;
-    let mut action = None;
-    for pair in params.split([';', '&']).filter(|p| !p.is_empty()) {
-        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
-        match k {
-            "op" => op = Some(v),
-            "action" => action = Some(v),
-            _ => {}
-        }
-    }
-    let op = OperatorId::new(op.ok_or(LeaseParamsError::MissingOp)?)?;
-    let action = match action.ok_or(LeaseParamsError::MissingAction)? {
-        "acquire" => LeaseAction::Acquire,
-        "renew" => LeaseAction::Renew,
-        "release" => LeaseAction::Release,
-        other => return Err(LeaseParamsError::BadAction(other.to_owned())),
-    };
-    Ok((op, action))
+    let p = LeaseParams::parse(params);
+    let op = OperatorId::new(*p.ops.last().ok_or(LeaseParamsError::MissingOp)?)?;
+    Ok((op, p.action()?))
 }
 
 #[cfg(test)]
@@ -222,6 +329,106 @@ mod tests {
         assert_eq!(k.alive_operator(&op), "teleop/cell1/alive/operator/alice");
         assert_eq!(k.alive_operator_all(), "teleop/cell1/alive/operator/*");
         assert_eq!(k.all(), "teleop/cell1/**");
+    }
+
+    #[test]
+    fn keyed_lease_keys() {
+        let k = keys();
+        let op = OperatorId::new("alice").unwrap();
+        assert_eq!(k.lease_of(&op), "teleop/cell1/site/lease/alice");
+        assert_eq!(k.lease_all(), "teleop/cell1/site/lease/*");
+        assert_eq!(
+            k.keyed_lease_selector(&op, LeaseAction::Release),
+            "teleop/cell1/site/lease/alice?action=release"
+        );
+        assert_eq!(
+            k.lease_selector_in(LeaseForm::Keyed, &op, LeaseAction::Acquire),
+            "teleop/cell1/site/lease/alice?action=acquire"
+        );
+        assert_eq!(
+            k.lease_selector_in(LeaseForm::Legacy, &op, LeaseAction::Acquire),
+            k.lease_selector(&op, LeaseAction::Acquire)
+        );
+        assert_eq!(k.lease_key_in(LeaseForm::Legacy, &op), k.lease());
+        assert_eq!(k.lease_key_in(LeaseForm::Keyed, &op), k.lease_of(&op));
+        assert_eq!(LeaseForm::default(), LeaseForm::Legacy);
+    }
+
+    #[test]
+    fn keyed_lease_parses_the_operator_from_the_key() {
+        let k = keys();
+        let key = "teleop/cell1/site/lease/alice";
+        let (op, a) = k.parse_keyed_lease(key, "action=renew").unwrap();
+        assert_eq!((op.as_str(), a), ("alice", LeaseAction::Renew));
+        // Round trip of the builder.
+        let sel = k.keyed_lease_selector(&op, LeaseAction::Release);
+        let (key2, params) = sel.split_once('?').unwrap();
+        assert_eq!(
+            k.parse_keyed_lease(key2, params).unwrap(),
+            (op.clone(), LeaseAction::Release)
+        );
+        // op= is tolerated when it agrees with the key, refused when it does not.
+        assert_eq!(
+            k.parse_keyed_lease(key, "op=alice;action=acquire")
+                .unwrap()
+                .1,
+            LeaseAction::Acquire
+        );
+        let e = k
+            .parse_keyed_lease(key, "op=bob;action=release")
+            .unwrap_err();
+        assert_eq!(
+            e,
+            LeaseParamsError::OpMismatch {
+                key: "alice".into(),
+                param: "bob".into()
+            }
+        );
+        assert!(e.to_string().contains("alice") && e.to_string().contains("bob"));
+        // Every op= must agree, not just the last one.
+        assert!(matches!(
+            k.parse_keyed_lease(key, "op=bob;op=alice;action=release"),
+            Err(LeaseParamsError::OpMismatch { .. })
+        ));
+        assert_eq!(
+            k.parse_keyed_lease(key, "op=alice"),
+            Err(LeaseParamsError::MissingAction)
+        );
+        assert!(matches!(
+            k.parse_keyed_lease(key, "action=steal"),
+            Err(LeaseParamsError::BadAction(_))
+        ));
+    }
+
+    #[test]
+    fn keyed_lease_refuses_other_keys() {
+        let k = keys();
+        for key in [
+            "teleop/cell1/site/lease",
+            "teleop/cell1/site/lease/",
+            "teleop/cell1/site/lease/alice/x",
+            "teleop/cell2/site/lease/alice",
+            "teleop/cell10/site/lease/alice",
+            "teleop/cell1/site/leases/alice",
+        ] {
+            assert!(
+                matches!(
+                    k.parse_keyed_lease(key, "action=renew"),
+                    Err(LeaseParamsError::NotLeaseKey(_) | LeaseParamsError::BadOp(_))
+                ),
+                "{key}"
+            );
+        }
+        // A wildcard query reaches the site's `lease/*` queryable with its own key.
+        for key in ["teleop/cell1/site/lease/*", "teleop/cell1/site/lease/$*"] {
+            assert!(
+                matches!(
+                    k.parse_keyed_lease(key, "action=release"),
+                    Err(LeaseParamsError::BadOp(_))
+                ),
+                "{key}"
+            );
+        }
     }
 
     #[test]
@@ -269,5 +476,13 @@ mod tests {
             parse_lease_params("op=a/b;action=renew"),
             Err(LeaseParamsError::BadOp(_))
         ));
+        // The last op= counts in the legacy form.
+        assert_eq!(
+            parse_lease_params("op=a;op=b;action=renew")
+                .unwrap()
+                .0
+                .as_str(),
+            "b"
+        );
     }
 }
