@@ -184,6 +184,12 @@ pub struct LeaseConfig {
     pub ttl_ms: u64,
     /// Clock-sync queries per second to the lease holder.
     pub clock_sync_hz: f64,
+    /// Answer the DESIGN §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
+    /// The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
+    /// false behind a router whose ACL grants each operator its own lease key
+    /// (docs/SECURITY.md), and the legacy key then answers `granted: false` naming the keyed
+    /// form.
+    pub legacy_selector: bool,
 }
 
 impl Default for LeaseConfig {
@@ -191,6 +197,7 @@ impl Default for LeaseConfig {
         Self {
             ttl_ms: 1000,
             clock_sync_hz: 4.0,
+            legacy_selector: true,
         }
     }
 }
@@ -387,6 +394,7 @@ mod tests {
             ("[zenoh]\nmod = \"peer\"", "mod"),
             ("[controller]\ncycle = 3.5", "cycle"),
             ("[pipeline]\nfilterr = \"paper\"", "filterr"),
+            ("[lease]\nlegacy_selectors = false", "legacy_selectors"),
         ] {
             let e = SiteConfig::parse(text, "t.toml").unwrap_err().to_string();
             assert!(e.contains(key), "{e} should name {key}");
@@ -410,6 +418,15 @@ mod tests {
         .unwrap();
         assert!((ok.pipeline.cycle_s - 0.00711).abs() < 1e-12);
         assert_eq!(ok.pipeline.filter, FilterKind::Paper);
+    }
+
+    #[test]
+    fn legacy_lease_selector_defaults_on() {
+        assert!(SiteConfig::defaults().unwrap().lease.legacy_selector);
+        let c = SiteConfig::parse("[lease]\nlegacy_selector = false", "t").unwrap();
+        assert!(!c.lease.legacy_selector);
+        assert_eq!(c.to_json()["lease"]["legacy_selector"], false);
+        assert!(SiteConfig::parse("[lease]\nlegacy_selector = \"no\"", "t").is_err());
     }
 
     #[test]

@@ -142,6 +142,7 @@ pub async fn start(
         controller: kind,
         cycle_ms: cfg.controller.cycle_ms,
         lease_ttl_ns: cfg.lease.ttl_ms * 1_000_000,
+        lease_legacy_selector: cfg.lease.legacy_selector,
         feedback_hz: cfg.publish.feedback_hz,
         status_hz: cfg.publish.status_hz,
         clock_sync_hz: cfg.lease.clock_sync_hz,

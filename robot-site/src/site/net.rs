@@ -2,6 +2,11 @@
 //! robot-description queryables, the reset queryable, liveliness, per-operator clock sync,
 //! latency-aware speed scaling, and publishing feedback, status and events.
 //!
+//! The lease is served on two queryables that share one handler ([`Inner::on_lease`]): the
+//! DESIGN §4 key `teleop/{cell}/site/lease` (operator in the `op=` parameter; refused with a
+//! reason naming the keyed form when `lease.legacy_selector = false`) and the keyed
+//! `teleop/{cell}/site/lease/*` (operator in the key, so a router ACL can bind it).
+//!
 //! Runs on tokio. Touches the control thread only through [`ControlShared`]; never blocks it.
 //! Locks here are short, never held across an `.await`, and never shared with the control
 //! thread.
@@ -11,7 +16,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use teleop_protocol::keys::parse_lease_params;
+use teleop_protocol::keys::{LeaseAction, LeaseForm, parse_lease_params};
 use teleop_protocol::messages::*;
 use teleop_protocol::pose::iso_to_pose;
 use teleop_protocol::time::{ClockExchange, unix_now_ns};
@@ -64,6 +69,9 @@ pub struct NetInfo {
     pub cycle_ms: f64,
     /// Lease TTL, ns.
     pub lease_ttl_ns: u64,
+    /// Whether the DESIGN §4 lease selector (`…/site/lease?op=ID;…`) is honoured
+    /// (`lease.legacy_selector`); the keyed form always is.
+    pub lease_legacy_selector: bool,
     /// Feedback rate, Hz.
     pub feedback_hz: f64,
     /// Status rate, Hz.
@@ -214,19 +222,51 @@ impl Inner {
         }
     }
 
-    fn on_lease(&self, params: &str) -> (LeaseReply, Option<(EventKind, String, String)>) {
+    /// Who asks for what in a lease query on `key` with `params` in `form`, or why the query
+    /// is refused before the lease is looked at.
+    fn lease_request(
+        &self,
+        form: LeaseForm,
+        key: &str,
+        params: &str,
+    ) -> Result<(OperatorId, LeaseAction), String> {
+        match form {
+            LeaseForm::Legacy if !self.info.lease_legacy_selector => Err(format!(
+                "the selector {}?op=ID;action=ACTION is disabled at this site \
+                 (lease.legacy_selector = false): query {}/ID?action=acquire|renew|release \
+                 instead (operator: [lease] keyed = true)",
+                self.keys.lease(),
+                self.keys.lease()
+            )),
+            LeaseForm::Legacy => parse_lease_params(params).map_err(|e| e.to_string()),
+            LeaseForm::Keyed => self
+                .keys
+                .parse_keyed_lease(key, params)
+                .map_err(|e| e.to_string()),
+        }
+    }
+
+    /// Answers one lease query (either form): the reply, and the event to publish if the
+    /// holder changed.
+    fn on_lease(
+        &self,
+        form: LeaseForm,
+        key: &str,
+        params: &str,
+    ) -> (LeaseReply, Option<(EventKind, String, String)>) {
         let now = mono_now_ns();
         let wall_of = |mono: u64| unix_now_ns().saturating_add(mono.saturating_sub(now));
-        let (op, action) = match parse_lease_params(params) {
+        let (op, action) = match self.lease_request(form, key, params) {
             Ok(x) => x,
-            Err(e) => {
+            Err(reason) => {
                 self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                self.warn_limited(|| format!("lease query {key}?{params} refused: {reason}"));
                 return (
                     LeaseReply {
                         granted: false,
                         holder: None,
                         expires_ns: None,
-                        reason: Some(e.to_string()),
+                        reason: Some(reason),
                     },
                     None,
                 );
@@ -465,8 +505,12 @@ impl Net {
 
         let mut tasks = Vec::new();
 
-        // Queryables: lease, config, robot_description, reset.
+        // Queryables: lease (both forms), config, robot_description, reset.
         let q_lease = session.declare_queryable(k.lease()).await.map_err(zerr)?;
+        let q_lease_keyed = session
+            .declare_queryable(k.lease_all())
+            .await
+            .map_err(zerr)?;
         let q_cfg = session.declare_queryable(k.config()).await.map_err(zerr)?;
         let q_urdf = session
             .declare_queryable(k.robot_description())
@@ -478,22 +522,17 @@ impl Net {
             .map_err(zerr)?;
         let (ev_tx, mut ev_rx) = tokio::sync::mpsc::channel::<(EventKind, String, String)>(256);
 
-        let i = inner.clone();
-        let etx = ev_tx.clone();
-        tasks.push(tokio::spawn(async move {
-            while let Ok(q) = q_lease.recv_async().await {
-                let (reply, ev) = i.on_lease(q.parameters().as_str());
-                if let Some(ev) = ev {
-                    let _ = etx.try_send(ev);
-                }
-                if let Ok(bytes) = encode(&reply) {
-                    let _ = q
-                        .reply(q.key_expr().clone(), bytes)
-                        .encoding(Encoding::APPLICATION_JSON)
-                        .await;
-                }
-            }
-        }));
+        for (q, form) in [
+            (q_lease, LeaseForm::Legacy),
+            (q_lease_keyed, LeaseForm::Keyed),
+        ] {
+            tasks.push(tokio::spawn(serve_lease(
+                inner.clone(),
+                q,
+                form,
+                ev_tx.clone(),
+            )));
+        }
         let i = inner.clone();
         tasks.push(tokio::spawn(async move {
             while let Ok(q) = q_cfg.recv_async().await {
@@ -723,6 +762,27 @@ impl Net {
             t.abort();
         }
         let _ = self.session.close().wait();
+    }
+}
+
+/// Answers the lease queries of one queryable (`form` says which key it is on).
+async fn serve_lease(
+    i: Arc<Inner>,
+    q_lease: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    form: LeaseForm,
+    etx: tokio::sync::mpsc::Sender<(EventKind, String, String)>,
+) {
+    while let Ok(q) = q_lease.recv_async().await {
+        let (reply, ev) = i.on_lease(form, q.key_expr().as_str(), q.parameters().as_str());
+        if let Some(ev) = ev {
+            let _ = etx.try_send(ev);
+        }
+        if let Ok(bytes) = encode(&reply) {
+            let _ = q
+                .reply(q.key_expr().clone(), bytes)
+                .encoding(Encoding::APPLICATION_JSON)
+                .await;
+        }
     }
 }
 
