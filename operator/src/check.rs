@@ -24,8 +24,10 @@
 //!   the *estimated* one-way latency and judged against the site's latency limits (DESIGN §6.2).
 //!   It assumes a symmetric path and includes the site's reply time; once driving, the site
 //!   measures the true one-way latency of every command with its clock sync.
-//! - `lease`: acquire with the configured `lease.query_timeout_ms`, then release at once;
-//!   fails naming the holder if another operator has it.
+//! - `lease`: acquire with the configured `lease.query_timeout_ms` on the configured lease key
+//!   (`lease.keyed`: `teleop/{cell}/site/lease/{op}`, else `teleop/{cell}/site/lease`), then
+//!   release at once; fails naming the holder if another operator has it, and with the site's
+//!   reason if it refuses the form (a site with `lease.legacy_selector = false`).
 //! - `clock sync`: while the lease was held, the site queried this agent's clock queryable
 //!   `teleop/{cell}/operator/{op}/clock` (it syncs clocks with the lease holder only) and then
 //!   reported `clock_synced`; plus the wall-clock offset estimated from `SiteStatus` stamps.
@@ -35,7 +37,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use teleop_protocol::keys::LeaseAction;
+use teleop_protocol::keys::{LeaseAction, LeaseForm};
 use teleop_protocol::messages::{ClockReply, LeaseReply, SiteState, SiteStatus};
 use teleop_protocol::time::unix_now_ns;
 use teleop_protocol::{Keys, decode_valid, encode};
@@ -745,12 +747,21 @@ async fn lease_lines(
         .await;
 
     let timeout = cfg.link.query_timeout;
-    let mut reply = link::lease_query(session, keys, op, LeaseAction::Acquire, timeout).await;
+    let form = cfg.link.lease_form;
+    let mut reply = link::lease_query(session, keys, form, op, LeaseAction::Acquire, timeout).await;
     let mut slow = None;
     if reply.is_none() {
         // Diagnose: does the site answer at all, only slower than the configured timeout?
         let t0 = Instant::now();
-        reply = link::lease_query(session, keys, op, LeaseAction::Acquire, s.probe_timeout).await;
+        reply = link::lease_query(
+            session,
+            keys,
+            form,
+            op,
+            LeaseAction::Acquire,
+            s.probe_timeout,
+        )
+        .await;
         slow = reply.as_ref().map(|_| t0.elapsed());
     }
     let seen = match reply {
@@ -759,8 +770,15 @@ async fn lease_lines(
             let hold = s.max_hold.min(timing.lease_ttl.mul_f64(0.8));
             let synced =
                 wait_clock_sync(op.as_str(), &first_query, statuses, granted_at + hold).await;
-            let released =
-                link::lease_query(session, keys, op, LeaseAction::Release, s.probe_timeout).await;
+            let released = link::lease_query(
+                session,
+                keys,
+                form,
+                op,
+                LeaseAction::Release,
+                s.probe_timeout,
+            )
+            .await;
             let held = granted_at.elapsed();
             let queried = lock(&first_query).map(|t| t.saturating_duration_since(granted_at));
             lease_granted_line(cfg, keys, timeout, slow, held, released.as_ref(), r);
@@ -786,24 +804,43 @@ async fn lease_lines(
             ClockSeen::NotChecked
         }
         Some(other) => {
+            let reason = other.reason.as_deref().unwrap_or("no reason given");
+            // A site with lease.legacy_selector = false refuses the DESIGN §4 selector.
+            let fix = if form == LeaseForm::Legacy && reason.contains("legacy_selector") {
+                "set lease.keyed = true in operator.toml: this site answers only its keyed \
+                 lease teleop/{cell}/site/lease/{op}"
+            } else {
+                "read the site's log (journalctl -u teleop-robot-site)"
+            };
             r.push(
                 "lease",
                 Outcome::Fail,
-                format!(
-                    "refused: {}",
-                    other.reason.as_deref().unwrap_or("no reason given")
-                ),
-                Some("read the site's log (journalctl -u teleop-robot-site)"),
+                format!("refused: {reason}"),
+                Some(fix),
             );
             ClockSeen::NotChecked
         }
         None => {
+            // Through a router, an ACL that does not grant this identity the key also looks
+            // like silence (docs/SECURITY.md).
+            let acl = if cfg.zenoh.mode == link::Mode::Client {
+                match form {
+                    LeaseForm::Keyed => {
+                        "; a router ACL must grant this identity query on its own lease key"
+                    }
+                    LeaseForm::Legacy => {
+                        "; a secured router denies this key to everyone (set lease.keyed = true)"
+                    }
+                }
+            } else {
+                ""
+            };
             r.push(
                 "lease",
                 Outcome::Fail,
                 format!(
-                    "no reply from {} (timeout {:.0} ms, after one at lease.query_timeout_ms)",
-                    keys.lease(),
+                    "no reply from {} (timeout {:.0} ms, after one at lease.query_timeout_ms){acl}",
+                    keys.lease_key_in(form, op),
                     ms(s.probe_timeout)
                 ),
                 Some(SITE_FIX),
@@ -876,7 +913,7 @@ fn lease_granted_line(
             format!(
                 "acquired as {op}, but {} did not confirm the release; the site frees it when \
                  its TTL expires (1 s by default)",
-                keys.lease()
+                keys.lease_key_in(cfg.link.lease_form, op)
             ),
             Some("re-run the check; if it persists, read the site's log"),
         ),

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
+use teleop_protocol::keys::LeaseForm;
 use teleop_protocol::{CellId, IdError, OperatorId};
 
 use crate::input::{ButtonMap, FrameMap, FrameMapError, InputMode, InputSettings};
@@ -266,6 +267,10 @@ pub struct RawLease {
     pub renew_ms: u64,
     /// Timeout of lease queries, ms.
     pub query_timeout_ms: u64,
+    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the DESIGN §4
+    /// selector `teleop/{cell}/site/lease?op=ID;action=…` (default false). Needed behind a
+    /// router whose ACL binds each operator to its own lease key (docs/SECURITY.md).
+    pub keyed: bool,
 }
 
 impl Default for RawLease {
@@ -273,6 +278,7 @@ impl Default for RawLease {
         Self {
             renew_ms: 300,
             query_timeout_ms: 250,
+            keyed: false,
         }
     }
 }
@@ -506,6 +512,11 @@ impl Config {
         let link = LinkSettings {
             renew: Duration::from_millis(l.renew_ms),
             query_timeout: Duration::from_millis(l.query_timeout_ms),
+            lease_form: if l.keyed {
+                LeaseForm::Keyed
+            } else {
+                LeaseForm::Legacy
+            },
             rates,
             style,
         };
@@ -533,8 +544,21 @@ mod tests {
         assert_eq!(c.operator.as_str(), "operator");
         assert_eq!(c.rosbridge.as_ref().unwrap().bind.port(), 9090);
         assert!(!c.zenoh.multicast);
+        assert_eq!(c.link.lease_form, LeaseForm::Legacy);
         let back = RawConfig::from_toml(&raw.to_toml(), Path::new("x")).unwrap();
         assert_eq!(back, raw);
+    }
+
+    #[test]
+    fn keyed_lease_setting() {
+        let raw = RawConfig::from_toml("[lease]\nkeyed = true\n", Path::new("x")).unwrap();
+        assert_eq!(
+            Config::from_raw(raw).unwrap().link.lease_form,
+            LeaseForm::Keyed
+        );
+        let e = RawConfig::from_toml("[lease]\nkeyd = true\n", Path::new("op.toml")).unwrap_err();
+        assert!(e.to_string().contains("keyd"), "{e}");
+        assert!(RawConfig::from_toml("[lease]\nkeyed = 1\n", Path::new("x")).is_err());
     }
 
     #[test]

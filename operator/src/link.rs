@@ -6,7 +6,8 @@
 //!   take minutes on multi-homed hosts; see reference/stack.md §1.9). An optional Zenoh config
 //!   file supplies TLS, user/password and other transport settings.
 //! - Lease: acquired at start and renewed every `renew` (default 300 ms, TTL at the site 1 s)
-//!   with `get(lease?op=ID;action=…)`; released on [`Link::close`].
+//!   with `get(lease?op=ID;action=…)` (DESIGN §4), or `get(lease/{op}?action=…)` with
+//!   [`LinkSettings::lease_form`] keyed; released on [`Link::close`].
 //! - Clock: `operator/{op}/clock` answers `{"t_ns": now}` as soon as the query arrives.
 //! - Feedback: the site's `joint_states`, `wrench`, `ee_pose` and `status` are validated,
 //!   converted to ROS messages, rate-limited per topic, and queued to the subscribed clients;
@@ -20,7 +21,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use teleop_protocol::keys::LeaseAction;
+use teleop_protocol::keys::{LeaseAction, LeaseForm};
 use teleop_protocol::messages::{
     ClockReply, DeltaCommand, EStop, EePose, JointState, LeaseReply, SiteStatus, Wrench,
 };
@@ -188,6 +189,8 @@ pub struct LinkSettings {
     pub renew: Duration,
     /// Timeout of lease and parameter queries.
     pub query_timeout: Duration,
+    /// Which lease key to query (`[lease] keyed`).
+    pub lease_form: LeaseForm,
     /// Forwarding limits.
     pub rates: FeedbackRates,
     /// Header style of forwarded messages.
@@ -199,6 +202,7 @@ impl Default for LinkSettings {
         Self {
             renew: Duration::from_millis(300),
             query_timeout: Duration::from_millis(250),
+            lease_form: LeaseForm::Legacy,
             rates: FeedbackRates::default(),
             style: HeaderStyle::Ros2,
         }
@@ -340,6 +344,7 @@ pub struct Link {
     subs: Mutex<Vec<Subscriber<()>>>,
     tasks: Mutex<Vec<JoinHandle<()>>>,
     query_timeout: Duration,
+    lease_form: LeaseForm,
 }
 
 impl std::fmt::Debug for Link {
@@ -439,6 +444,7 @@ impl Link {
             session.clone(),
             keys.clone(),
             shared.clone(),
+            settings.lease_form,
             settings.renew,
             settings.query_timeout,
         )));
@@ -453,6 +459,7 @@ impl Link {
             subs: Mutex::new(subs),
             tasks: Mutex::new(tasks),
             query_timeout: settings.query_timeout,
+            lease_form: settings.lease_form,
         })
     }
 
@@ -511,6 +518,7 @@ impl Link {
             match lease_query(
                 &self.session,
                 &self.keys,
+                self.lease_form,
                 &self.shared.op,
                 LeaseAction::Release,
                 self.query_timeout,
@@ -633,17 +641,19 @@ async fn fetch_text(session: Session, key: String, timeout: Duration) -> Result<
     }
 }
 
-/// One lease query (`acquire`, `renew` or `release`) for `op`; the first valid reply, or `None`
-/// when nothing answered within `timeout` (also used by [`crate::check`]).
+/// One lease query (`acquire`, `renew` or `release`) for `op` on the lease key of `form`; the
+/// first valid reply, or `None` when nothing answered within `timeout` (also used by
+/// [`crate::check`]).
 pub async fn lease_query(
     session: &Session,
     keys: &Keys,
+    form: LeaseForm,
     op: &OperatorId,
     action: LeaseAction,
     timeout: Duration,
 ) -> Option<LeaseReply> {
     let replies = match session
-        .get(keys.lease_selector(op, action))
+        .get(keys.lease_selector_in(form, op, action))
         .timeout(timeout)
         .await
     {
@@ -667,6 +677,7 @@ async fn lease_loop(
     session: Session,
     keys: Keys,
     shared: Arc<Shared>,
+    form: LeaseForm,
     renew: Duration,
     timeout: Duration,
 ) {
@@ -681,7 +692,7 @@ async fn lease_loop(
         } else {
             LeaseAction::Acquire
         };
-        let reply = lease_query(&session, &keys, &shared.op, action, timeout).await;
+        let reply = lease_query(&session, &keys, form, &shared.op, action, timeout).await;
         let before = shared.state();
         {
             let mut lease = lock(&shared.lease);
