@@ -70,6 +70,9 @@ pub struct ScriptedOperator {
     _clock: zenoh::query::Queryable<()>,
     /// Next sequence number.
     pub seq: u64,
+    /// Which lease key [`Self::lease`] and [`Self::spawn_renewer`] query (DESIGN §4's by
+    /// default).
+    pub lease_form: teleop_protocol::keys::LeaseForm,
 }
 
 impl ScriptedOperator {
@@ -120,7 +123,14 @@ impl ScriptedOperator {
             _token: token,
             _clock: clock,
             seq: 0,
+            lease_form: teleop_protocol::keys::LeaseForm::Legacy,
         })
+    }
+
+    /// The same operator, querying the lease key of `form`.
+    pub fn with_lease_form(mut self, form: teleop_protocol::keys::LeaseForm) -> Self {
+        self.lease_form = form;
+        self
     }
 
     /// Sends a lease request and returns the reply.
@@ -130,7 +140,10 @@ impl ScriptedOperator {
     ) -> anyhow::Result<LeaseReply> {
         let replies = self
             .session
-            .get(self.keys.lease_selector(&self.op, action))
+            .get(
+                self.keys
+                    .lease_selector_in(self.lease_form, &self.op, action),
+            )
             .timeout(Duration::from_secs(3))
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -148,8 +161,11 @@ impl ScriptedOperator {
     pub fn spawn_renewer(&self) -> tokio::task::JoinHandle<()> {
         let (session, selector) = (
             self.session.clone(),
-            self.keys
-                .lease_selector(&self.op, teleop_protocol::keys::LeaseAction::Renew),
+            self.keys.lease_selector_in(
+                self.lease_form,
+                &self.op,
+                teleop_protocol::keys::LeaseAction::Renew,
+            ),
         );
         tokio::spawn(async move {
             loop {

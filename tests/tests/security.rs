@@ -8,11 +8,17 @@
 //! certificate, or with wrong or missing credentials, never gets a session; an authenticated
 //! observer reads everything and may press the e-stop, but its commands (even forged under the
 //! lease holder's id), lease queries, clock answers and liveliness tokens never reach the
-//! site; a second operator's `acquire` is refused naming the holder; the operator does move
-//! the arm. A control run without the ACL shows that the same forgery drives the arm, so the
-//! ACL is what stops it. Not covered because it is an open gap (docs/SECURITY.md): another
-//! operator identity can `release` the holder's lease, since the ACL cannot see the selector's
-//! `op=` parameter.
+//! site; a second operator cannot take the lease: his `acquire` is refused naming the holder,
+//! and his attempts to release or acquire it under the holder's id — on her keyed lease key
+//! `teleop/cell1/site/lease/alice` or with the DESIGN §4 selector `…/site/lease?op=alice` —
+//! get no reply (the ACL grants each operator only its own lease key), so the holder keeps it;
+//! the operator does move the arm.
+//!
+//! Controls, so each of those can fail: without the ACL the same forgery drives the arm, the
+//! site's `lease.legacy_selector = false` alone refuses the DESIGN §4 selector (naming the
+//! keyed form), and a query on the holder's keyed lease key does release her lease — so the
+//! ACL is what stops that; and a site with the DESIGN §4 default (`legacy_selector = true`)
+//! lets any operator release the holder's lease with `?op=alice;action=release` and take it.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -26,7 +32,7 @@ use rcgen::{
     KeyPair, KeyUsagePurpose,
 };
 use teleop_operator::link::{Mode, ZenohSettings};
-use teleop_protocol::keys::LeaseAction;
+use teleop_protocol::keys::{LeaseAction, LeaseForm};
 use teleop_protocol::messages::*;
 use teleop_protocol::time::unix_now_ns;
 use teleop_protocol::{decode, encode};
@@ -57,6 +63,25 @@ fn free_udp_port() -> u16 {
 fn set(c: &mut zenoh::Config, key: &str, v: serde_json::Value) {
     c.insert_json5(key, &v.to_string())
         .unwrap_or_else(|e| panic!("{key}: {e}"));
+}
+
+/// configs/secure/operator.toml, validated.
+fn secure_operator_config() -> teleop_operator::config::Config {
+    let path = secure_dir().join("operator.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let raw = teleop_operator::config::RawConfig::from_toml(&text, &path).unwrap();
+    teleop_operator::config::Config::from_raw(raw).unwrap()
+}
+
+/// The lease form configs/secure/operator.toml asks for (keyed: the only one its ACL grants).
+fn secure_lease_form() -> LeaseForm {
+    let form = secure_operator_config().link.lease_form;
+    assert_eq!(
+        form,
+        LeaseForm::Keyed,
+        "operator.toml: [lease] keyed = true"
+    );
+    form
 }
 
 /// The test password of a user.
@@ -258,6 +283,10 @@ impl Router {
             cfg.zenoh.config_file.as_deref(),
             Some(Path::new("/etc/teleop/site-client-tls.json5"))
         );
+        assert!(
+            !cfg.lease.legacy_selector,
+            "cell.toml: [lease] legacy_selector = false"
+        );
         cfg.controller = SiteConfig::defaults().unwrap().controller;
         cfg.zenoh.connect = vec![self.quic.clone()];
         cfg.zenoh.config_file = Some(self.client_file("cell1-site"));
@@ -342,15 +371,30 @@ async fn drive(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
     }
 }
 
-/// A lease query as `op` with a short timeout; `None` when no reply came.
-async fn try_lease(s: &zenoh::Session, op: &str) -> Option<LeaseReply> {
+/// One lease query on `selector` with a short timeout; `None` when no reply came.
+async fn lease_get(s: &zenoh::Session, selector: &str) -> Option<LeaseReply> {
     let replies = s
-        .get(format!("teleop/cell1/site/lease?op={op};action=acquire"))
+        .get(selector)
         .timeout(Duration::from_millis(800))
         .await
         .unwrap();
     let reply = replies.recv_async().await.ok()?;
     Some(decode(&reply.result().ok()?.payload().to_bytes()).unwrap())
+}
+
+/// [`lease_get`] of every selector at once (a query that gets no reply costs its timeout once,
+/// not once per selector).
+async fn lease_gets<'a>(
+    s: &zenoh::Session,
+    selectors: &[&'a str],
+) -> Vec<(&'a str, Option<LeaseReply>)> {
+    let replies = futures_util::future::join_all(selectors.iter().map(|q| lease_get(s, q))).await;
+    selectors.iter().copied().zip(replies).collect()
+}
+
+/// The lease holder in the site's status.
+fn holder(site: &RunningSite) -> Option<String> {
+    site.status().lease.map(|l| l.holder)
 }
 
 /// Whether `zenoh::open` of `c` fails (the router refused the client).
@@ -517,11 +561,37 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     assert_eq!(w.status().unwrap().state, SiteState::Idle);
     drop(Watch::start(&r.client("observer-2", &r.tls).await).await);
 
+    // (a) The operator agent's own lease loop, set up as configs/secure/operator.toml does it
+    // (`[lease] keyed = true`; with bob's id, as his PC would run it), holds the lease through
+    // the router and gives it back on close.
+    {
+        let mut cfg = secure_operator_config();
+        cfg.operator = teleop_protocol::OperatorId::new("bob").unwrap();
+        let link = teleop_operator::link::Link::start(
+            r.client("bob", &r.quic).await,
+            &cfg.cell,
+            &cfg.operator,
+            &cfg.link,
+            None,
+        )
+        .await
+        .unwrap();
+        let t0 = Instant::now();
+        while !link.lease_held() && t0.elapsed() < Duration::from_secs(5) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert!(link.lease_held(), "the agent never got its keyed lease");
+        assert_eq!(holder(&site).as_deref(), Some("bob"));
+        link.close().await;
+        assert_eq!(holder(&site), None, "the agent's release");
+    }
+
     // The operator alice takes the lease.
     let alice_s = r.client("alice", &r.quic).await;
     let mut alice = ScriptedOperator::with_session(alice_s, "cell1", "alice")
         .await
-        .unwrap();
+        .unwrap()
+        .with_lease_form(secure_lease_form());
     let lr = alice.lease(LeaseAction::Acquire).await.unwrap();
     assert!(lr.granted, "{lr:?}");
     let renewer = alice.spawn_renewer();
@@ -546,11 +616,20 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
             1,
             "a forged clock answered"
         );
-        for op in ["mallory", "alice"] {
-            let lr = try_lease(&observer, op).await;
+        for (q, lr) in lease_gets(
+            &observer,
+            &[
+                "teleop/cell1/site/lease?op=mallory;action=acquire",
+                "teleop/cell1/site/lease?op=alice;action=release",
+                "teleop/cell1/site/lease/mallory?action=acquire",
+                "teleop/cell1/site/lease/alice?action=release",
+            ],
+        )
+        .await
+        {
             assert!(
                 lr.is_none(),
-                "the observer's lease query reached the site: {lr:?}"
+                "the observer's lease query {q} reached the site: {lr:?}"
             );
         }
         assert!(
@@ -585,7 +664,8 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     let bob_s = r.client("bob", &r.quic).await;
     let mut bob = ScriptedOperator::with_session(bob_s, "cell1", "bob")
         .await
-        .unwrap();
+        .unwrap()
+        .with_lease_form(secure_lease_form());
     let rb = bob.lease(LeaseAction::Acquire).await.unwrap();
     assert!(!rb.granted, "{rb:?}");
     assert_eq!(rb.holder.as_deref(), Some("alice"), "{rb:?}");
@@ -602,6 +682,40 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     assert!((15..=20).contains(&refused), "{:?}", s.counters);
     assert_eq!(s.counters.accepted, before.accepted, "{:?}", s.counters);
     assert!(dist(w.measured(), start) < 1e-4, "bob moved the arm");
+
+    // (c') bob tries to take the lease by naming alice: release it on her lease key and with
+    // the DESIGN §4 selector, acquire on both forms. The ACL lets him query only his own key:
+    // everything else gets no reply, and the site refuses what reaches it.
+    let attempts = lease_gets(
+        &bob.session,
+        &[
+            "teleop/cell1/site/lease/alice?action=release",
+            "teleop/cell1/site/lease?op=alice;action=release",
+            "teleop/cell1/site/lease/alice?action=acquire",
+            "teleop/cell1/site/lease?op=bob;action=acquire",
+            "teleop/cell1/site/lease/bob?action=acquire",
+            "teleop/cell1/site/lease/bob?op=alice;action=release",
+        ],
+    )
+    .await;
+    for (q, lr) in &attempts {
+        assert!(
+            lr.as_ref().is_none_or(|l| !l.granted),
+            "bob's {q} was granted: {lr:?}"
+        );
+        let own_key = q.starts_with("teleop/cell1/site/lease/bob?");
+        assert_eq!(lr.is_some(), own_key, "{q}: {lr:?}");
+    }
+    let own = attempts[4].1.as_ref().unwrap();
+    assert_eq!(own.holder.as_deref(), Some("alice"), "{own:?}");
+    let forged_op = attempts[5].1.as_ref().unwrap();
+    assert!(
+        forged_op.reason.as_deref().unwrap_or("").contains("op="),
+        "{forged_op:?}"
+    );
+    let lr = alice.lease(LeaseAction::Renew).await.unwrap();
+    assert!(lr.granted, "alice lost her lease to bob: {lr:?}");
+    assert_eq!(holder(&site).as_deref(), Some("alice"));
 
     // (e) alice does move the arm: +3 cm in x, ramped, then held until it arrives (≤ 5 s).
     for k in 0..=90 {
@@ -679,7 +793,8 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     let alice_s = r.client("alice", &r.quic).await;
     let alice = ScriptedOperator::with_session(alice_s, "cell1", "alice")
         .await
-        .unwrap();
+        .unwrap()
+        .with_lease_form(secure_lease_form());
     assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
     let renewer = alice.spawn_renewer();
     tokio::time::sleep(Duration::from_millis(800)).await;
@@ -694,7 +809,7 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
         2,
         "alice's and the forged clock"
     );
-    let lr = try_lease(&observer, "mallory").await;
+    let lr = lease_get(&observer, "teleop/cell1/site/lease/mallory?action=acquire").await;
     assert!(
         lr.as_ref().is_some_and(|l| !l.granted),
         "without the ACL the query reaches the site (and is refused there): {lr:?}"
@@ -721,8 +836,66 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     assert!(moved > 0.02, "forged commands moved the arm only {moved} m");
     eprintln!("without the ACL, forged commands moved the arm {moved:.4} m");
 
+    // The lease without the ACL. cell.toml's legacy_selector = false alone refuses bob the
+    // DESIGN §4 selector, naming the keyed form …
+    let bob = r.client("bob", &r.quic).await;
+    let lr = lease_get(&bob, "teleop/cell1/site/lease?op=alice;action=release")
+        .await
+        .expect("without the ACL the legacy query reaches the site");
+    assert!(!lr.granted, "{lr:?}");
+    let reason = lr.reason.as_deref().unwrap_or("");
+    assert!(
+        reason.contains("legacy_selector") && reason.contains("teleop/cell1/site/lease/ID"),
+        "{lr:?}"
+    );
+    assert_eq!(holder(&site).as_deref(), Some("alice"));
+    // … but nothing binds bob to his own lease key: naming alice's releases her lease. The
+    // ACL is what stops this in the tests above.
+    let lr = lease_get(&bob, "teleop/cell1/site/lease/alice?action=release")
+        .await
+        .unwrap();
+    assert!(lr.granted, "{lr:?}");
     renewer.abort();
+    let lr = alice.lease(LeaseAction::Renew).await.unwrap();
+    assert!(!lr.granted, "{lr:?}");
+    assert_eq!(holder(&site), None);
+
     drop((alice, forged, w));
     site.shutdown().await.unwrap();
     r.session.close().await.unwrap();
+}
+
+/// Control for the lease: a site with the DESIGN §4 default (`lease.legacy_selector = true`)
+/// and no ACL in the way (a peer site, no router). `bob` releases `alice`'s lease with
+/// `?op=alice;action=release` and takes it: the theft that configs/secure/ stops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn with_the_legacy_selector_any_operator_takes_the_lease() {
+    let _turn = HEAVY.lock().await;
+    assert!(SiteConfig::defaults().unwrap().lease.legacy_selector);
+    let (site, ep) = teleop_tests::start_site().await.unwrap();
+    let alice = ScriptedOperator::connect(&ep, "cell1", "alice")
+        .await
+        .unwrap();
+    assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
+    let bob = ScriptedOperator::connect(&ep, "cell1", "bob")
+        .await
+        .unwrap();
+    let lr = lease_get(
+        &bob.session,
+        "teleop/cell1/site/lease?op=alice;action=release",
+    )
+    .await
+    .unwrap();
+    assert!(lr.granted, "{lr:?}");
+    let lr = bob.lease(LeaseAction::Acquire).await.unwrap();
+    assert!(lr.granted, "{lr:?}");
+    let lr = alice.lease(LeaseAction::Renew).await.unwrap();
+    assert!(!lr.granted, "{lr:?}");
+    assert!(
+        lr.reason.as_deref().unwrap_or("").contains("held by bob"),
+        "{lr:?}"
+    );
+    assert_eq!(holder(&site).as_deref(), Some("bob"));
+    drop((alice, bob));
+    site.shutdown().await.unwrap();
 }
