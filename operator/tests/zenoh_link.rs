@@ -64,6 +64,17 @@ impl VrSource for Slide {
     }
 }
 
+/// The operator agent as `alice` on `session`, rosbridge on a free port, driven by [`Slide`].
+async fn start_alice(session: &Session) -> run::OperatorHandle {
+    let mut raw = RawConfig::default();
+    raw.operator.id = "alice".into();
+    raw.rosbridge.bind = "127.0.0.1:0".into();
+    let config = Config::from_raw(raw).unwrap();
+    run::start(session.clone(), &config, Some(Box::new(Slide)))
+        .await
+        .unwrap()
+}
+
 async fn within<T>(what: &str, f: impl std::future::Future<Output = T>) -> T {
     tokio::time::timeout(WAIT, f)
         .await
@@ -118,13 +129,7 @@ async fn operator_against_fake_site() {
         .unwrap();
     let cmds = site.declare_subscriber(keys.cmd_all()).await.unwrap();
 
-    let mut raw = RawConfig::default();
-    raw.operator.id = "alice".into();
-    raw.rosbridge.bind = "127.0.0.1:0".into();
-    let config = Config::from_raw(raw).unwrap();
-    let handle = run::start(op_session.clone(), &config, Some(Box::new(Slide)))
-        .await
-        .unwrap();
+    let handle = start_alice(&op_session).await;
     let ws_addr = handle.rosbridge_addr().unwrap();
 
     // Commands: right key, valid JSON, our id, engaged, epoch 1, increasing seq.
@@ -330,13 +335,7 @@ async fn a_lost_lease_clutches_out_until_the_clutch_is_released() {
         .await
         .unwrap();
     let cmds = site.declare_subscriber(keys.cmd_all()).await.unwrap();
-    let mut raw = RawConfig::default();
-    raw.operator.id = "alice".into();
-    raw.rosbridge.bind = "127.0.0.1:0".into();
-    let config = Config::from_raw(raw).unwrap();
-    let handle = run::start(op_session.clone(), &config, Some(Box::new(Slide)))
-        .await
-        .unwrap();
+    let handle = start_alice(&op_session).await;
     let next = || async {
         let s = within("a command", cmds.recv_async()).await.unwrap();
         decode_valid::<DeltaCommand>(&s.payload().to_bytes())

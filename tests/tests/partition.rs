@@ -285,6 +285,28 @@ impl Rig {
         self.hand.send_modify(|h| h.engaged = false);
     }
 
+    /// A new clutch epoch `epoch`: the hand moves at `vel_m_s` until the tool has moved 20 mm
+    /// (or 4 s pass), then lets go and the arm stops. Returns how far the tool moved, mm.
+    async fn drive_new_epoch(&self, epoch: u64, vel_m_s: [f64; 3]) -> f64 {
+        let p0 = self.tool_m();
+        self.set(Hand::moving(epoch, vel_m_s, 0.03));
+        self.until(Duration::from_secs(3), "the new epoch engages", |s| {
+            s.state == SiteState::Engaged
+        })
+        .await;
+        let t0 = Instant::now();
+        while dist(&self.tool_m(), &p0) < 0.02 && t0.elapsed() < Duration::from_secs(4) {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        let moved_mm = dist(&self.tool_m(), &p0) * 1e3;
+        self.clutch_out();
+        self.until(Duration::from_secs(3), "stopped after clutch-out", |s| {
+            s.state == SiteState::Stopped
+        })
+        .await;
+        moved_mm
+    }
+
     /// Polls the site status every 2 ms until `pred` holds and returns the time it took (a
     /// starved test thread can miss a state as short as a hold's braking; exact times come from
     /// the recording); past
@@ -616,22 +638,7 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     let t_new = unix_now_ns();
 
     // A new clutch epoch drives again (from the measured pose, no jump).
-    let p0 = rig.tool_m();
-    rig.set(Hand::moving(2, [0.0, -0.1, 0.0], 0.03));
-    rig.until(Duration::from_secs(2), "the new epoch engages", |s| {
-        s.state == SiteState::Engaged
-    })
-    .await;
-    let t0 = Instant::now();
-    while dist(&rig.tool_m(), &p0) < 0.02 && t0.elapsed() < Duration::from_secs(4) {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let moved_new_mm = dist(&rig.tool_m(), &p0) * 1e3;
-    rig.clutch_out();
-    rig.until(Duration::from_secs(3), "stopped after clutch-out", |s| {
-        s.state == SiteState::Stopped
-    })
-    .await;
+    let moved_new_mm = rig.drive_new_epoch(2, [0.0, -0.1, 0.0]).await;
     let rec = rig.finish().await;
     let max_step = rec.assert_safe();
     assert!(moved_new_mm >= 20.0, "new epoch moved {moved_new_mm:.1} mm");
@@ -969,24 +976,8 @@ async fn reset_holds_and_zenoh_reconnects() {
         &tool_of(&rig.chain, &rig.joints()),
         &tool_of(&rig.chain, &q_regrant),
     ) * 1e3;
-    let (p0, t_new) = (rig.tool_m(), unix_now_ns());
-    rig.set(Hand::moving(2, [0.0, 0.1, 0.0], 0.03));
-    rig.until(
-        Duration::from_secs(3),
-        "the new epoch engages after the reconnect",
-        |s| s.state == SiteState::Engaged,
-    )
-    .await;
-    let t1 = Instant::now();
-    while dist(&rig.tool_m(), &p0) < 0.02 && t1.elapsed() < Duration::from_secs(4) {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let moved_new_mm = dist(&rig.tool_m(), &p0) * 1e3;
-    rig.clutch_out();
-    rig.until(Duration::from_secs(3), "stopped", |s| {
-        s.state == SiteState::Stopped
-    })
-    .await;
+    let t_new = unix_now_ns();
+    let moved_new_mm = rig.drive_new_epoch(2, [0.0, 0.1, 0.0]).await;
     let proxy = rig.proxy.ctl().stats();
     let rec = rig.finish().await;
     let max_step = rec.assert_safe();
@@ -1069,22 +1060,7 @@ async fn old_epoch_must_not_move_after_the_lease_is_granted_again() {
     // Clutch-out, then a new epoch drives from where the arm stands.
     rig.clutch_out();
     tokio::time::sleep(Duration::from_millis(100)).await;
-    let p0 = rig.tool_m();
-    rig.set(Hand::moving(2, [0.0, 0.1, 0.0], 0.03));
-    rig.until(Duration::from_secs(3), "the new epoch engages", |s| {
-        s.state == SiteState::Engaged
-    })
-    .await;
-    let t1 = Instant::now();
-    while dist(&rig.tool_m(), &p0) < 0.02 && t1.elapsed() < Duration::from_secs(4) {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let moved_new_mm = dist(&rig.tool_m(), &p0) * 1e3;
-    rig.clutch_out();
-    rig.until(Duration::from_secs(3), "stopped", |s| {
-        s.state == SiteState::Stopped
-    })
-    .await;
+    let moved_new_mm = rig.drive_new_epoch(2, [0.0, 0.1, 0.0]).await;
     let rec = rig.finish().await;
     rec.assert_safe();
     let refused = rec
