@@ -9,6 +9,9 @@
 //! Clutch-out, or a stale stream, yields `release_repeats` commands with `engaged=false` and
 //! then nothing. [`InputMapper::interrupt`] (the lease was lost: the site has ended the epoch) is
 //! a clutch-out that holds until the clutch is released: only a fresh clutch-in engages again.
+//! Without the lease ([`InputMapper::set_lease_held`]) nothing engages; an epoch begins when
+//! clutch and lease are both there, from the pose of that moment, so a hand that moved while
+//! another operator drove never lands on the arm as one big first delta.
 //!
 //! Two input modes (DESIGN §7): `target_pose` (the paper's virtual end-effector copy,
 //! published in the base frame, plus engage / gripper topics) and `controller` (the raw
@@ -201,6 +204,8 @@ pub struct InputMapper {
     clutch_requested: bool,
     /// Clutched out by [`InputMapper::interrupt`]; cleared once the clutch is released.
     latched_out: bool,
+    /// Whether the lease is held (true unless told otherwise).
+    lease_held: bool,
     /// Pose at clutch-in of the current epoch, while engaged commands flow.
     at_clutch: Option<Isometry3<f64>>,
     recentre_pending: bool,
@@ -222,6 +227,7 @@ impl InputMapper {
             epoch: 0,
             clutch_requested: false,
             latched_out: false,
+            lease_held: true,
             at_clutch: None,
             recentre_pending: false,
             pose: None,
@@ -257,6 +263,12 @@ impl InputMapper {
     pub fn set_clutch(&mut self, on: bool) {
         self.clutch_requested = on;
         self.latched_out &= on;
+    }
+
+    /// Whether the site's lease is held. Without it no epoch engages (the site would refuse the
+    /// commands anyway); with it, a requested clutch engages a new epoch from the current pose.
+    pub fn set_lease_held(&mut self, held: bool) {
+        self.lease_held = held;
     }
 
     /// Ends the current epoch from outside (the lease was lost, so the site has held): clutch
@@ -330,7 +342,8 @@ impl InputMapper {
             .filter(|(_, t)| now.mono_ns.saturating_sub(*t) <= self.cfg.stale_ns)
             .map(|(p, _)| p);
         self.latched_out &= self.clutch_requested;
-        if let (true, Some(pose)) = (self.clutch_requested && !self.latched_out, fresh) {
+        let may_engage = self.clutch_requested && !self.latched_out && self.lease_held;
+        if let (true, Some(pose)) = (may_engage, fresh) {
             if self.at_clutch.is_none() || self.recentre_pending {
                 self.epoch += 1;
                 self.at_clutch = Some(pose);
@@ -495,6 +508,29 @@ mod tests {
         assert!(c.engaged);
         assert_eq!(c.epoch, 2);
         assert_eq!(c.delta, Delta::default());
+    }
+
+    #[test]
+    fn an_epoch_begins_with_the_lease_from_the_pose_of_that_moment() {
+        let mut m = InputMapper::new("alice", InputSettings::default());
+        m.set_lease_held(false);
+        m.set_clutch(true);
+        for k in 0..10 {
+            // The hand moves while another operator holds the lease.
+            m.set_pose(pose([0.1 + 0.01 * k as f64, 0.2, 0.3], [0.0; 3]), k);
+            assert_eq!(m.tick(at(k)), None, "engaged without the lease");
+        }
+        m.set_lease_held(true);
+        let c = m.tick(at(10)).unwrap();
+        assert!(c.engaged);
+        assert_eq!(c.epoch, 1);
+        assert_eq!(
+            c.delta,
+            Delta::default(),
+            "the old hand motion is not a delta"
+        );
+        m.set_pose(pose([0.2, 0.2, 0.3], [0.0; 3]), 11);
+        assert!(close(m.tick(at(11)).unwrap().delta.p, [0.01, 0.0, 0.0]));
     }
 
     #[test]

@@ -246,6 +246,7 @@ async fn main_loop(
                         mapper.interrupt();
                     }
                 }
+                mapper.set_lease_held(link.lease_held());
                 let bad_before = mapper.bad_poses();
                 let cmd = mapper.tick(now());
                 if mapper.bad_poses() != bad_before && mapper.bad_poses().is_power_of_two() {
