@@ -567,8 +567,9 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     {
         let mut cfg = secure_operator_config();
         cfg.operator = teleop_protocol::OperatorId::new("bob").unwrap();
+        let session = r.client("bob", &r.quic).await;
         let link = teleop_operator::link::Link::start(
-            r.client("bob", &r.quic).await,
+            session.clone(),
             &cfg.cell,
             &cfg.operator,
             &cfg.link,
@@ -584,6 +585,7 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
         assert_eq!(holder(&site).as_deref(), Some("bob"));
         link.close().await;
         assert_eq!(holder(&site), None, "the agent's release");
+        session.close().await.unwrap();
     }
 
     // The operator alice takes the lease.
@@ -695,6 +697,7 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
             "teleop/cell1/site/lease?op=bob;action=acquire",
             "teleop/cell1/site/lease/bob?action=acquire",
             "teleop/cell1/site/lease/bob?op=alice;action=release",
+            "teleop/cell1/site/lease/*?action=release",
         ],
     )
     .await;
@@ -765,6 +768,11 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     assert_eq!(site.status().state, SiteState::Estop);
     assert_eq!(site.sim().unwrap().alarm(), None);
 
+    // Closed, not just dropped, before the router goes: a client session left to its drop
+    // has been seen to hold the test up for 10 s.
+    for s in [&alice.session, &bob.session, &observer] {
+        s.close().await.unwrap();
+    }
     drop((alice, bob, w));
     site.shutdown().await.unwrap();
     r.session.close().await.unwrap();
@@ -860,6 +868,9 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     assert!(!lr.granted, "{lr:?}");
     assert_eq!(holder(&site), None);
 
+    for s in [&bob, &alice.session, &observer] {
+        s.close().await.unwrap();
+    }
     drop((alice, forged, w));
     site.shutdown().await.unwrap();
     r.session.close().await.unwrap();
