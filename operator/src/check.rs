@@ -1,7 +1,7 @@
 //! `teleop-operator check`: the operator-PC preflight checklist (issue 8, docs/DEPLOY.md).
 //!
 //! Owns the operator-side checks and their wording: each [`Line`] is PASS, INFO, WARN or FAIL,
-//! with the fix for anything that does not pass; the binary prints [`Report::print`] and exits
+//! with the fix for anything that does not pass; the binary prints the [`Report`] and exits
 //! non-zero when [`Report::failed`].
 //!
 //! Must never: publish a `DeltaCommand` or an e-stop, declare this operator's liveliness token,
@@ -10,7 +10,7 @@
 //! operator id is connected (its release would take that agent's lease).
 //!
 //! Lines, in order:
-//! - `config`: the file and overrides validated ([`Report::config_error`] when they are not).
+//! - `config`: the file and overrides validated ([`config_error`] when they are not).
 //! - `rosbridge`: the bind address is free (a bind test), unless rosbridge is off.
 //! - `zenoh listen`: each `tcp/` or `tls/` listen endpoint is free.
 //! - `zenoh connect`: a TCP connect to each `tcp/` or `tls/` connect endpoint; UDP-based ones
@@ -32,7 +32,6 @@
 //!   `teleop/{cell}/operator/{op}/clock` (it syncs clocks with the lease holder only) and then
 //!   reported `clock_synced`; plus the wall-clock offset estimated from `SiteStatus` stamps.
 
-use std::io::Write;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -71,99 +70,24 @@ pub const ROSBRIDGE_FIX: &str = "another program holds the port (a teleop-operat
 running, or a ROS rosbridge_server): stop it, or choose another address with --rosbridge ADDR \
 or rosbridge.bind (and the same port in Unity's RosConnector)";
 
-/// Outcome of one line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Outcome {
-    /// Fine.
-    Pass,
-    /// Informational: nothing to fix.
-    Info,
-    /// Worth knowing; does not fail the check.
-    Warn,
-    /// Must be fixed; the check exits non-zero.
-    Fail,
-}
+pub use teleop_protocol::report::{Line, Outcome, Report};
 
-impl Outcome {
-    /// The printed tag.
-    pub fn tag(self) -> &'static str {
-        match self {
-            Self::Pass => "PASS",
-            Self::Info => "INFO",
-            Self::Warn => "WARN",
-            Self::Fail => "FAIL",
-        }
-    }
-}
-
-/// One checklist line.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Line {
-    /// What was checked.
-    pub what: String,
-    /// Result.
-    pub outcome: Outcome,
-    /// What was seen.
-    pub detail: String,
-    /// How to fix a failure or warning.
-    pub fix: Option<String>,
-}
-
-/// The whole checklist.
-#[derive(Debug, Clone, Default)]
-pub struct Report {
-    /// Lines in order.
-    pub lines: Vec<Line>,
-}
-
-impl Report {
-    fn push(&mut self, what: &str, outcome: Outcome, detail: String, fix: Option<&str>) {
-        self.lines.push(Line {
-            what: what.to_owned(),
-            outcome,
-            detail,
-            fix: fix.map(str::to_owned),
-        });
-    }
-
-    /// The report of a configuration that did not load or validate (`error` names the file
-    /// or the key).
-    pub fn config_error(origin: &str, error: &str) -> Self {
-        let mut r = Self::default();
-        let detail = if error.contains(origin) {
-            error.to_owned()
-        } else {
-            format!("{origin}: {error}")
-        };
-        r.push(
-            "config",
-            Outcome::Fail,
-            detail,
-            Some("fix the file or the key named above (teleop-operator print-config prints a complete valid file)"),
-        );
-        r
-    }
-
-    /// Whether any line failed.
-    pub fn failed(&self) -> bool {
-        self.lines.iter().any(|l| l.outcome == Outcome::Fail)
-    }
-
-    /// The first line about `what`.
-    pub fn line(&self, what: &str) -> Option<&Line> {
-        self.lines.iter().find(|l| l.what == what)
-    }
-
-    /// Prints `PASS/INFO/WARN/FAIL  what: detail`, and the fix under a warning or failure.
-    pub fn print(&self, out: &mut impl Write) -> std::io::Result<()> {
-        for l in &self.lines {
-            writeln!(out, "{}  {}: {}", l.outcome.tag(), l.what, l.detail)?;
-            if let (Some(f), Outcome::Warn | Outcome::Fail) = (&l.fix, l.outcome) {
-                writeln!(out, "      fix: {f}")?;
-            }
-        }
-        Ok(())
-    }
+/// The report of a configuration that did not load or validate (`error` names the file
+/// or the key).
+pub fn config_error(origin: &str, error: &str) -> Report {
+    let mut r = Report::default();
+    let detail = if error.contains(origin) {
+        error.to_owned()
+    } else {
+        format!("{origin}: {error}")
+    };
+    r.push(
+        "config",
+        Outcome::Fail,
+        detail,
+        Some("fix the file or the key named above (teleop-operator print-config prints a complete valid file)"),
+    );
+    r
 }
 
 /// How long the check waits and how much it measures.
@@ -1025,21 +949,16 @@ mod tests {
     }
 
     #[test]
-    fn print_shows_fix_only_for_warn_and_fail() {
-        let mut r = Report::default();
-        r.push("a", Outcome::Pass, "ok".into(), Some("never shown"));
-        r.push("b", Outcome::Info, "fyi".into(), Some("never shown"));
-        r.push("c", Outcome::Fail, "broken".into(), Some("do this"));
-        let mut out = Vec::new();
-        r.print(&mut out).unwrap();
-        let text = String::from_utf8(out).unwrap();
-        assert_eq!(
-            text,
-            "PASS  a: ok\nINFO  b: fyi\nFAIL  c: broken\n      fix: do this\n"
-        );
+    fn config_error_is_one_failed_line_naming_the_origin() {
+        let r = config_error("x.toml", "input.rate_hz: bad");
         assert!(r.failed());
-        assert!(!Report::default().failed());
-        assert!(Report::config_error("x.toml", "input.rate_hz: bad").failed());
+        assert_eq!(r.lines.len(), 1);
+        assert_eq!(r.lines[0].detail, "x.toml: input.rate_hz: bad");
+        let r = config_error("x.toml", "x.toml: line 3: bad");
+        assert_eq!(
+            r.lines[0].detail, "x.toml: line 3: bad",
+            "origin not repeated"
+        );
     }
 
     #[test]

@@ -11,6 +11,7 @@
 //! - [`codec`]: [`encode`] / [`decode`] (JSON, bounded to [`MAX_PAYLOAD_BYTES`]).
 //! - [`validate`]: [`Validate`] and [`Valid`], the only way to obtain a checked inbound message.
 //! - [`pose`]: rotation vectors, `anchor ∘ delta`, `target ⊖ current`, interpolation.
+//! - [`report`]: the preflight checklist report both agents' `check` print.
 //! - [`time`]: nanosecond time helpers and clock-offset estimation from one exchange.
 //!
 //! ```
@@ -28,6 +29,7 @@ pub mod ids;
 pub mod keys;
 pub mod messages;
 pub mod pose;
+pub mod report;
 pub mod time;
 pub mod validate;
 

@@ -12,7 +12,6 @@
 //! the median RTT, the estimated one-way latency, against the pipeline's latency limits and
 //! stale gate.
 
-use std::io::Write;
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::time::Duration;
 
@@ -28,71 +27,7 @@ use crate::melfa::sim::{SimServer, SimServerConfig};
 use crate::pipeline::latency::{self, LatencyAction};
 use crate::site::clock::ClockSync;
 
-/// Outcome of one line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Outcome {
-    /// Fine.
-    Pass,
-    /// Informational: nothing to fix.
-    Info,
-    /// Worth knowing; does not fail the check.
-    Warn,
-    /// Must be fixed; the check exits non-zero.
-    Fail,
-}
-
-/// One checklist line.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Line {
-    /// What was checked.
-    pub what: String,
-    /// Result.
-    pub outcome: Outcome,
-    /// What was seen.
-    pub detail: String,
-    /// How to fix a failure or warning.
-    pub fix: Option<String>,
-}
-
-/// The whole checklist.
-#[derive(Debug, Clone, Default)]
-pub struct Report {
-    /// Lines in order.
-    pub lines: Vec<Line>,
-}
-
-impl Report {
-    fn push(&mut self, what: &str, outcome: Outcome, detail: String, fix: Option<&str>) {
-        self.lines.push(Line {
-            what: what.to_owned(),
-            outcome,
-            detail,
-            fix: fix.map(str::to_owned),
-        });
-    }
-
-    /// Whether any line failed.
-    pub fn failed(&self) -> bool {
-        self.lines.iter().any(|l| l.outcome == Outcome::Fail)
-    }
-
-    /// Prints `PASS/WARN/FAIL what: detail` and the fix under it.
-    pub fn print(&self, out: &mut impl Write) -> std::io::Result<()> {
-        for l in &self.lines {
-            let tag = match l.outcome {
-                Outcome::Pass => "PASS",
-                Outcome::Info => "INFO",
-                Outcome::Warn => "WARN",
-                Outcome::Fail => "FAIL",
-            };
-            writeln!(out, "{tag}  {}: {}", l.what, l.detail)?;
-            if let (Some(f), Outcome::Warn | Outcome::Fail) = (&l.fix, l.outcome) {
-                writeln!(out, "      fix: {f}")?;
-            }
-        }
-        Ok(())
-    }
-}
+pub use teleop_protocol::report::{Line, Outcome, Report};
 
 /// Fix text for a controller that does not answer.
 pub const CONTROLLER_FIX: &str = "check the controller IP and port (Mxt UDP 10000), that the PC's \
@@ -382,21 +317,12 @@ pub fn run_check_with(cfg: &SiteConfig, origin: &str, opts: &CheckOptions) -> Re
     r
 }
 
-fn line(what: &str, outcome: Outcome, detail: String, fix: Option<&str>) -> Line {
-    Line {
-        what: what.to_owned(),
-        outcome,
-        detail,
-        fix: fix.map(str::to_owned),
-    }
-}
-
 /// The operator lines. Blocking (zenoh's `Wait` API): runs on a thread of its own so that it
 /// works whether or not the caller is inside an async runtime.
 fn operator_lines(z: &ZenohConfig, keys: &Keys, max_age_s: f64, o: &CheckOptions) -> Vec<Line> {
     const WHAT: &str = "operator liveliness";
     if z.listen.is_empty() && z.connect.is_empty() && !z.multicast {
-        return vec![line(
+        return vec![Line::new(
             WHAT,
             Outcome::Info,
             "not checked: no free listen endpoint and no connect endpoint to meet an operator on"
@@ -410,7 +336,7 @@ fn operator_lines(z: &ZenohConfig, keys: &Keys, max_age_s: f64, o: &CheckOptions
     {
         Ok(s) => s,
         Err(e) => {
-            return vec![line(
+            return vec![Line::new(
                 WHAT,
                 Outcome::Warn,
                 format!("not checked: cannot open a Zenoh session on the site's endpoints: {e}"),
@@ -421,7 +347,7 @@ fn operator_lines(z: &ZenohConfig, keys: &Keys, max_age_s: f64, o: &CheckOptions
     let ops = wait_operators(&session, keys, o.operator_wait);
     let mut lines = Vec::new();
     if ops.is_empty() {
-        lines.push(line(
+        lines.push(Line::new(
             WHAT,
             Outcome::Info,
             format!(
@@ -435,7 +361,7 @@ fn operator_lines(z: &ZenohConfig, keys: &Keys, max_age_s: f64, o: &CheckOptions
         ));
     } else {
         let names: Vec<&str> = ops.iter().map(OperatorId::as_str).collect();
-        lines.push(line(
+        lines.push(Line::new(
             WHAT,
             Outcome::Pass,
             format!(
@@ -542,7 +468,7 @@ fn clock_line(
         std::thread::sleep(Duration::from_millis(10));
     }
     let Some(best) = sync.estimate() else {
-        return line(
+        return Line::new(
             WHAT,
             Outcome::Fail,
             format!(
@@ -581,7 +507,7 @@ fn clock_line(
     const LATENCY_FIX: &str = "shorten the path (same LAN, a router nearer the cell, QUIC on \
 lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
     if one_way_s > max_age_s {
-        return line(
+        return Line::new(
             WHAT,
             Outcome::Fail,
             format!(
@@ -593,7 +519,7 @@ lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
         );
     }
     match latency::speed_scale(Some(one_way_s)) {
-        LatencyAction::Hold => line(
+        LatencyAction::Hold => Line::new(
             WHAT,
             Outcome::Fail,
             format!(
@@ -602,13 +528,13 @@ lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
             ),
             Some(LATENCY_FIX),
         ),
-        LatencyAction::Scale(s) if s < 1.0 => line(
+        LatencyAction::Scale(s) if s < 1.0 => Line::new(
             WHAT,
             Outcome::Warn,
             format!("{measured}: the site will scale speed to {s:.2}"),
             Some(LATENCY_FIX),
         ),
-        LatencyAction::Scale(_) if offset_ms.abs() > 100.0 => line(
+        LatencyAction::Scale(_) if offset_ms.abs() > 100.0 => Line::new(
             WHAT,
             Outcome::Warn,
             format!("{measured}: full speed; clocks differ by more than 100 ms"),
@@ -616,7 +542,7 @@ lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
                 "the site corrects for the offset, but enable NTP (chrony, systemd-timesyncd) on both PCs so logs and recordings line up",
             ),
         ),
-        LatencyAction::Scale(_) => line(
+        LatencyAction::Scale(_) => Line::new(
             WHAT,
             Outcome::Pass,
             format!(

@@ -15,9 +15,7 @@ fn check_passes_against_the_simulator() {
     let mut cfg = SiteConfig::defaults().unwrap();
     cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{}", free_port())];
     let r = run_check(&cfg, "test");
-    let mut out = Vec::new();
-    r.print(&mut out).unwrap();
-    let text = String::from_utf8(out).unwrap();
+    let text = r.to_string();
     assert!(!r.failed(), "{text}");
     let ctl = r.lines.iter().find(|l| l.what == "controller").unwrap();
     assert_eq!(ctl.outcome, Outcome::Pass, "{text}");
@@ -62,9 +60,7 @@ async fn check_measures_a_connected_operator() {
         .await
         .unwrap();
     let r = check.await.unwrap();
-    let mut out = Vec::new();
-    r.print(&mut out).unwrap();
-    let text = String::from_utf8(out).unwrap();
+    let text = r.to_string();
     eprintln!("{text}");
     assert!(!r.failed(), "{text}");
     let live = r

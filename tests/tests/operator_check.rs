@@ -32,9 +32,7 @@ fn config(id: &str, connect: &str, rosbridge: Option<String>) -> Config {
 
 async fn check(cfg: &Config, s: &CheckSettings) -> (Report, String) {
     let r = run_check(cfg, "test", s).await;
-    let mut out = Vec::new();
-    r.print(&mut out).unwrap();
-    let text = String::from_utf8(out).unwrap();
+    let text = r.to_string();
     eprintln!("--- check as {}:\n{text}", cfg.operator);
     (r, text)
 }

@@ -9,6 +9,7 @@
 //! teleop-operator check [--config …] [overrides…] [--site-wait-ms MS]   preflight checklist
 //! ```
 
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -242,9 +243,9 @@ async fn main() -> Result<ExitCode> {
             };
             let report = match load(&c.common).and_then(|raw| Ok(Config::from_raw(raw)?)) {
                 Ok(config) => check::run_check(&config, &origin, &settings).await,
-                Err(e) => check::Report::config_error(&origin, &format!("{e:#}")),
+                Err(e) => check::config_error(&origin, &format!("{e:#}")),
             };
-            report.print(&mut std::io::stdout().lock())?;
+            write!(std::io::stdout().lock(), "{report}")?;
             Ok(if report.failed() {
                 ExitCode::FAILURE
             } else {

@@ -1,6 +1,7 @@
 //! `teleop-robot-site`: parse the command line, load the configuration, set up logging, call the
 //! library. Every subcommand's logic lives in the library.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -272,7 +273,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
             };
             let report = teleop_robot_site::check::run_check(&cfg, &origin);
-            report.print(&mut std::io::stdout().lock())?;
+            write!(std::io::stdout().lock(), "{report}")?;
             Ok(if report.failed() {
                 ExitCode::FAILURE
             } else {
