@@ -233,6 +233,17 @@ pub struct Counters {
     pub missed_replies: u64,
     /// Faults entered.
     pub faults: u64,
+    /// Commands from the lease holder that could not move the arm because its clock offset was
+    /// unknown (extension, DESIGN §6.2; absent from older sites).
+    #[serde(default)]
+    pub unsynced: u64,
+    /// Epochs refused because their first command was far from the origin (`epoch_not_at_origin`,
+    /// extension, DESIGN §6.1).
+    #[serde(default)]
+    pub epoch_not_at_origin: u64,
+    /// Recorder entries dropped because its byte budget was full (extension).
+    #[serde(default)]
+    pub recorder_dropped: u64,
 }
 
 /// Site → all, `teleop/{cell}/site/status`, at ≥ 5 Hz and on every state change.
@@ -259,6 +270,15 @@ pub struct SiteStatus {
     /// Whether the lease holder's clock offset is known (extension; absent from older sites).
     #[serde(default)]
     pub clock_synced: bool,
+    /// Whether the force watchdog has a live wrench source (extension): `false` means force
+    /// monitoring is off (no F/T monitor) or blind (its samples stopped), and `Wrench` is not
+    /// published.
+    #[serde(default)]
+    pub force_monitoring: bool,
+    /// Why the arm is being slowed or stopped at the edge of what it can do, if it is
+    /// (extension): `singularity`, `reach`, `joint_limit`, `workspace`, `branch`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub limit: Option<String>,
 }
 
 /// Anyone → site, `teleop/{cell}/estop`.

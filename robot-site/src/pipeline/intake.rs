@@ -82,6 +82,22 @@ impl Reject {
     }
 }
 
+/// How old a command is, as the site judged it when it arrived (DESIGN §6.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CmdAge {
+    /// The sender's clock offset is unknown (no clock exchange with this operator's session
+    /// yet): the age cannot be judged, so the command must not move the arm.
+    Unsynced,
+    /// Judged on the site clock after the clock offset.
+    Judged {
+        /// The command's age, ns (negative: stamped in the site's future).
+        age_ns: i64,
+        /// The link's one-way latency from the clock exchange (median RTT/2), ns; the stale gate
+        /// is relative to it.
+        link_ns: i64,
+    },
+}
+
 /// Fixed-capacity operator id (no allocation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct OpKey {

@@ -32,6 +32,10 @@ pub enum HoldReason {
     ForceLimit,
     /// Lease released or revoked (site).
     LeaseLost,
+    /// The wrench stopped arriving while engaged: force monitoring is blind (site watchdog).
+    WrenchStale,
+    /// The process is stopping (SIGINT/SIGTERM, shutdown request): brake to rest, then END.
+    Shutdown,
     /// Any other external request.
     External,
 }
@@ -46,6 +50,8 @@ impl HoldReason {
             HoldReason::LatencyHigh => "latency_high",
             HoldReason::ForceLimit => "force_limit",
             HoldReason::LeaseLost => "lease_lost",
+            HoldReason::WrenchStale => "wrench_stale",
+            HoldReason::Shutdown => "shutdown",
             HoldReason::External => "hold_requested",
         }
     }

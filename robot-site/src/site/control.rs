@@ -20,7 +20,7 @@ use teleop_protocol::pose::iso_to_pose;
 use crate::kinematics::Joints;
 use crate::melfa::driver::{DriverEvent, DriverHandle, JointCommand, LinkState};
 use crate::melfa::mono_now_ns;
-use crate::pipeline::intake::Reject;
+use crate::pipeline::intake::{CmdAge, Reject};
 use crate::pipeline::supervisor::{FaultReason, HoldReason, PipelineEvent};
 use crate::pipeline::{Pipeline, PipelineCounters};
 use crate::record::{CycleSample, Record, RecordSink};
@@ -30,8 +30,8 @@ use crate::record::{CycleSample, Record, RecordSink};
 pub struct Inbound {
     /// The command.
     pub cmd: Valid<DeltaCommand>,
-    /// Its age on the site clock (ns), after the clock offset; 0 when not synced.
-    pub age_ns: i64,
+    /// Its age as judged on arrival (site clock, after the clock offset), or unsynced.
+    pub age: CmdAge,
 }
 
 /// Requests from the async side.
@@ -41,8 +41,13 @@ pub enum Request {
     Hold(HoldReason),
     /// Emergency stop.
     Estop,
-    /// Clear fault / e-stop (also resets the controller's alarm).
-    Reset,
+    /// Clear fault / e-stop (also resets the controller's alarm). `estops_seen` is
+    /// [`ControlShared::estops_raised`] when the reset was requested: a reset requested before an
+    /// e-stop never clears it (DESIGN §6.1).
+    Reset {
+        /// E-stops raised before this reset was requested.
+        estops_seen: u64,
+    },
     /// A fault raised outside the control thread.
     Fault(FaultReason),
 }
@@ -142,6 +147,17 @@ pub struct ControlShared {
     pub inbox_dropped: AtomicU64,
     /// Cycles in which no feedback arrived.
     pub cycles_without_feedback: AtomicU64,
+    /// The e-stop latch: e-stops raised since start (any e-stop message adds one). The control
+    /// thread checks it every cycle, ahead of every queued request (DESIGN §6.1).
+    estops_raised: AtomicU64,
+    /// When the current lease expires, site monotonic ns; 0 = no holder. Written by the Zenoh
+    /// side on every grant, renew, touch and release; the control thread holds on expiry.
+    lease_deadline_mono_ns: AtomicU64,
+    /// The lease holder's link one-way latency from its clock exchange (median RTT/2), ns;
+    /// `u64::MAX` = unknown (no clock sync yet).
+    link_one_way_ns: AtomicU64,
+    /// The lease holder's command latency p95 over the last second, ns; `u64::MAX` = unknown.
+    latency_p95_ns: AtomicU64,
     stop: AtomicBool,
 }
 
@@ -158,6 +174,10 @@ impl ControlShared {
             events_dropped: AtomicU64::new(0),
             inbox_dropped: AtomicU64::new(0),
             cycles_without_feedback: AtomicU64::new(0),
+            estops_raised: AtomicU64::new(0),
+            lease_deadline_mono_ns: AtomicU64::new(0),
+            link_one_way_ns: AtomicU64::new(u64::MAX),
+            latency_p95_ns: AtomicU64::new(u64::MAX),
             stop: AtomicBool::new(false),
         }
     }
@@ -174,6 +194,57 @@ impl ControlShared {
     /// Sends a request; false if the queue is full (requests are rare; never expected).
     pub fn request(&self, r: Request) -> bool {
         self.requests.push(r).is_ok()
+    }
+
+    /// Raises the e-stop latch (never blocks, never fails).
+    pub fn raise_estop(&self) {
+        self.estops_raised.fetch_add(1, Ordering::AcqRel);
+    }
+
+    /// E-stops raised since start.
+    pub fn estops_raised(&self) -> u64 {
+        self.estops_raised.load(Ordering::Acquire)
+    }
+
+    /// Requests a reset that may clear only the e-stops raised before now; false if the request
+    /// queue is full.
+    pub fn request_reset(&self) -> bool {
+        self.request(Request::Reset {
+            estops_seen: self.estops_raised(),
+        })
+    }
+
+    /// Sets when the current lease expires (site monotonic ns), `None` = no holder.
+    pub fn set_lease_deadline(&self, deadline_mono_ns: Option<u64>) {
+        self.lease_deadline_mono_ns
+            .store(deadline_mono_ns.unwrap_or(0), Ordering::Release);
+    }
+
+    /// When the current lease expires (site monotonic ns), `None` = no holder.
+    pub fn lease_deadline(&self) -> Option<u64> {
+        Some(self.lease_deadline_mono_ns.load(Ordering::Acquire)).filter(|&d| d != 0)
+    }
+
+    /// Sets the holder's link one-way latency (ns), `None` = unknown.
+    pub fn set_link_one_way(&self, ns: Option<u64>) {
+        self.link_one_way_ns
+            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+    }
+
+    /// The holder's link one-way latency (ns), `None` = unknown.
+    pub fn link_one_way(&self) -> Option<u64> {
+        Some(self.link_one_way_ns.load(Ordering::Acquire)).filter(|&v| v != u64::MAX)
+    }
+
+    /// Sets the holder's command latency p95 (ns), `None` = unknown.
+    pub fn set_latency_p95(&self, ns: Option<u64>) {
+        self.latency_p95_ns
+            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+    }
+
+    /// The holder's command latency p95 (ns), `None` = unknown.
+    pub fn latency_p95(&self) -> Option<u64> {
+        Some(self.latency_p95_ns.load(Ordering::Acquire)).filter(|&v| v != u64::MAX)
     }
 
     /// Sets the latency speed scale in [0, 1].
@@ -383,7 +454,12 @@ impl Loop {
                 }
             }
             while let Some(inb) = self.shared.inbox.pop() {
-                if let Err(reject) = self.pipeline.offer(&inb.cmd, inb.age_ns, now) {
+                // Until the pipeline judges `CmdAge` itself (issue 12), keep today's behaviour.
+                let age_ns = match inb.age {
+                    CmdAge::Judged { age_ns, .. } => age_ns,
+                    CmdAge::Unsynced => 0,
+                };
+                if let Err(reject) = self.pipeline.offer(&inb.cmd, age_ns, now) {
                     self.shared.emit(ControlEvent::Rejected {
                         seq: inb.cmd.seq,
                         reject,
@@ -500,7 +576,7 @@ impl Loop {
             Request::Hold(reason) => self.pipeline.hold(reason, now),
             Request::Estop => self.pipeline.estop(now),
             Request::Fault(f) => self.pipeline.fault(f, now),
-            Request::Reset if self.driver.link_state() == LinkState::Lost => {
+            Request::Reset { .. } if self.driver.link_state() == LinkState::Lost => {
                 // The controller program stopped (alarm) or the link dropped. Clearing the alarm
                 // is slow I/O (R3 over TCP); it is rare, operator-initiated, and nothing moves in
                 // `fault`, so the cycle may stretch here. Then re-handshake; the pipeline resets
@@ -514,7 +590,7 @@ impl Loop {
             }
             // Link up (e-stop, or a fault raised by the site): reset now; the pipeline re-seeds
             // from the next encoder reading.
-            Request::Reset => self.pipeline.reset(now),
+            Request::Reset { .. } => self.pipeline.reset(now),
         };
         if let Some(e) = e {
             self.shared.emit(ControlEvent::Pipeline(e));

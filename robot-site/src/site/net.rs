@@ -30,6 +30,7 @@ use super::clock::ClockSync;
 use super::control::{ControlEvent, ControlShared, Inbound, Request, Snapshot};
 use super::lease::{Lease, LeaseOutcome};
 use crate::melfa::mono_now_ns;
+use crate::pipeline::intake::CmdAge;
 use crate::pipeline::latency::{LatencyAction, LatencyWindow, speed_scale};
 use crate::pipeline::supervisor::HoldReason;
 use crate::record::{JsonTopic, Record, RecordSink};
@@ -176,17 +177,18 @@ impl Inner {
         let latency_ns = lock(&self.clocks)
             .get(&op)
             .and_then(|c| c.latency_ns(cmd.t_ns, recv_wall));
-        let age_ns = match latency_ns {
+        let age = match latency_ns {
             Some(l) => {
                 lock(&self.latency).push(now, l as f64 * 1e-9);
                 *lock(&self.last_latency_ms) = Some(l as f64 * 1e-6);
-                l
+                CmdAge::Judged {
+                    age_ns: l,
+                    link_ns: 0,
+                }
             }
-            // Without a clock offset the age cannot be judged; speed is held at the minimum
-            // scale instead (see `update_speed_scale`).
-            None => 0,
+            None => CmdAge::Unsynced,
         };
-        self.shared.admit(Inbound { cmd, age_ns });
+        self.shared.admit(Inbound { cmd, age });
     }
 
     fn on_estop(&self, payload: &[u8]) -> Option<EStop> {
@@ -384,8 +386,13 @@ impl Inner {
                 watchdog_holds: pc.watchdog_holds,
                 missed_replies: snap.map_or(0, |s| s.missed_replies),
                 faults: pc.faults,
+                unsynced: 0,
+                epoch_not_at_origin: 0,
+                recorder_dropped: 0,
             },
             clock_synced: synced,
+            force_monitoring: true,
+            limit: None,
         }
     }
 }
@@ -555,7 +562,7 @@ impl Net {
         let etx = ev_tx.clone();
         tasks.push(tokio::spawn(async move {
             while let Ok(q) = q_reset.recv_async().await {
-                let ok = i.shared.request(Request::Reset);
+                let ok = i.shared.request_reset();
                 *lock(&i.fault) = None;
                 let _ = etx.try_send((
                     EventKind::Reset,
