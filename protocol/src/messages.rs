@@ -336,6 +336,10 @@ pub struct SiteEvent {
     pub message: String,
     /// State after the event.
     pub state: SiteState,
+    /// The operator the event concerns, if one (extension; e.g. whose epoch was refused with
+    /// `epoch_not_at_origin`, so its agent can clutch out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub op: Option<String>,
 }
 
 /// Reply of the operator's `…/operator/{op}/clock` queryable.

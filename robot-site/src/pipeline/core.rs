@@ -32,7 +32,7 @@ use super::latency::MIN_SCALE;
 use super::paper::PaperFilter;
 use super::safety::{Clamps, clamp_joints, clamp_workspace, damping_law};
 use super::smooth::SmoothFilter;
-use super::supervisor::{Brake, EventCode, FaultReason, HoldReason, PipelineEvent};
+use super::supervisor::{Brake, EdgeLimit, EventCode, FaultReason, HoldReason, PipelineEvent};
 use crate::kinematics::{Chain, DampingLaw, Joints, dls_solve, manipulability};
 
 /// DLS iterations per cycle for the `none` filter (its target may be far away).
@@ -84,6 +84,13 @@ pub struct PipelineCounters {
     pub damped: u64,
     /// Cycles in which the filter's own speed limit (Cartesian or configuration-aware) acted.
     pub filter_saturated: u64,
+    /// Commands from the driving operator that could not act because its clock offset was
+    /// unknown (DESIGN §6.2).
+    pub unsynced: u64,
+    /// Epochs refused because their first command was far from the origin (DESIGN §6.1).
+    pub epoch_not_at_origin: u64,
+    /// Cycles in which the workspace-edge guard slowed or stopped the arm.
+    pub edge_limited: u64,
 }
 
 /// The result of one control cycle.
@@ -107,6 +114,8 @@ pub struct StepOutput {
     pub filter_saturated: bool,
     /// `|det J|` at the previous command (singularity indicator).
     pub manipulability: f64,
+    /// Why the edge guard slowed or stopped the arm this cycle, if it did.
+    pub limit: Option<EdgeLimit>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -599,6 +608,7 @@ impl Pipeline {
             clamps,
             filter_saturated: saturated,
             manipulability: w,
+            limit: None,
         }
     }
 

@@ -85,6 +85,34 @@ impl FaultReason {
     }
 }
 
+/// Why the arm is slowed or stopped at the edge of what it can do (`SiteStatus.limit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EdgeLimit {
+    /// Manipulability falling: near a singularity.
+    Singularity,
+    /// The target is out of the arm's reach.
+    Reach,
+    /// A joint at its limit margin.
+    JointLimit,
+    /// The configured workspace box.
+    Workspace,
+    /// Continuing would change the IK branch (elbow, wrist or shoulder).
+    Branch,
+}
+
+impl EdgeLimit {
+    /// Stable machine-readable code.
+    pub fn code(self) -> &'static str {
+        match self {
+            EdgeLimit::Singularity => "singularity",
+            EdgeLimit::Reach => "reach",
+            EdgeLimit::JointLimit => "joint_limit",
+            EdgeLimit::Workspace => "workspace",
+            EdgeLimit::Branch => "branch",
+        }
+    }
+}
+
 /// What happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EventCode {

@@ -21,7 +21,7 @@ use crate::kinematics::Joints;
 use crate::melfa::driver::{DriverEvent, DriverHandle, JointCommand, LinkState};
 use crate::melfa::mono_now_ns;
 use crate::pipeline::intake::{CmdAge, Reject};
-use crate::pipeline::supervisor::{FaultReason, HoldReason, PipelineEvent};
+use crate::pipeline::supervisor::{EdgeLimit, FaultReason, HoldReason, PipelineEvent};
 use crate::pipeline::{Pipeline, PipelineCounters};
 use crate::record::{CycleSample, Record, RecordSink};
 
@@ -121,6 +121,11 @@ pub struct Snapshot {
     pub connected: bool,
     /// Controller replies missed since start.
     pub missed_replies: u64,
+    /// A live wrench source feeds the force watchdog (false: no F/T monitor, or its samples
+    /// are stale); `Wrench` is not published without one.
+    pub force_monitoring: bool,
+    /// Why the edge guard slowed or stopped the arm, if it did.
+    pub limit: Option<EdgeLimit>,
 }
 
 /// Shared between the control thread and the async side.
@@ -515,6 +520,9 @@ impl Loop {
                 counters: *self.pipeline.counters(),
                 connected,
                 missed_replies: self.driver.counters().missed,
+                // Until the driver reports the wrench's age (issue 12 item 6).
+                force_monitoring: true,
+                limit: out.limit,
             };
             let _ = self.shared.snapshot.force_push(snap);
             if let Some(rec) = &self.recorder {

@@ -386,13 +386,13 @@ impl Inner {
                 watchdog_holds: pc.watchdog_holds,
                 missed_replies: snap.map_or(0, |s| s.missed_replies),
                 faults: pc.faults,
-                unsynced: 0,
-                epoch_not_at_origin: 0,
+                unsynced: pc.unsynced,
+                epoch_not_at_origin: pc.epoch_not_at_origin,
                 recorder_dropped: 0,
             },
             clock_synced: synced,
-            force_monitoring: true,
-            limit: None,
+            force_monitoring: snap.is_some_and(|s| s.force_monitoring),
+            limit: snap.and_then(|s| s.limit).map(|l| l.code().to_owned()),
         }
     }
 }
@@ -818,6 +818,7 @@ async fn publish_event(
         code: code.to_owned(),
         message: message.to_owned(),
         state,
+        op: None,
     };
     match kind {
         EventKind::Fault | EventKind::Estop => tracing::warn!("{code}: {message}"),
