@@ -13,6 +13,7 @@ use teleop_protocol::Validate;
 use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind};
 use teleop_robot_site::kinematics::{Chain, Joints};
 use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
+use teleop_robot_site::pipeline::intake::CmdAge;
 
 const DT_NS: u64 = 3_500_000;
 const DT: f64 = 0.0035;
@@ -86,7 +87,11 @@ fn bench_pipeline(filter: FilterKind) -> Result<Stats, Box<dyn std::error::Error
         };
         let t0 = Instant::now();
         if let Some(c) = &cmd {
-            let _ = black_box(p.offer(c, 0, t_ns));
+            let age = CmdAge::Judged {
+                age_ns: 0,
+                link_ns: 0,
+            };
+            let _ = black_box(p.offer(c, age, t_ns));
         }
         let out = p.step(t_ns, black_box(&meas), &[0.0; 6], 1.0);
         *slot = t0.elapsed().as_nanos() as u64;

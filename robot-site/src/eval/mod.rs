@@ -25,6 +25,7 @@ use crate::melfa::sim::{SimConfig, SimCore};
 use crate::metrics::report::{
     EventSample, JointSample, PoseSample, RunInfo, Series, TaskMetrics, compute,
 };
+use crate::pipeline::intake::CmdAge;
 use crate::pipeline::{FaultReason, Pipeline, PipelineConfig};
 
 /// Evaluation failures.
@@ -200,7 +201,11 @@ pub fn run_one(spec: &RunSpec, base: &PipelineConfig) -> Result<(TaskMetrics, Se
         }
         while in_flight.front().is_some_and(|(due, _)| *due <= now) {
             if let Some((due, cmd)) = in_flight.pop_front() {
-                let age = (now - due + spec.latency_ns) as i64;
+                // The modelled link is the whole latency: its one-way latency is `latency_ns`.
+                let age = CmdAge::Judged {
+                    age_ns: (now - due + spec.latency_ns) as i64,
+                    link_ns: spec.latency_ns as i64,
+                };
                 let _ = pipeline.offer(&cmd, age, now);
             }
         }

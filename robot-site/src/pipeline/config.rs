@@ -117,10 +117,16 @@ impl PipelineConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntakeConfig {
-    /// A command older than this on the site clock is dropped (`age > max_age_s` → stale).
+    /// A command whose age on the site clock exceeds the link's one-way latency by more than
+    /// this is dropped (`age − link > max_age_s` → stale); above 500 ms it always is.
     pub max_age_s: f64,
     /// A command stamped further than this in the site's future is dropped (clock sync broken).
     pub max_future_s: f64,
+    /// The first engaged command of a clutch epoch must lie within this distance of the epoch's
+    /// origin (`|Δp|`, m), or the epoch is refused (DESIGN §6.1).
+    pub epoch_origin_max_m: f64,
+    /// The same for the rotation (`|Δr|`, rad).
+    pub epoch_origin_max_rad: f64,
 }
 
 impl Default for IntakeConfig {
@@ -128,6 +134,8 @@ impl Default for IntakeConfig {
         IntakeConfig {
             max_age_s: 0.150,
             max_future_s: 0.100,
+            epoch_origin_max_m: 0.02,
+            epoch_origin_max_rad: 0.1,
         }
     }
 }
@@ -135,7 +143,14 @@ impl Default for IntakeConfig {
 impl IntakeConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         in_range("intake.max_age_s", self.max_age_s, 0.001, 10.0)?;
-        in_range("intake.max_future_s", self.max_future_s, 0.0, 10.0)
+        in_range("intake.max_future_s", self.max_future_s, 0.0, 10.0)?;
+        in_range("intake.epoch_origin_max_m", self.epoch_origin_max_m, 0.0, 0.5)?;
+        in_range(
+            "intake.epoch_origin_max_rad",
+            self.epoch_origin_max_rad,
+            0.0,
+            1.0,
+        )
     }
 }
 
@@ -488,5 +503,36 @@ mod tests {
         assert!((c.paper.n_p_m - 0.002).abs() < 1e-12);
         let e = toml::from_str::<PipelineConfig>("[paper]\ns_q = 1.0\n").unwrap_err();
         assert!(e.to_string().contains("s_q"), "{e}");
+    }
+
+    #[test]
+    fn epoch_origin_keys_map_and_are_range_checked() {
+        let c: PipelineConfig = toml::from_str(
+            "[intake]\nepoch_origin_max_m = 0.01\nepoch_origin_max_rad = 0.05\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (c.intake.epoch_origin_max_m, c.intake.epoch_origin_max_rad),
+            (0.01, 0.05)
+        );
+        assert_eq!(c.validate(), Ok(()));
+        let d = IntakeConfig::default();
+        assert_eq!((d.epoch_origin_max_m, d.epoch_origin_max_rad), (0.02, 0.1));
+        for (m, rad, field) in [
+            (-0.01, 0.1, "intake.epoch_origin_max_m"),
+            (f64::NAN, 0.1, "intake.epoch_origin_max_m"),
+            (0.02, 2.0, "intake.epoch_origin_max_rad"),
+        ] {
+            let mut c = PipelineConfig::default();
+            c.intake.epoch_origin_max_m = m;
+            c.intake.epoch_origin_max_rad = rad;
+            assert!(
+                matches!(c.validate(), Err(ConfigError::OutOfRange { field: f, .. }) if f == field),
+                "{m} {rad}"
+            );
+        }
+        let e = toml::from_str::<PipelineConfig>("[intake]\nepoch_origin_m = 0.01\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("epoch_origin_m"), "{e}");
     }
 }

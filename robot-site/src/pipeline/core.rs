@@ -8,10 +8,13 @@
 //!
 //! Per step:
 //! 1. `(FK, J)` at the last command sent (`q_sent`) — "commanded pose" and Jacobian.
-//! 2. The newest accepted command (if any) drives the state machine: clutch-in of a new epoch
-//!    captures the anchor from the **measured** pose (`FK(measured_q)`), the filter continues from
-//!    the last command sent (pose and velocity), so resuming never jumps; clutch-out → holding.
-//! 3. Watchdogs (engaged only): `|F| > max_force` → hold; `now − last_accept ≥ hold_after` → hold.
+//! 2. An epoch registered since the last step (its first engaged command arrived, judged or
+//!    not, and passed the origin rule of DESIGN §6.1) captures its anchor from the **measured**
+//!    pose (`FK(measured_q)`). The newest accepted command (if any) drives the state machine: the
+//!    first judged command of the registered epoch engages it, the filter continuing from the
+//!    last command sent (pose and velocity), so resuming never jumps; clutch-out → holding.
+//! 3. Watchdogs (engaged only): the operator clutched in anew (a newer epoch registered or
+//!    refused) → hold; `|F| > max_force` → hold; `now − last_accept ≥ hold_after` → hold.
 //! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
 //!    desired tool pose → box → IK: `q_raw = q_sent + J⁺_λ·(x_des ⊖ FK(q_sent))` (damped least
 //!    squares, λ growing as `|det J|` falls; one step for `paper`/`smooth`, whose per-cycle moves
@@ -27,7 +30,7 @@ use teleop_protocol::pose::apply_delta;
 
 use super::config::{ConfigError, PipelineConfig};
 use super::filter::{FilterCtx, MotionFilter, NoneFilter, twist_between};
-use super::intake::{Intake, OpKey, Reject, s_to_ns};
+use super::intake::{CmdAge, Intake, OpKey, Reject, s_to_ns};
 use super::latency::MIN_SCALE;
 use super::paper::PaperFilter;
 use super::safety::{Clamps, clamp_joints, clamp_workspace, damping_law};
@@ -182,8 +185,17 @@ pub struct Pipeline {
     /// Set when the site forgot the driving operator (liveliness lost, lease granted anew): the
     /// last `seq` it accepted from it. See [`Pipeline::forget_operator`].
     forgotten: Option<Forgotten>,
+    /// The newest epoch registered from `active_op` (its first engaged command received).
     epoch: u64,
+    /// That epoch can no longer move the arm (held, clutched out, refused, fault, e-stop).
     epoch_ended: bool,
+    /// That epoch has engaged (its filter began); false while it waits for a judged command.
+    begun: bool,
+    /// Capture the anchor from the measured pose at the next step (an epoch was registered).
+    anchor_due: bool,
+    /// The controller stopped (fault) since the last seed: the last command is no set-point to
+    /// send, and the reset re-seeds from the encoders. Survives an e-stop entered in `fault`.
+    faulted: bool,
     last_accept_ns: u64,
     pending: Option<Pending>,
     brake: Option<Brake>,
@@ -220,6 +232,9 @@ impl Pipeline {
             forgotten: None,
             epoch: 0,
             epoch_ended: true,
+            begun: false,
+            anchor_due: false,
+            faulted: false,
             last_accept_ns: 0,
             pending: None,
             brake: None,
@@ -239,6 +254,9 @@ impl Pipeline {
         self.brake = None;
         self.pending = None;
         self.epoch_ended = true;
+        self.begun = false;
+        self.anchor_due = false;
+        self.faulted = false;
         self.seeded = true;
         self.reseed = false;
         if !matches!(self.state, SiteState::Fault | SiteState::Estop) {
@@ -246,91 +264,137 @@ impl Pipeline {
         }
     }
 
-    /// Intake of one validated command. `age_ns` is its age on the site clock (after the clock
-    /// offset), `now_ns` the site monotonic time. Newest accepted command wins at the next step.
+    /// Intake of one validated command. `age` is its age as judged on arrival (site clock, after
+    /// the clock offset), `now_ns` the site monotonic time. Newest accepted command wins at the
+    /// next step.
+    ///
+    /// Every command past the sequence gate counts as received: its `seq` is recorded and the
+    /// first engaged command of an epoch registers that epoch (DESIGN §6.1) — refused
+    /// ([`Reject::EpochNotAtOrigin`], the epoch ended) if it is far from the origin, else its
+    /// anchor is captured at the next step — even when the command itself cannot act: in
+    /// `fault` / `estop` (the epoch is ended: a reset never resumes motion), unsynced
+    /// ([`Reject::Unsynced`]: motion starts with the epoch's first judged command) or stale.
     pub fn offer(
         &mut self,
         cmd: &Valid<DeltaCommand>,
-        age_ns: i64,
+        age: CmdAge,
         now_ns: u64,
     ) -> Result<Accepted, Reject> {
-        let r = self.gate(cmd, age_ns);
-        match &r {
-            Ok(_) => {
-                if let Some(f) = self.forgotten
-                    && f.op.matches(&cmd.op)
-                {
-                    // The first command since the site forgot the driving operator decides:
-                    // a restarted session starts afresh; the same session keeps its epoch.
-                    if f.restarted(cmd.seq) {
-                        self.active_op = None;
-                    }
-                    self.forgotten = None;
-                }
-                self.counters.accepted += 1;
-                self.intake.record(&cmd.op, cmd.seq, now_ns);
-                self.last_accept_ns = now_ns;
-                self.pending = Some(Pending {
-                    op: OpKey::new(&cmd.op),
-                    epoch: cmd.epoch,
-                    engaged: cmd.engaged,
-                    delta: cmd.delta,
-                    gripper: cmd.gripper,
-                    t_ns: cmd.t_ns,
-                });
-            }
-            Err(e) => {
-                let c = &mut self.counters;
-                match e {
-                    Reject::Duplicate { .. } => c.duplicate += 1,
-                    Reject::Stale { .. } => c.stale += 1,
-                    Reject::FromFuture { .. } => c.from_future += 1,
-                    Reject::OldEpoch { .. } | Reject::EpochEnded { .. } => c.epoch += 1,
-                    Reject::Busy | Reject::Inhibited | Reject::NotSeeded => c.inhibited += 1,
-                }
+        let r = self.intake_one(cmd, age, now_ns);
+        if let Err(e) = &r {
+            let c = &mut self.counters;
+            match e {
+                Reject::Duplicate { .. } => c.duplicate += 1,
+                Reject::Stale { .. } => c.stale += 1,
+                Reject::FromFuture { .. } => c.from_future += 1,
+                Reject::OldEpoch { .. } | Reject::EpochEnded { .. } => c.epoch += 1,
+                Reject::Unsynced => c.unsynced += 1,
+                Reject::EpochNotAtOrigin { .. } => c.epoch_not_at_origin += 1,
+                Reject::Busy | Reject::Inhibited | Reject::NotSeeded => c.inhibited += 1,
             }
         }
         r
     }
 
-    fn gate(&self, cmd: &DeltaCommand, age_ns: i64) -> Result<Accepted, Reject> {
+    /// The gates in order, with the bookkeeping each one that passes implies.
+    fn intake_one(
+        &mut self,
+        cmd: &DeltaCommand,
+        age: CmdAge,
+        now_ns: u64,
+    ) -> Result<Accepted, Reject> {
         if !self.seeded {
             return Err(Reject::NotSeeded);
         }
-        if matches!(self.state, SiteState::Fault | SiteState::Estop) {
-            return Err(Reject::Inhibited);
-        }
         self.intake.check_seq(&cmd.op, cmd.seq)?;
-        self.intake.check_age(age_ns)?;
         let key = OpKey::new(&cmd.op);
         let restarted = self
             .forgotten
             .is_some_and(|f| f.op == key && f.restarted(cmd.seq));
         let same_op = self.active_op == Some(key) && !restarted;
-        if !same_op {
-            if self.active_op.is_some()
-                && matches!(self.state, SiteState::Engaged | SiteState::Holding)
-            {
-                return Err(Reject::Busy);
+        if !same_op
+            && self.active_op.is_some()
+            && matches!(self.state, SiteState::Engaged | SiteState::Holding)
+        {
+            return Err(Reject::Busy);
+        }
+        // Received. The first command since the site forgot the driving operator decides: a
+        // restarted session starts afresh; the same session keeps its epoch.
+        if self.forgotten.is_some_and(|f| f.op == key) {
+            if restarted {
+                self.active_op = None;
             }
-            return Ok(Accepted {
-                new_epoch: true,
-                engaged: cmd.engaged,
-            });
+            self.forgotten = None;
         }
-        if cmd.epoch < self.epoch {
-            return Err(Reject::OldEpoch {
-                epoch: cmd.epoch,
-                current: self.epoch,
-            });
+        self.intake.record(&cmd.op, cmd.seq, now_ns);
+        let new_epoch = !same_op || cmd.epoch > self.epoch;
+        let opens = cmd.engaged && new_epoch;
+        if matches!(self.state, SiteState::Fault | SiteState::Estop) {
+            if opens {
+                // Begun while nothing may move: ended, so the reset cannot resume it.
+                self.register_epoch(key, cmd.epoch, false);
+            }
+            return Err(Reject::Inhibited);
         }
-        if cmd.epoch == self.epoch && self.epoch_ended && cmd.engaged {
-            return Err(Reject::EpochEnded { epoch: cmd.epoch });
+        if same_op {
+            if cmd.epoch < self.epoch {
+                return Err(Reject::OldEpoch {
+                    epoch: cmd.epoch,
+                    current: self.epoch,
+                });
+            }
+            if cmd.epoch == self.epoch && self.epoch_ended && cmd.engaged {
+                return Err(Reject::EpochEnded { epoch: cmd.epoch });
+            }
         }
+        if opens {
+            let origin = self.intake.check_origin(cmd.epoch, &cmd.delta);
+            self.register_epoch(key, cmd.epoch, origin.is_ok());
+            origin?;
+        } else if same_op && !cmd.engaged && cmd.epoch == self.epoch && !self.begun {
+            // Clutch released before the epoch could engage: it is over.
+            self.epoch_ended = true;
+            self.anchor_due = false;
+        }
+        match age {
+            CmdAge::Unsynced => return Err(Reject::Unsynced),
+            CmdAge::Judged { age_ns, link_ns } => self.intake.check_age(age_ns, link_ns)?,
+        }
+        self.counters.accepted += 1;
+        self.last_accept_ns = now_ns;
+        self.pending = Some(Pending {
+            op: key,
+            epoch: cmd.epoch,
+            engaged: cmd.engaged,
+            delta: cmd.delta,
+            gripper: cmd.gripper,
+            t_ns: cmd.t_ns,
+        });
         Ok(Accepted {
-            new_epoch: cmd.epoch > self.epoch,
+            new_epoch,
             engaged: cmd.engaged,
         })
+    }
+
+    /// Makes `epoch` of `op` the registered epoch: live (anchor captured at the next step,
+    /// engaged by its first judged command) or ended (refused, or begun while inhibited).
+    fn register_epoch(&mut self, op: OpKey, epoch: u64, live: bool) {
+        self.active_op = Some(op);
+        self.epoch = epoch;
+        self.epoch_ended = !live;
+        self.begun = false;
+        self.anchor_due = live;
+    }
+
+    /// The event that announces a refusal, if it is one that must be announced (the control
+    /// loop emits it next to the reject): [`Reject::EpochNotAtOrigin`] → a `SiteEvent`.
+    pub fn announcement(&self, reject: &Reject, now_ns: u64) -> Option<PipelineEvent> {
+        match reject {
+            Reject::EpochNotAtOrigin { .. } => {
+                Some(self.event(EventCode::EpochNotAtOrigin, now_ns))
+            }
+            _ => None,
+        }
     }
 
     /// Forgets an operator's sequence counter (its session ended or restarted: liveliness lost,
@@ -364,7 +428,10 @@ impl Pipeline {
 
     fn enter_hold(&mut self, reason: HoldReason, now_ns: u64) -> Option<PipelineEvent> {
         self.state = SiteState::Holding;
-        self.epoch_ended = true;
+        // The engaged epoch ends; a newer one registered but not begun yet stays live.
+        if self.begun {
+            self.epoch_ended = true;
+        }
         self.target = None;
         self.start_brake();
         match reason {
@@ -388,44 +455,63 @@ impl Pipeline {
 
     /// Controller alarm, link loss, bad feedback: `fault` until [`Pipeline::reset`]. No motion is
     /// commanded in `fault` (the controller has stopped); the reset re-seeds from the encoders.
+    /// In `estop` the state stays `estop` (e-stop wins, DESIGN §6.1), the command stops where it
+    /// is and the reset re-seeds all the same.
     pub fn fault(&mut self, reason: FaultReason, now_ns: u64) -> Option<PipelineEvent> {
-        if self.state == SiteState::Fault {
+        if self.state == SiteState::Fault || (self.state == SiteState::Estop && self.faulted) {
             return None;
         }
-        self.state = SiteState::Fault;
+        if self.state != SiteState::Estop {
+            self.state = SiteState::Fault;
+        }
+        self.faulted = true;
         self.epoch_ended = true;
+        self.anchor_due = false;
         self.target = None;
         self.brake = None;
         self.counters.faults += 1;
         Some(self.event(EventCode::Fault(reason), now_ns))
     }
 
-    /// Emergency stop: brake to rest within the joint limits, then stay until reset.
+    /// Emergency stop, from every state (DESIGN §6.1): brake to rest within the joint limits,
+    /// then stay until reset. In `fault` there is nothing to brake (the controller has stopped):
+    /// the command stays at the last one sent and is not sent ([`Pipeline::command_is_live`]).
     pub fn estop(&mut self, now_ns: u64) -> Option<PipelineEvent> {
-        if matches!(self.state, SiteState::Estop | SiteState::Fault) {
-            return None;
-        }
-        if self.brake.is_none() || self.state == SiteState::Engaged {
-            self.start_brake();
+        match self.state {
+            SiteState::Estop => return None,
+            SiteState::Fault => self.brake = None,
+            SiteState::Engaged => self.start_brake(),
+            _ if self.brake.is_none() => self.start_brake(),
+            _ => {}
         }
         self.state = SiteState::Estop;
         self.epoch_ended = true;
+        self.anchor_due = false;
         self.target = None;
         self.counters.estops += 1;
         Some(self.event(EventCode::Estop, now_ns))
     }
 
-    /// Clears `fault` / `estop` → `idle`. After a fault the next step re-seeds the command from
-    /// the measured joints (the controller braked where it was); after an e-stop the command
-    /// continues from the last one sent. A new clutch epoch is needed to drive again.
+    /// Clears `fault` / `estop` → `idle`: never motion. After a fault (also one inside an
+    /// e-stop) the next step re-seeds the command from the measured joints (the controller
+    /// braked where it was); after an e-stop alone the command continues from the last one
+    /// sent. A new clutch epoch is needed to drive again. Whether a reset may clear an e-stop
+    /// is the caller's latch (`site::control`).
     pub fn reset(&mut self, now_ns: u64) -> Option<PipelineEvent> {
-        match self.state {
-            SiteState::Fault => self.reseed = true,
-            SiteState::Estop => {}
-            _ => return None,
+        if !matches!(self.state, SiteState::Fault | SiteState::Estop) {
+            return None;
+        }
+        if self.faulted {
+            self.reseed = true;
         }
         self.state = SiteState::Idle;
         Some(self.event(EventCode::Reset, now_ns))
+    }
+
+    /// False from a fault until the reset re-seeds: the last command predates the controller's
+    /// stop and must not be sent (after a re-handshake the driver holds the encoder position).
+    pub fn command_is_live(&self) -> bool {
+        !self.faulted
     }
 
     fn event(&self, code: EventCode, t_ns: u64) -> PipelineEvent {
@@ -504,12 +590,17 @@ impl Pipeline {
             self.counters.damped += 1;
         }
 
-        // 2. The newest command drives the state machine.
+        // 2. A newly registered epoch anchors at the measured pose; the newest command drives
+        //    the state machine.
+        if self.anchor_due && event.is_none() {
+            self.anchor = Some(self.chain.fk_tool(measured_q));
+            self.anchor_due = false;
+        }
         let mut new_target = None;
         if let Some(c) = self.pending.take()
             && event.is_none()
         {
-            let (ev, tgt) = self.process(&c, measured_q, &fk_cmd, &jac, now_ns);
+            let (ev, tgt) = self.process(&c, &fk_cmd, &jac, now_ns);
             event = ev;
             new_target = tgt;
         }
@@ -517,7 +608,11 @@ impl Pipeline {
         // 3. Watchdogs.
         if self.state == SiteState::Engaged && event.is_none() {
             let f = Vector3::new(wrench_tool[0], wrench_tool[1], wrench_tool[2]).norm();
-            if f.is_nan() || f > self.cfg.watchdog.max_force_n {
+            if self.epoch_ended || !self.begun {
+                // The operator clutched in anew (so it released the engaged epoch): the newer
+                // epoch was refused, or waits for its first judged command.
+                event = self.enter_hold(HoldReason::ClutchOut, now_ns);
+            } else if f.is_nan() || f > self.cfg.watchdog.max_force_n {
                 event = self.enter_hold(HoldReason::ForceLimit, now_ns);
             } else if now_ns.saturating_sub(self.last_accept_ns) >= self.hold_after_ns {
                 event = self.enter_hold(HoldReason::CommandTimeout, now_ns);
@@ -571,7 +666,7 @@ impl Pipeline {
         };
 
         // 5. Safety.
-        let q_cmd = if self.cfg.safety.enabled && self.state != SiteState::Fault {
+        let q_cmd = if self.cfg.safety.enabled && !self.faulted {
             clamp_joints(
                 &self.q_sent,
                 &self.d_prev,
@@ -648,34 +743,34 @@ impl Pipeline {
     fn process(
         &mut self,
         c: &Pending,
-        measured_q: &Joints,
         fk_cmd: &Isometry3<f64>,
         jac: &Matrix6<f64>,
         now_ns: u64,
     ) -> (Option<PipelineEvent>, Option<(Isometry3<f64>, u64)>) {
-        let same_op = self.active_op == Some(c.op);
-        let mut event = None;
+        // Only the registered epoch's commands act (older ones were accepted before it).
+        if self.active_op != Some(c.op) || c.epoch != self.epoch {
+            return (None, None);
+        }
+        let event;
         match self.state {
             SiteState::Engaged => {
-                if !same_op {
-                    return (None, None);
-                }
                 if !c.engaged {
                     return (self.enter_hold(HoldReason::ClutchOut, now_ns), None);
                 }
-                if c.epoch > self.epoch {
-                    self.begin_epoch(c, measured_q, fk_cmd, jac);
+                if self.begun {
+                    event = None;
+                } else {
+                    self.begin_epoch(fk_cmd, jac);
                     event = Some(self.event(EventCode::Reanchored, now_ns));
-                } else if c.epoch < self.epoch {
-                    return (None, None);
                 }
             }
             SiteState::Idle | SiteState::Stopped | SiteState::Holding => {
-                let new_epoch = !same_op || c.epoch > self.epoch || !self.epoch_ended;
-                if !(c.engaged && new_epoch) {
+                // Outside `engaged` a live registered epoch has not begun (leaving `engaged`
+                // ends the begun one).
+                if !c.engaged || self.epoch_ended {
                     return (None, None);
                 }
-                self.begin_epoch(c, measured_q, fk_cmd, jac);
+                self.begin_epoch(fk_cmd, jac);
                 self.state = SiteState::Engaged;
                 event = Some(self.event(EventCode::Engaged, now_ns));
             }
@@ -701,17 +796,10 @@ impl Pipeline {
         (event, Some((t, c.t_ns)))
     }
 
-    fn begin_epoch(
-        &mut self,
-        c: &Pending,
-        measured_q: &Joints,
-        fk_cmd: &Isometry3<f64>,
-        jac: &Matrix6<f64>,
-    ) {
-        self.active_op = Some(c.op);
-        self.epoch = c.epoch;
-        self.epoch_ended = false;
-        self.anchor = Some(self.chain.fk_tool(measured_q));
+    /// Engages the registered epoch: its anchor was captured when it registered; the filter
+    /// continues from the last command sent (pose and velocity), so nothing jumps.
+    fn begin_epoch(&mut self, fk_cmd: &Isometry3<f64>, jac: &Matrix6<f64>) {
+        self.begun = true;
         self.brake = None;
         let twist = jac * Vector6::from(self.d_prev) / self.cfg.cycle_s;
         self.filter.get().begin(fk_cmd, &twist);

@@ -1,15 +1,19 @@
 //! Command intake gates: per-operator sequence gate and stale gate, with typed rejects.
 //!
 //! Owns: the per-operator "last accepted `seq`" table (a fixed array of [`MAX_OPERATORS`] slots
-//! holding the operator id inline, least-recently-used eviction) and the age checks.
-//! Must never: allocate, read a clock (the caller passes `age_ns`, already on the site clock after
-//! the clock-offset correction, and `now_ns`), or trust the sender's stamp for a timeout.
-//! State-dependent rejects (epoch rules, fault/e-stop) are decided by the pipeline core, which
-//! owns the state machine; they are listed here so every reject has one stable code.
+//! holding the operator id inline, least-recently-used eviction), the age checks (relative to the
+//! link's one-way latency, DESIGN §6.2) and the epoch-origin test (DESIGN §6.1).
+//! Must never: allocate, read a clock (the caller passes the [`CmdAge`] judged on arrival, on the
+//! site clock after the clock-offset correction, and `now_ns`), or trust the sender's stamp for a
+//! timeout. State-dependent rejects (epoch rules, unsynced, fault/e-stop) are decided by the
+//! pipeline core, which owns the state machine; they are listed here so every reject has one
+//! stable code.
 
 use teleop_protocol::ids::MAX_ID_LEN;
+use teleop_protocol::messages::Delta;
 
 use super::config::IntakeConfig;
+use super::latency::HOLD_LATENCY_S;
 
 /// Operators remembered by the sequence gate (older ones are evicted, LRU).
 pub const MAX_OPERATORS: usize = 8;
@@ -25,13 +29,30 @@ pub enum Reject {
         /// Last accepted seq.
         last: u64,
     },
-    /// Older than `max_age` on the site clock.
+    /// Older than the link's one-way latency plus `max_age`, or than 500 ms (site clock).
     #[error("stale: age {age_ns} ns above the limit {max_ns} ns")]
     Stale {
         /// Age on the site clock, ns.
         age_ns: i64,
-        /// The limit, ns.
+        /// The limit for this link (`min(link + max_age, 500 ms)`), ns.
         max_ns: i64,
+    },
+    /// The sender's clock offset is unknown: the command's age cannot be judged, so it moves
+    /// nothing (it still counts for the epoch-origin rule, DESIGN §6.2).
+    #[error("age cannot be judged: the operator's clock offset is unknown")]
+    Unsynced,
+    /// The first engaged command of a clutch epoch was far from the epoch's origin; the epoch
+    /// is ended (DESIGN §6.1).
+    #[error(
+        "epoch {epoch} began {dp_um} µm / {dr_urad} µrad from its origin; clutch out and in again"
+    )]
+    EpochNotAtOrigin {
+        /// The refused epoch.
+        epoch: u64,
+        /// `|Δp|` of its first engaged command, µm.
+        dp_um: u64,
+        /// `|Δr|` of its first engaged command, µrad.
+        dr_urad: u64,
     },
     /// Stamped in the site's future beyond the tolerance (clock offset estimate broken).
     #[error("stamped {ahead_ns} ns in the future (tolerance {max_ns} ns)")]
@@ -72,6 +93,8 @@ impl Reject {
         match self {
             Reject::Duplicate { .. } => "duplicate",
             Reject::Stale { .. } => "stale",
+            Reject::Unsynced => "unsynced",
+            Reject::EpochNotAtOrigin { .. } => "epoch_not_at_origin",
             Reject::FromFuture { .. } => "from_future",
             Reject::OldEpoch { .. } => "old_epoch",
             Reject::EpochEnded { .. } => "epoch_ended",
@@ -138,7 +161,12 @@ pub struct Intake {
     slots: [Option<Slot>; MAX_OPERATORS],
     max_age_ns: i64,
     max_future_ns: i64,
+    origin_max_m: f64,
+    origin_max_rad: f64,
 }
+
+/// Above this age a command is always stale, whatever the link (the latency hold, DESIGN §6.2).
+const ALWAYS_STALE_NS: i64 = (HOLD_LATENCY_S * 1e9) as i64;
 
 /// Seconds → ns, saturating.
 pub(crate) fn s_to_ns(s: f64) -> i64 {
@@ -152,16 +180,21 @@ impl Intake {
             slots: [None; MAX_OPERATORS],
             max_age_ns: s_to_ns(cfg.max_age_s),
             max_future_ns: s_to_ns(cfg.max_future_s),
+            origin_max_m: cfg.epoch_origin_max_m,
+            origin_max_rad: cfg.epoch_origin_max_rad,
         }
     }
 
-    /// Age gate only: `Stale` iff `age_ns > max_age`, `FromFuture` iff `-age_ns > max_future`.
-    pub fn check_age(&self, age_ns: i64) -> Result<(), Reject> {
-        if age_ns > self.max_age_ns {
-            return Err(Reject::Stale {
-                age_ns,
-                max_ns: self.max_age_ns,
-            });
+    /// Age gate only (DESIGN §6.2): `Stale` iff `age_ns − link_ns > max_age` or
+    /// `age_ns > 500 ms`; `FromFuture` iff `-age_ns > max_future`. `link_ns` is the link's
+    /// one-way latency from the clock exchange (negative values count as 0).
+    pub fn check_age(&self, age_ns: i64, link_ns: i64) -> Result<(), Reject> {
+        let max_ns = link_ns
+            .max(0)
+            .saturating_add(self.max_age_ns)
+            .min(ALWAYS_STALE_NS);
+        if age_ns > max_ns {
+            return Err(Reject::Stale { age_ns, max_ns });
         }
         if age_ns < -self.max_future_ns {
             return Err(Reject::FromFuture {
@@ -170,6 +203,22 @@ impl Intake {
             });
         }
         Ok(())
+    }
+
+    /// Epoch-origin test for the first engaged command of an epoch (DESIGN §6.1): `Ok` iff
+    /// `|Δp| ≤ epoch_origin_max_m` and `|Δr| ≤ epoch_origin_max_rad` (a non-finite norm fails).
+    pub fn check_origin(&self, epoch: u64, delta: &Delta) -> Result<(), Reject> {
+        let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let (dp_m, dr_rad) = (norm(&delta.p), norm(&delta.r));
+        if dp_m <= self.origin_max_m && dr_rad <= self.origin_max_rad {
+            return Ok(());
+        }
+        let micro = |x: f64| (x * 1e6).round().clamp(0.0, u64::MAX as f64) as u64;
+        Err(Reject::EpochNotAtOrigin {
+            epoch,
+            dp_um: micro(dp_m),
+            dr_urad: micro(dr_rad),
+        })
     }
 
     /// Sequence gate only (does not record): `Duplicate` iff `seq ≤` the last accepted seq.
@@ -273,21 +322,78 @@ mod tests {
     fn stale_at_threshold_not_before() {
         let g = intake();
         let max = 150_000_000;
-        assert_eq!(g.check_age(0), Ok(()));
-        assert_eq!(g.check_age(max - 1), Ok(()));
-        assert_eq!(g.check_age(max), Ok(()));
+        assert_eq!(g.check_age(0, 0), Ok(()));
+        assert_eq!(g.check_age(max - 1, 0), Ok(()));
+        assert_eq!(g.check_age(max, 0), Ok(()));
         assert_eq!(
-            g.check_age(max + 1),
+            g.check_age(max + 1, 0),
             Err(Reject::Stale {
                 age_ns: max + 1,
                 max_ns: max
             })
         );
-        assert_eq!(g.check_age(-100_000_000), Ok(()));
+        assert_eq!(g.check_age(-100_000_000, 0), Ok(()));
         assert!(matches!(
-            g.check_age(-100_000_001),
+            g.check_age(-100_000_001, 0),
             Err(Reject::FromFuture { .. })
         ));
+        // A negative link latency never tightens the gate.
+        assert_eq!(g.check_age(max, -50_000_000), Ok(()));
+    }
+
+    #[test]
+    fn the_stale_gate_is_relative_to_the_link() {
+        let g = intake();
+        let link = 200_000_000;
+        // 250 ms on a 200 ms hop is 50 ms late: fresh. 360 ms is 160 ms late: stale.
+        assert_eq!(g.check_age(250_000_000, link), Ok(()));
+        assert_eq!(g.check_age(350_000_000, link), Ok(()));
+        assert_eq!(
+            g.check_age(360_000_000, link),
+            Err(Reject::Stale {
+                age_ns: 360_000_000,
+                max_ns: 350_000_000
+            })
+        );
+        // Above 500 ms always stale, whatever the link claims.
+        for link in [200_000_000, 400_000_000, 10_000_000_000, i64::MAX] {
+            assert_eq!(
+                g.check_age(520_000_000, link),
+                Err(Reject::Stale {
+                    age_ns: 520_000_000,
+                    max_ns: link.saturating_add(150_000_000).min(500_000_000)
+                }),
+                "link {link}"
+            );
+        }
+        assert_eq!(g.check_age(500_000_000, 400_000_000), Ok(()));
+    }
+
+    #[test]
+    fn origin_bounds_translation_and_rotation() {
+        let g = intake();
+        let d = |p: [f64; 3], r: [f64; 3]| Delta { p, r };
+        assert_eq!(g.check_origin(1, &d([0.0; 3], [0.0; 3])), Ok(()));
+        assert_eq!(g.check_origin(1, &d([0.012, 0.0, 0.016], [0.0; 3])), Ok(()));
+        assert_eq!(
+            g.check_origin(4, &d([0.2, 0.0, 0.0], [0.0; 3])),
+            Err(Reject::EpochNotAtOrigin {
+                epoch: 4,
+                dp_um: 200_000,
+                dr_urad: 0
+            })
+        );
+        // 0.012, 0.016, 0.01 → |Δp| ≈ 22.4 mm: each axis small, the norm counts.
+        assert!(g.check_origin(1, &d([0.012, 0.016, 0.01], [0.0; 3])).is_err());
+        assert_eq!(g.check_origin(1, &d([0.0; 3], [0.0, 0.06, 0.08])), Ok(()));
+        assert!(matches!(
+            g.check_origin(2, &d([0.0; 3], [0.0, 0.0, 0.11])),
+            Err(Reject::EpochNotAtOrigin {
+                dr_urad: 110_000,
+                ..
+            })
+        ));
+        assert!(g.check_origin(1, &d([f64::NAN, 0.0, 0.0], [0.0; 3])).is_err());
     }
 
     #[test]
@@ -315,5 +421,15 @@ mod tests {
         );
         assert_eq!(Reject::Duplicate { seq: 1, last: 1 }.code(), "duplicate");
         assert_eq!(Reject::EpochEnded { epoch: 1 }.code(), "epoch_ended");
+        assert_eq!(Reject::Unsynced.code(), "unsynced");
+        assert_eq!(
+            Reject::EpochNotAtOrigin {
+                epoch: 1,
+                dp_um: 0,
+                dr_urad: 0
+            }
+            .code(),
+            "epoch_not_at_origin"
+        );
     }
 }

@@ -12,6 +12,8 @@
 //!    │                                                                                at rest ▼
 //!   reset ◀── fault(..) / estop() from any state                          stopped ──new epoch──▶ engaged
 //! ```
+//! `estop` wins over `fault`: `estop()` in `fault` enters `estop`, a fault in `estop` stays
+//! `estop` (and the reset re-seeds from the encoders).
 
 use teleop_protocol::messages::{EventKind, SiteState};
 
@@ -130,6 +132,9 @@ pub enum EventCode {
     Estop,
     /// `fault` / `estop` cleared: `idle`.
     Reset,
+    /// An epoch's first engaged command was far from its origin: refused, the epoch ended
+    /// (DESIGN §6.1). The state does not change.
+    EpochNotAtOrigin,
 }
 
 impl EventCode {
@@ -143,6 +148,7 @@ impl EventCode {
             EventCode::Fault(f) => f.code(),
             EventCode::Estop => "estop",
             EventCode::Reset => "reset",
+            EventCode::EpochNotAtOrigin => "epoch_not_at_origin",
         }
     }
 
@@ -152,7 +158,7 @@ impl EventCode {
             EventCode::Engaged | EventCode::Reanchored | EventCode::Stopped => EventKind::State,
             EventCode::Hold(HoldReason::ClutchOut) => EventKind::State,
             EventCode::Hold(HoldReason::LeaseLost) => EventKind::Lease,
-            EventCode::Hold(_) => EventKind::Watchdog,
+            EventCode::Hold(_) | EventCode::EpochNotAtOrigin => EventKind::Watchdog,
             EventCode::Fault(_) => EventKind::Fault,
             EventCode::Estop => EventKind::Estop,
             EventCode::Reset => EventKind::Reset,

@@ -7,6 +7,7 @@ use nalgebra::{Isometry3, Vector3};
 use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::{Valid, Validate};
 
+use super::intake::CmdAge;
 use super::*;
 use crate::kinematics::{Chain, Joints};
 use crate::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
@@ -16,6 +17,16 @@ const DT_NS: u64 = 3_500_000;
 const DT: f64 = 0.0035;
 const HOME: Joints = [0.0, 0.0, 1.571, 0.0, 1.571, 0.0];
 const NO_WRENCH: [f64; 6] = [0.0; 6];
+/// Judged fresh on a zero-latency link.
+const J0: CmdAge = CmdAge::Judged {
+    age_ns: 0,
+    link_ns: 0,
+};
+
+/// Judged `age_ns` old on a zero-latency link.
+fn aged(age_ns: i64) -> CmdAge {
+    CmdAge::Judged { age_ns, link_ns: 0 }
+}
 
 fn chain() -> Chain {
     Chain::rv5as().unwrap()
@@ -81,31 +92,31 @@ fn assert_within_limits(prev2: &Joints, prev: &Joints, q: &Joints, acc_frac: f64
 fn offer_gates_seq_age_and_seeding() {
     let mut p = Pipeline::new(PipelineConfig::default(), chain()).unwrap();
     assert_eq!(
-        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0),
+        p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0),
         Err(Reject::NotSeeded)
     );
     p.seed(&HOME);
-    assert!(p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).is_ok());
+    assert!(p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0).is_ok());
     assert!(matches!(
-        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0),
+        p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0),
         Err(Reject::Duplicate { .. })
     ));
     assert!(matches!(
-        p.offer(&cmd(0, 1, true, [0.0; 3]), 0, 0),
+        p.offer(&cmd(0, 1, true, [0.0; 3]), J0, 0),
         Err(Reject::Duplicate { .. })
     ));
-    assert!(p.offer(&cmd(3, 1, true, [0.0; 3]), 0, 0).is_ok());
+    assert!(p.offer(&cmd(3, 1, true, [0.0; 3]), J0, 0).is_ok());
     // Out of order after 3: dropped.
     assert!(matches!(
-        p.offer(&cmd(2, 1, true, [0.0; 3]), 0, 0),
+        p.offer(&cmd(2, 1, true, [0.0; 3]), J0, 0),
         Err(Reject::Duplicate { .. })
     ));
     // Stale at > 150 ms, not at 150 ms.
     assert!(matches!(
-        p.offer(&cmd(4, 1, true, [0.0; 3]), 150_000_001, 0),
+        p.offer(&cmd(4, 1, true, [0.0; 3]), aged(150_000_001), 0),
         Err(Reject::Stale { .. })
     ));
-    assert!(p.offer(&cmd(5, 1, true, [0.0; 3]), 150_000_000, 0).is_ok());
+    assert!(p.offer(&cmd(5, 1, true, [0.0; 3]), aged(150_000_000), 0).is_ok());
     let c = p.counters();
     assert_eq!(
         (c.accepted, c.duplicate, c.stale, c.inhibited),
@@ -120,7 +131,7 @@ fn command_timeout_trips_at_hold_after_and_not_before() {
     for filter in [FilterKind::Paper, FilterKind::Smooth, FilterKind::None] {
         let mut p = pipeline(filter);
         let t0 = 10_000_000_000;
-        p.offer(&cmd(1, 1, true, [0.0; 3]), 0, t0).unwrap();
+        p.offer(&cmd(1, 1, true, [0.0; 3]), J0, t0).unwrap();
         let out = p.step(t0, &HOME, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
         assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
@@ -160,7 +171,7 @@ fn drive_then_cut(filter: FilterKind) -> (Pipeline, Joints, Joints, Joints, u64)
             seq += 1;
             // The delta ramps at 0.3 m/s: faster than any filter limit.
             let x = (0.3 * (k as f64) * DT).min(0.3);
-            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
         }
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
@@ -218,10 +229,10 @@ fn new_epoch_after_stop_continues_from_the_last_command() {
     // Still lagging a little behind the command; the old epoch cannot resume.
     let last = *p.q_sent();
     assert_eq!(
-        p.offer(&cmd(1000, 1, true, [0.0; 3]), 0, t),
+        p.offer(&cmd(1000, 1, true, [0.0; 3]), J0, t),
         Err(Reject::EpochEnded { epoch: 1 })
     );
-    assert!(p.offer(&cmd(1001, 2, true, [0.0; 3]), 0, t).is_ok());
+    assert!(p.offer(&cmd(1001, 2, true, [0.0; 3]), J0, t).is_ok());
     let out = p.step(t, &meas, &NO_WRENCH, 1.0);
     assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
     assert_eq!(out.state, SiteState::Engaged);
@@ -236,7 +247,7 @@ fn new_epoch_after_stop_continues_from_the_last_command() {
     }
     let mut prev = out.q_cmd;
     for k in 0..10u64 {
-        p.offer(&cmd(1002 + k, 2, true, [0.0; 3]), 0, t).unwrap();
+        p.offer(&cmd(1002 + k, 2, true, [0.0; 3]), J0, t).unwrap();
         t += DT_NS;
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         for i in 0..6 {
@@ -274,7 +285,7 @@ fn the_same_session_after_a_forget_is_bound_by_its_ended_epoch() {
     let held = *p.q_sent();
     for k in 1..=50 {
         assert_eq!(
-            p.offer(&cmd(seq + k, 1, true, [0.3, 0.0, 0.0]), 0, t),
+            p.offer(&cmd(seq + k, 1, true, [0.3, 0.0, 0.0]), J0, t),
             Err(Reject::EpochEnded { epoch: 1 })
         );
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
@@ -284,9 +295,9 @@ fn the_same_session_after_a_forget_is_bound_by_its_ended_epoch() {
         t += DT_NS;
     }
     // Clutch-out, then a new epoch: engages at the measured pose.
-    p.offer(&cmd(seq + 51, 1, false, [0.3, 0.0, 0.0]), 0, t)
+    p.offer(&cmd(seq + 51, 1, false, [0.3, 0.0, 0.0]), J0, t)
         .unwrap();
-    p.offer(&cmd(seq + 52, 2, true, [0.0; 3]), 0, t).unwrap();
+    p.offer(&cmd(seq + 52, 2, true, [0.0; 3]), J0, t).unwrap();
     let out = p.step(t, &meas, &NO_WRENCH, 1.0);
     assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
     let anchor = *p.anchor().unwrap();
@@ -298,21 +309,21 @@ fn the_same_session_forgotten_while_engaged_keeps_its_anchor() {
     let mut p = pipeline(FilterKind::Smooth);
     let mut t = 0;
     for seq in 1..=20 {
-        p.offer(&cmd(seq, 1, true, [0.001 * seq as f64, 0.0, 0.0]), 0, t)
+        p.offer(&cmd(seq, 1, true, [0.001 * seq as f64, 0.0, 0.0]), J0, t)
             .unwrap();
         p.step(t, &HOME, &NO_WRENCH, 1.0);
         t += DT_NS;
     }
     let anchor = *p.anchor().unwrap();
     p.forget_operator("alice");
-    p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), 0, t).unwrap();
+    p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), J0, t).unwrap();
     let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
     assert_eq!(out.state, SiteState::Engaged);
     assert!(out.event.is_none(), "no re-anchoring for the same epoch");
     assert_eq!(*p.anchor().unwrap(), anchor);
     // And the counter is live again: a replay is a duplicate.
     assert!(matches!(
-        p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), 0, t),
+        p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), J0, t),
         Err(Reject::Duplicate { .. })
     ));
 }
@@ -324,7 +335,7 @@ fn a_restarted_session_begins_a_new_epoch_from_one() {
     let mut t = 0;
     for seq in 1..=30 {
         let engaged = seq <= 20;
-        p.offer(&cmd(seq, 3, engaged, [0.0; 3]), 0, t).unwrap();
+        p.offer(&cmd(seq, 3, engaged, [0.0; 3]), J0, t).unwrap();
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         lag(&mut meas, &out.q_cmd);
         t += DT_NS;
@@ -332,7 +343,7 @@ fn a_restarted_session_begins_a_new_epoch_from_one() {
     let t = run_until_stopped(&mut p, &mut meas, t);
     p.forget_operator("alice");
     // seq and epoch count from 1 again.
-    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, t).unwrap();
+    p.offer(&cmd(1, 1, true, [0.0; 3]), J0, t).unwrap();
     let out = p.step(t, &meas, &NO_WRENCH, 1.0);
     assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
     assert_eq!(out.state, SiteState::Engaged);
@@ -342,16 +353,16 @@ fn a_restarted_session_begins_a_new_epoch_from_one() {
 fn clutch_out_force_and_external_holds() {
     // Clutch-out.
     let mut p = pipeline(FilterKind::Smooth);
-    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0).unwrap();
     p.step(0, &HOME, &NO_WRENCH, 1.0);
-    p.offer(&cmd(2, 1, false, [0.0; 3]), 0, DT_NS).unwrap();
+    p.offer(&cmd(2, 1, false, [0.0; 3]), J0, DT_NS).unwrap();
     let out = p.step(DT_NS, &HOME, &NO_WRENCH, 1.0);
     assert_eq!(out.event.map(|e| e.code.as_str()), Some("clutch_out"));
     assert_eq!(out.state, SiteState::Holding);
 
     // Force: 59 N is fine, 61 N holds.
     let mut p = pipeline(FilterKind::Smooth);
-    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0).unwrap();
     p.step(0, &HOME, &NO_WRENCH, 1.0);
     let out = p.step(DT_NS, &HOME, &[0.0, 59.0, 0.0, 0.0, 0.0, 0.0], 1.0);
     assert_eq!(out.state, SiteState::Engaged);
@@ -361,7 +372,7 @@ fn clutch_out_force_and_external_holds() {
 
     // Latency too high (from the site's latency watchdog).
     let mut p = pipeline(FilterKind::Smooth);
-    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0).unwrap();
     p.step(0, &HOME, &NO_WRENCH, 1.0);
     assert_eq!(speed_scale(Some(0.6)), LatencyAction::Hold);
     let ev = p.hold(HoldReason::LatencyHigh, DT_NS).unwrap();
@@ -379,7 +390,7 @@ fn clutch_out_force_and_external_holds() {
 #[test]
 fn fault_inhibits_and_reset_reseeds_from_measured() {
     let mut p = pipeline(FilterKind::Paper);
-    p.offer(&cmd(1, 1, true, [0.0; 3]), 0, 0).unwrap();
+    p.offer(&cmd(1, 1, true, [0.0; 3]), J0, 0).unwrap();
     p.step(0, &HOME, &NO_WRENCH, 1.0);
     let ev = p
         .fault(FaultReason::ControllerAlarm { number: 9010 }, 1)
@@ -389,7 +400,7 @@ fn fault_inhibits_and_reset_reseeds_from_measured() {
         ("controller_alarm", SiteState::Fault)
     );
     assert_eq!(
-        p.offer(&cmd(2, 1, true, [0.0; 3]), 0, 2),
+        p.offer(&cmd(2, 1, true, [0.0; 3]), J0, 2),
         Err(Reject::Inhibited)
     );
     let out = p.step(DT_NS, &HOME, &NO_WRENCH, 1.0);
@@ -407,6 +418,380 @@ fn fault_inhibits_and_reset_reseeds_from_measured() {
     assert_eq!(out.q_cmd, elsewhere);
 }
 
+// ---------------------------------------------------------------- no judged age, no motion
+
+/// A command from `op` with a translation and a rotation delta.
+fn cmd_from(
+    op: &str,
+    seq: u64,
+    epoch: u64,
+    engaged: bool,
+    p: [f64; 3],
+    r: [f64; 3],
+) -> Valid<DeltaCommand> {
+    DeltaCommand {
+        op: op.into(),
+        seq,
+        t_ns: 1_000_000_000 + seq * 11_111_111,
+        epoch,
+        engaged,
+        delta: Delta { p, r },
+        gripper: None,
+    }
+    .validate()
+    .unwrap()
+}
+
+/// Largest joint distance between two commands, rad.
+fn joint_dist(a: &Joints, b: &Joints) -> f64 {
+    (0..6).map(|i| (a[i] - b[i]).abs()).fold(0.0, f64::max)
+}
+
+/// Tool displacement between two joint commands, m.
+fn tool_dist(a: &Joints, b: &Joints) -> f64 {
+    (pos(&chain().fk_tool(a)) - pos(&chain().fk_tool(b))).norm()
+}
+
+#[test]
+fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut t = 1_000_000_000;
+    // The arm sits a little off HOME when the operator clutches in (unsynced), then the
+    // encoders read HOME again: the anchor must be the pose at the *first* command.
+    let at_clutch_in: Joints = [0.002, 0.0, 1.571, 0.0, 1.571, 0.0];
+    let mut meas = at_clutch_in;
+    for seq in 1..=60u64 {
+        // Any age, any delta growth: the clock offset is unknown.
+        let x = 0.0005 * seq as f64; // up to 30 mm
+        assert_eq!(
+            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), CmdAge::Unsynced, t),
+            Err(Reject::Unsynced)
+        );
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Idle, "unsynced engaged at seq {seq}");
+        assert!(out.event.is_none());
+        assert_eq!(out.q_cmd, HOME, "unsynced moved the arm at seq {seq}");
+        meas = HOME;
+        t += DT_NS;
+    }
+    let c = p.counters();
+    assert_eq!((c.unsynced, c.accepted, c.epoch_not_at_origin), (60, 0, 0));
+    let anchor = *p.anchor().unwrap();
+    assert!((pos(&anchor) - pos(&chain().fk_tool(&at_clutch_in))).norm() < 1e-12);
+    // The clock syncs: the same epoch's judged commands engage it from that anchor. Its delta is
+    // 30 mm by now (not its first command: no origin refusal).
+    let mut prev = *p.q_sent();
+    let mut prev2 = prev;
+    let mut seq = 60;
+    for k in 0..600u64 {
+        if k % 3 == 0 {
+            seq += 1;
+            p.offer(&cmd(seq, 1, true, [0.03, 0.0, 0.0]), J0, t).unwrap();
+        }
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        if k == 0 {
+            assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
+            assert!(
+                joint_dist(&out.q_cmd, &HOME) < 1e-4,
+                "engaging jumped {}",
+                joint_dist(&out.q_cmd, &HOME)
+            );
+        }
+        assert_eq!(out.state, SiteState::Engaged);
+        assert_eq!(*p.anchor().unwrap(), anchor, "re-anchored at cycle {k}");
+        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "engaging after sync");
+        prev2 = prev;
+        prev = out.q_cmd;
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    // Where the operator asked, relative to the clutch-in pose.
+    let want = pos(&anchor) + Vector3::new(0.03, 0.0, 0.0);
+    let got = pos(&chain().fk_tool(&prev));
+    assert!((got - want).norm() < 1e-3, "{}", (got - want).norm());
+}
+
+#[test]
+fn an_unsynced_first_command_far_from_the_origin_still_ends_its_epoch() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut t = 0;
+    assert!(matches!(
+        p.offer(&cmd(1, 1, true, [0.2, 0.0, 0.0]), CmdAge::Unsynced, t),
+        Err(Reject::EpochNotAtOrigin { epoch: 1, .. })
+    ));
+    p.step(t, &HOME, &NO_WRENCH, 1.0);
+    // Synced now: the refused epoch stays refused.
+    for seq in 2..=40 {
+        t += DT_NS;
+        assert_eq!(
+            p.offer(&cmd(seq, 1, true, [0.2, 0.0, 0.0]), J0, t),
+            Err(Reject::EpochEnded { epoch: 1 })
+        );
+        let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
+        assert_eq!(out.q_cmd, HOME);
+        assert_eq!(out.state, SiteState::Idle);
+    }
+    assert_eq!(p.counters().epoch_not_at_origin, 1);
+    // A new epoch at its origin engages.
+    p.offer(&cmd(41, 2, true, [0.0; 3]), J0, t).unwrap();
+    let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(out.state, SiteState::Engaged);
+}
+
+#[test]
+fn the_stale_gate_is_relative_to_the_link_latency() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let on_wan = |age_ns: i64| CmdAge::Judged {
+        age_ns,
+        link_ns: 200_000_000,
+    };
+    // A 200 ms hop: 250 ms old is 50 ms late (fresh), 360 ms is 160 ms late (stale).
+    assert!(p.offer(&cmd(1, 1, true, [0.0; 3]), on_wan(250_000_000), 0).is_ok());
+    let out = p.step(0, &HOME, &NO_WRENCH, 1.0);
+    assert_eq!(out.state, SiteState::Engaged);
+    assert!(matches!(
+        p.offer(&cmd(2, 1, true, [0.0; 3]), on_wan(360_000_000), 0),
+        Err(Reject::Stale { .. })
+    ));
+    // Above 500 ms always stale, whatever the link.
+    for (seq, link_ns) in [(3, 200_000_000), (4, 450_000_000), (5, i64::MAX)] {
+        assert!(matches!(
+            p.offer(
+                &cmd(seq, 1, true, [0.0; 3]),
+                CmdAge::Judged {
+                    age_ns: 520_000_000,
+                    link_ns
+                },
+                0
+            ),
+            Err(Reject::Stale { .. })
+        ));
+    }
+    assert_eq!((p.counters().accepted, p.counters().stale), (1, 4));
+}
+
+// ---------------------------------------------------------------- epoch origin rule
+
+/// Offers a refused far first command of `epoch`, then keeps sending that epoch for 0.5 s with a
+/// servo-lagged arm: every one refused, an `epoch_not_at_origin` announcement, the arm moving
+/// less than 1 mm. Returns the time after the last step and the next seq.
+fn refuse_far_epoch(
+    p: &mut Pipeline,
+    meas: &mut Joints,
+    op: &str,
+    mut seq: u64,
+    epoch: u64,
+    far: ([f64; 3], [f64; 3]),
+    mut t: u64,
+) -> (u64, u64) {
+    let before = p.counters().epoch_not_at_origin;
+    let start = *p.q_sent();
+    let r = p.offer(&cmd_from(op, seq, epoch, true, far.0, far.1), J0, t);
+    let Err(reject) = r else {
+        panic!("{op}: a first command {far:?} from the origin was accepted");
+    };
+    assert!(
+        matches!(reject, Reject::EpochNotAtOrigin { epoch: e, .. } if e == epoch),
+        "{reject:?}"
+    );
+    assert_eq!(reject.code(), "epoch_not_at_origin");
+    let ev = p.announcement(&reject, t).expect("announced");
+    assert_eq!(ev.code, EventCode::EpochNotAtOrigin);
+    assert_eq!(ev.code.as_str(), "epoch_not_at_origin");
+    assert_eq!(
+        ev.code.kind(),
+        teleop_protocol::messages::EventKind::Watchdog
+    );
+    assert_eq!(p.counters().epoch_not_at_origin, before + 1);
+    for k in 0..143u64 {
+        if k > 0 && k % 3 == 0 {
+            seq += 1;
+            let r = p.offer(&cmd_from(op, seq, epoch, true, far.0, far.1), J0, t);
+            assert_eq!(r, Err(Reject::EpochEnded { epoch }), "{op}: later command");
+            assert!(p.announcement(&Reject::EpochEnded { epoch }, t).is_none());
+        }
+        let out = p.step(t, meas, &NO_WRENCH, 1.0);
+        assert_ne!(out.state, SiteState::Engaged, "{op}: engaged a refused epoch");
+        lag(meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    let moved = tool_dist(&start, p.q_sent());
+    assert!(moved < 1e-3, "{op}: the refused epoch moved the arm {moved} m");
+    (t, seq + 1)
+}
+
+/// A new epoch at its origin, ramping to 30 mm along +x: the arm follows (control).
+fn proper_epoch_moves(
+    p: &mut Pipeline,
+    meas: &mut Joints,
+    op: &str,
+    mut seq: u64,
+    epoch: u64,
+    mut t: u64,
+) -> u64 {
+    let start = *p.q_sent();
+    for k in 0..600u64 {
+        if k % 3 == 0 {
+            let x = (0.0001 * k as f64).min(0.03);
+            p.offer(&cmd_from(op, seq, epoch, true, [x, 0.0, 0.0], [0.0; 3]), J0, t)
+                .unwrap();
+            seq += 1;
+        }
+        let out = p.step(t, meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Engaged, "{op}: epoch {epoch}");
+        lag(meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    let moved = tool_dist(&start, p.q_sent());
+    assert!(moved > 0.02, "{op}: a proper epoch moved only {moved} m");
+    seq
+}
+
+#[test]
+fn a_first_command_far_from_the_origin_is_refused_and_ends_its_epoch() {
+    let far_p = ([0.2, 0.0, 0.0], [0.0; 3]);
+    let far_r = ([0.0; 3], [0.0, 0.0, 0.2]);
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let (t, seq) = refuse_far_epoch(&mut p, &mut meas, "alice", 1, 1, far_p, 0);
+    // Clutch-out, a new epoch at the origin: moves.
+    p.offer(&cmd(seq, 1, false, [0.2, 0.0, 0.0]), J0, t).unwrap();
+    let seq = proper_epoch_moves(&mut p, &mut meas, "alice", seq + 1, 2, t);
+    // The rotation bound too (clutch-out first: the hold brakes to rest).
+    let t = run_until_stopped(&mut p, &mut meas, 10_000_000_000);
+    let (t, seq) = refuse_far_epoch(&mut p, &mut meas, "alice", seq, 3, far_r, t);
+    let _ = proper_epoch_moves(&mut p, &mut meas, "alice", seq, 4, t);
+}
+
+#[test]
+fn the_origin_rule_holds_after_a_lease_grant_and_a_site_restart() {
+    let far = ([0.0, 0.2, 0.0], [0.0; 3]);
+    // Site restart: a fresh pipeline, an operator already deep into an epoch.
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let (t, seq) = refuse_far_epoch(&mut p, &mut meas, "alice", 500, 7, far, 0);
+    let seq = proper_epoch_moves(&mut p, &mut meas, "alice", seq, 8, t);
+    let t = run_until_stopped(&mut p, &mut meas, 10_000_000_000);
+
+    // The lease granted anew to the same session (forget): its next epoch far → refused.
+    p.forget_operator("alice");
+    let (t, _) = refuse_far_epoch(&mut p, &mut meas, "alice", seq, 9, far, t);
+    // …and to a restarted session counting from 1, whose epoch began before the grant.
+    p.forget_operator("alice");
+    let (t, _) = refuse_far_epoch(&mut p, &mut meas, "alice", 1, 1, far, t);
+    // A third party granted the lease, its epoch begun before it held the lease.
+    let (t, bob_seq) = refuse_far_epoch(&mut p, &mut meas, "bob", 40, 3, far, t);
+    let _ = proper_epoch_moves(&mut p, &mut meas, "bob", bob_seq, 4, t);
+}
+
+#[test]
+fn a_far_new_epoch_while_engaged_is_refused_and_the_old_one_holds() {
+    // The clutch-out was lost: the operator's next epoch arrives while engaged, far away.
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let seq = proper_epoch_moves(&mut p, &mut meas, "alice", 1, 1, 0);
+    let t = 600 * DT_NS;
+    let r = p.offer(&cmd(seq, 2, true, [0.2, 0.0, 0.0]), J0, t);
+    assert!(matches!(r, Err(Reject::EpochNotAtOrigin { epoch: 2, .. })));
+    let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+    assert_eq!(out.state, SiteState::Holding);
+    assert_eq!(out.event.map(|e| e.code.as_str()), Some("clutch_out"));
+    // Neither epoch moves again.
+    assert_eq!(
+        p.offer(&cmd(seq + 1, 1, true, [0.03, 0.0, 0.0]), J0, t),
+        Err(Reject::OldEpoch {
+            epoch: 1,
+            current: 2
+        })
+    );
+    let t = run_until_stopped(&mut p, &mut meas, t + DT_NS);
+    assert_eq!(
+        p.offer(&cmd(seq + 2, 2, true, [0.2, 0.0, 0.0]), J0, t),
+        Err(Reject::EpochEnded { epoch: 2 })
+    );
+}
+
+// ---------------------------------------------------------------- e-stop wins
+
+#[test]
+fn estop_in_fault_wins_and_its_reset_reseeds() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let _ = proper_epoch_moves(&mut p, &mut meas, "alice", 1, 1, 0);
+    let t = 600 * DT_NS;
+    p.fault(FaultReason::LinkLost, t).unwrap();
+    assert!(!p.command_is_live());
+    let ev = p.estop(t + 1).expect("an e-stop in fault is not ignored");
+    assert_eq!((ev.code, ev.state), (EventCode::Estop, SiteState::Estop));
+    assert_eq!(p.counters().estops, 1);
+    let held = *p.q_sent();
+    for k in 1..=20 {
+        let out = p.step(t + k * DT_NS, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Estop);
+        assert_eq!(out.q_cmd, held, "no brake in fault: the controller stopped");
+    }
+    // A further fault keeps the e-stop.
+    assert_eq!(p.fault(FaultReason::BadFeedback, t), None);
+    assert_eq!(p.state(), SiteState::Estop);
+    assert!(!p.command_is_live(), "a pre-fault set-point is never sent");
+    // The reset comes up idle and re-seeds from the encoders (the controller stopped there).
+    let ev = p.reset(t + 30 * DT_NS).unwrap();
+    assert_eq!(ev.state, SiteState::Idle);
+    let elsewhere = [0.05, 0.0, 1.55, 0.0, 1.571, 0.0];
+    let out = p.step(t + 31 * DT_NS, &elsewhere, &NO_WRENCH, 1.0);
+    assert_eq!(out.q_cmd, elsewhere);
+    assert!(p.command_is_live());
+}
+
+#[test]
+fn after_an_estop_nothing_moves_until_reset_then_only_a_new_epoch() {
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut meas = HOME;
+    let seq = proper_epoch_moves(&mut p, &mut meas, "alice", 1, 1, 0);
+    let mut t = 600 * DT_NS;
+    p.estop(t).unwrap();
+    let mut rest = None;
+    let mut restarted_seq = 0;
+    for k in 0..400u64 {
+        // Same epoch, a new epoch, then a re-acquired lease (forget, a restarted session).
+        let r = match k {
+            0..100 => p.offer(&cmd(seq + k, 1, true, [0.03, 0.0, 0.0]), J0, t),
+            100..200 => p.offer(&cmd(seq + k, 2, true, [0.0; 3]), J0, t),
+            _ => {
+                if k == 200 {
+                    p.forget_operator("alice");
+                }
+                restarted_seq = k - 199;
+                p.offer(&cmd(restarted_seq, 1, true, [0.0; 3]), J0, t)
+            }
+        };
+        assert_eq!(r, Err(Reject::Inhibited), "k = {k}");
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_eq!(out.state, SiteState::Estop);
+        if k > 300 {
+            // Braked to rest within 300 cycles and stays there.
+            let q = *rest.get_or_insert(out.q_cmd);
+            assert_eq!(out.q_cmd, q, "moved in estop at k = {k}");
+        }
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    let rest = rest.unwrap();
+    assert_eq!(p.reset(t).map(|e| e.state), Some(SiteState::Idle));
+    // A reset never resumes motion: the epoch begun during the e-stop stays ended.
+    for k in 1..=20 {
+        assert_eq!(
+            p.offer(&cmd(restarted_seq + k, 1, true, [0.0; 3]), J0, t),
+            Err(Reject::EpochEnded { epoch: 1 })
+        );
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_eq!((out.state, out.q_cmd), (SiteState::Idle, rest));
+        t += DT_NS;
+    }
+    // A new clutch epoch drives again.
+    let _ = proper_epoch_moves(&mut p, &mut meas, "alice", restarted_seq + 21, 2, t);
+}
+
 // ---------------------------------------------------------------- safety over time
 
 #[test]
@@ -416,8 +801,9 @@ fn huge_target_step_is_capped_every_cycle() {
     let mut t = 0;
     for k in 0..300u64 {
         if k % 3 == 0 {
-            p.offer(&cmd(k + 1, 1, true, [0.3, 0.2, -0.2]), 0, t)
-                .unwrap();
+            // The epoch begins at its origin (DESIGN §6.1), then jumps.
+            let d = if k == 0 { [0.0; 3] } else { [0.3, 0.2, -0.2] };
+            p.offer(&cmd(k + 1, 1, true, d), J0, t).unwrap();
         }
         let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
@@ -442,7 +828,7 @@ fn a_stalled_cycle_is_not_a_catch_up_jump() {
             if k % 3 == 0 {
                 seq += 1;
                 let x = 0.1 * (k as f64 * DT);
-                p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+                p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
             }
             let out = p.step(t, &prev, &NO_WRENCH, 1.0);
             let inc = (0..6)
@@ -459,7 +845,7 @@ fn a_stalled_cycle_is_not_a_catch_up_jump() {
         t += 50_000_000;
         seq += 1;
         let x = 0.1 * ((400.0 * DT) + 0.05);
-        p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), 0, t).unwrap();
+        p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
         let out = p.step(t, &prev, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
         // Speed and acceleration caps hold across the gap (relative to the last command sent).
@@ -515,7 +901,7 @@ fn run_smooth(
             }
             .validate()
             .unwrap();
-            p.offer(&c, 0, t_ns).unwrap();
+            p.offer(&c, J0, t_ns).unwrap();
         }
         let out = p.step(t_ns, &meas, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
@@ -650,7 +1036,7 @@ fn closed_loop(filter: FilterKind) -> (f64, u64) {
             }
             .validate()
             .unwrap();
-            p.offer(&c, 0, t).unwrap();
+            p.offer(&c, J0, t).unwrap();
         }
         let meas = sim.joints();
         let out = p.step(t, &meas, &sim.wrench_tool(), 1.0);

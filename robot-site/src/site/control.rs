@@ -39,7 +39,8 @@ pub struct Inbound {
 pub enum Request {
     /// Hold (watchdog or lease).
     Hold(HoldReason),
-    /// Emergency stop.
+    /// Emergency stop: the same as [`ControlShared::raise_estop`] (which does not queue, so it
+    /// cannot be lost behind a full queue; prefer it).
     Estop,
     /// Clear fault / e-stop (also resets the controller's alarm). `estops_seen` is
     /// [`ControlShared::estops_raised`] when the reset was requested: a reset requested before an
@@ -321,6 +322,7 @@ impl Control {
             .name("site-control".into())
             .spawn(move || {
                 let mut l = Loop {
+                    estop: EstopLatch::default(),
                     awaiting_restore: false,
                     reset_on_fresh: false,
                     pipeline,
@@ -397,7 +399,75 @@ fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// The e-stop latch as the control thread keeps it (DESIGN §6.1): every e-stop message adds one
+/// to [`ControlShared::raise_estop`]'s counter; the thread acts on it first every cycle, and only
+/// a reset requested *after* the newest e-stop clears it. Pure (the counter is passed in), so
+/// the decisions are unit-tested without threads.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct EstopLatch {
+    /// E-stops acted on (the counter when last observed).
+    acted: u64,
+    /// E-stops cleared by a reset (≤ `acted`).
+    cleared: u64,
+    /// `estops_seen` of the reset deferred until the controller link is back.
+    deferred_seen: u64,
+}
+
+impl EstopLatch {
+    /// Observes the counter `raised`; while latched, puts the pipeline in `estop` from any state
+    /// (`fault` included) and keeps it there.
+    pub(crate) fn enforce(
+        &mut self,
+        raised: u64,
+        pipeline: &mut Pipeline,
+        now_ns: u64,
+    ) -> Option<PipelineEvent> {
+        self.acted = self.acted.max(raised);
+        if self.latched() && pipeline.state() != SiteState::Estop {
+            return pipeline.estop(now_ns);
+        }
+        None
+    }
+
+    /// An e-stop is latched (raised and not cleared).
+    pub(crate) fn latched(&self) -> bool {
+        self.acted > self.cleared
+    }
+
+    /// A reset requested when `estops_seen` e-stops had been raised ([`Request::Reset`]); call
+    /// [`EstopLatch::enforce`] first. If an e-stop came after the request, nothing is reset (the
+    /// site stays in `estop`); else the latch clears and the pipeline resets (→ `idle`).
+    pub(crate) fn reset(
+        &mut self,
+        estops_seen: u64,
+        pipeline: &mut Pipeline,
+        now_ns: u64,
+    ) -> Option<PipelineEvent> {
+        if self.latched() && estops_seen < self.acted {
+            return None;
+        }
+        self.cleared = self.acted;
+        pipeline.reset(now_ns)
+    }
+
+    /// Remembers a reset whose pipeline part waits for the controller link (the newest wins).
+    pub(crate) fn defer(&mut self, estops_seen: u64) {
+        self.deferred_seen = self.deferred_seen.max(estops_seen);
+    }
+
+    /// The deferred reset, now that fresh feedback arrived: as [`EstopLatch::reset`].
+    pub(crate) fn reset_deferred(
+        &mut self,
+        pipeline: &mut Pipeline,
+        now_ns: u64,
+    ) -> Option<PipelineEvent> {
+        self.reset(self.deferred_seen, pipeline, now_ns)
+    }
+}
+
 struct Loop {
+    /// The e-stop latch (DESIGN §6.1), checked first every cycle.
+    estop: EstopLatch,
     /// A reset was requested while the link was down: wait for the re-handshake.
     awaiting_restore: bool,
     /// The link is back after a requested reset: reset on the next fresh encoder reading, so
@@ -430,6 +500,8 @@ impl Loop {
             }
             let t_wall = self.clock.wall_ns(now);
             cycle += 1;
+            // E-stop wins: ahead of every event, request and command (DESIGN §6.1).
+            self.apply_estop_latch(now);
 
             while let Some(ev) = self.driver.pop_event() {
                 self.on_driver_event(ev, now, t_wall, &mut connected);
@@ -454,22 +526,21 @@ impl Loop {
                     .fetch_add(1, Ordering::Relaxed);
             } else if self.reset_on_fresh {
                 self.reset_on_fresh = false;
-                if let Some(e) = self.pipeline.reset(now) {
+                if let Some(e) = self.estop.reset_deferred(&mut self.pipeline, now) {
                     self.shared.emit(ControlEvent::Pipeline(e));
                 }
             }
             while let Some(inb) = self.shared.inbox.pop() {
-                // Until the pipeline judges `CmdAge` itself (issue 12), keep today's behaviour.
-                let age_ns = match inb.age {
-                    CmdAge::Judged { age_ns, .. } => age_ns,
-                    CmdAge::Unsynced => 0,
-                };
-                if let Err(reject) = self.pipeline.offer(&inb.cmd, age_ns, now) {
+                if let Err(reject) = self.pipeline.offer(&inb.cmd, inb.age, now) {
                     self.shared.emit(ControlEvent::Rejected {
                         seq: inb.cmd.seq,
                         reject,
                         t_ns: t_wall,
                     });
+                    // Some refusals are announced too (`epoch_not_at_origin` → a SiteEvent).
+                    if let Some(e) = self.pipeline.announcement(&reject, now) {
+                        self.shared.emit(ControlEvent::Pipeline(e));
+                    }
                 }
                 if let Err(back) = self.shared.spent.push(inb) {
                     drop(back); // the async side is not draining; free here (rare)
@@ -483,10 +554,11 @@ impl Loop {
                 Some(g) if g >= 0.5 => 1,
                 _ => 0,
             };
-            // In `fault` nothing is published: after a re-handshake the driver holds the encoder
-            // position until a newer command arrives, and the first one comes from a pipeline
-            // re-seeded from fresh feedback — never a pre-fault set-point.
-            if out.state != SiteState::Fault {
+            // In `fault` (and in an e-stop entered from it) nothing is published: after a
+            // re-handshake the driver holds the encoder position until a newer command arrives,
+            // and the first one comes from a pipeline re-seeded from fresh feedback — never a
+            // pre-fault set-point.
+            if self.pipeline.command_is_live() {
                 self.driver.set_command(JointCommand {
                     q_rad: out.q_cmd,
                     hand_out,
@@ -579,26 +651,45 @@ impl Loop {
         }
     }
 
+    /// The e-stop latch, first thing every cycle and after any slow operation: an e-stop raised
+    /// since the last look (or still latched) puts the pipeline in `estop`, whatever its state.
+    fn apply_estop_latch(&mut self, now: u64) {
+        let raised = self.shared.estops_raised();
+        if let Some(e) = self.estop.enforce(raised, &mut self.pipeline, now) {
+            self.shared.emit(ControlEvent::Pipeline(e));
+        }
+    }
+
     fn on_request(&mut self, r: Request, now: u64, t_wall: u64) {
         let e = match r {
             Request::Hold(reason) => self.pipeline.hold(reason, now),
-            Request::Estop => self.pipeline.estop(now),
+            Request::Estop => {
+                self.shared.raise_estop();
+                self.apply_estop_latch(now);
+                None
+            }
             Request::Fault(f) => self.pipeline.fault(f, now),
-            Request::Reset { .. } if self.driver.link_state() == LinkState::Lost => {
+            Request::Reset { estops_seen } if self.driver.link_state() == LinkState::Lost => {
                 // The controller program stopped (alarm) or the link dropped. Clearing the alarm
                 // is slow I/O (R3 over TCP); it is rare, operator-initiated, and nothing moves in
                 // `fault`, so the cycle may stretch here. Then re-handshake; the pipeline resets
-                // only once fresh feedback arrives (see `reset_on_fresh`).
+                // only once fresh feedback arrives (see `reset_on_fresh`), and only if no e-stop
+                // came after this reset was requested.
                 if self.driver.reset_controller().is_err() {
                     self.shared.emit(ControlEvent::ResetFailed { t_ns: t_wall });
                 }
+                // An e-stop raised while the R3 reset blocked is acted on now.
+                self.apply_estop_latch(mono_now_ns());
                 self.driver.reconnect();
                 self.awaiting_restore = true;
+                self.estop.defer(estops_seen);
                 None
             }
             // Link up (e-stop, or a fault raised by the site): reset now; the pipeline re-seeds
             // from the next encoder reading.
-            Request::Reset { .. } => self.pipeline.reset(now),
+            Request::Reset { estops_seen } => {
+                self.estop.reset(estops_seen, &mut self.pipeline, now)
+            }
         };
         if let Some(e) = e {
             self.shared.emit(ControlEvent::Pipeline(e));
