@@ -741,3 +741,141 @@ mod tests {
         assert_eq!(next_wake_ns(7, 0, C), 7 + C);
     }
 }
+
+#[cfg(test)]
+mod latch_tests {
+    //! The e-stop latch's decisions on a real pipeline, without threads (DESIGN §6.1).
+    #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+    use teleop_protocol::Validate;
+    use teleop_protocol::messages::{Delta, DeltaCommand, SiteState};
+
+    use super::EstopLatch;
+    use crate::kinematics::{Chain, Joints};
+    use crate::pipeline::intake::{CmdAge, Reject};
+    use crate::pipeline::supervisor::{EventCode, FaultReason};
+    use crate::pipeline::{Pipeline, PipelineConfig};
+
+    const HOME: Joints = [0.0, 0.0, 1.571, 0.0, 1.571, 0.0];
+    const DT_NS: u64 = 3_500_000;
+    const FRESH: CmdAge = CmdAge::Judged {
+        age_ns: 0,
+        link_ns: 0,
+    };
+
+    fn pipeline() -> Pipeline {
+        let mut p = Pipeline::new(PipelineConfig::default(), Chain::rv5as().unwrap()).unwrap();
+        p.seed(&HOME);
+        p
+    }
+
+    fn cmd(seq: u64, epoch: u64, x: f64) -> teleop_protocol::Valid<DeltaCommand> {
+        DeltaCommand {
+            op: "alice".into(),
+            seq,
+            t_ns: seq,
+            epoch,
+            engaged: true,
+            delta: Delta {
+                p: [x, 0.0, 0.0],
+                r: [0.0; 3],
+            },
+            gripper: None,
+        }
+        .validate()
+        .unwrap()
+    }
+
+    /// Engaged on epoch 1 and moving.
+    fn driving(p: &mut Pipeline) -> u64 {
+        let mut t = 0;
+        for seq in 1..=60 {
+            p.offer(&cmd(seq, 1, 0.0005 * seq as f64), FRESH, t).unwrap();
+            p.step(t, &HOME, &[0.0; 6], 1.0);
+            t += DT_NS;
+        }
+        assert_eq!(p.state(), SiteState::Engaged);
+        t
+    }
+
+    #[test]
+    fn an_estop_during_fault_survives_the_reset_requested_before_it() {
+        let mut p = pipeline();
+        let mut l = EstopLatch::default();
+        let t = driving(&mut p);
+        let mut raised = 0;
+        assert_eq!(l.enforce(raised, &mut p, t), None);
+        p.fault(FaultReason::ControllerAlarm { number: 9010 }, t).unwrap();
+        // The operator asks for a reset (the R3 recovery starts)…
+        let reset_seen = raised;
+        l.defer(reset_seen);
+        // …then someone hits the e-stop, while the control thread is busy in the R3 reset.
+        raised += 1;
+        let ev = l.enforce(raised, &mut p, t + 1).expect("e-stop in fault acts");
+        assert_eq!((ev.code, ev.state), (EventCode::Estop, SiteState::Estop));
+        // The link is back: the deferred reset was requested before the e-stop.
+        assert_eq!(l.reset_deferred(&mut p, t + 2), None);
+        assert_eq!(p.state(), SiteState::Estop);
+        // The same reset on the link-up path, queued before the e-stop.
+        assert_eq!(l.reset(reset_seen, &mut p, t + 3), None);
+        assert_eq!(p.state(), SiteState::Estop);
+        // Every cycle after: still e-stopped, nothing emitted twice.
+        for k in 0..10 {
+            assert_eq!(l.enforce(raised, &mut p, t + 4 + k), None);
+            assert_eq!(p.state(), SiteState::Estop);
+        }
+        // A reset requested after the e-stop clears it: idle, never motion.
+        let ev = l.reset(raised, &mut p, t + 20).unwrap();
+        assert_eq!((ev.code, ev.state), (EventCode::Reset, SiteState::Idle));
+        assert!(!l.latched());
+        let out = p.step(t + 21, &HOME, &[0.0; 6], 1.0);
+        assert_eq!(out.state, SiteState::Idle);
+        assert_eq!(out.q_cmd, HOME, "the reset after the fault re-seeds from the encoders");
+        assert_eq!(
+            p.offer(&cmd(61, 1, 0.03), FRESH, t + 22),
+            Err(Reject::EpochEnded { epoch: 1 })
+        );
+        // Only a new epoch moves.
+        p.offer(&cmd(62, 2, 0.0), FRESH, t + 23).unwrap();
+        assert_eq!(
+            p.step(t + 24, &HOME, &[0.0; 6], 1.0).state,
+            SiteState::Engaged
+        );
+    }
+
+    #[test]
+    fn the_latch_wins_over_every_state_until_a_later_reset() {
+        let mut p = pipeline();
+        let mut l = EstopLatch::default();
+        let t = driving(&mut p);
+        assert_eq!(
+            l.enforce(1, &mut p, t).map(|e| e.state),
+            Some(SiteState::Estop)
+        );
+        // Whatever happens to the pipeline meanwhile (a reset behind the latch's back, a fault),
+        // the next cycle puts it back in `estop`.
+        p.reset(t + 1).unwrap();
+        assert_eq!(p.state(), SiteState::Idle);
+        assert_eq!(
+            l.enforce(1, &mut p, t + 2).map(|e| e.code),
+            Some(EventCode::Estop)
+        );
+        assert_eq!(p.fault(FaultReason::LinkLost, t + 3).map(|e| e.state), Some(SiteState::Estop));
+        assert_eq!(l.enforce(1, &mut p, t + 4), None);
+        assert_eq!(p.state(), SiteState::Estop);
+        // Two e-stops; a reset that saw only the first does not clear the second.
+        assert_eq!(l.enforce(2, &mut p, t + 5), None);
+        assert_eq!(l.reset(1, &mut p, t + 6), None);
+        assert!(l.latched());
+        assert_eq!(
+            l.reset(2, &mut p, t + 7).map(|e| e.state),
+            Some(SiteState::Idle)
+        );
+        // A reset with nothing latched only clears a fault; a new e-stop latches again.
+        assert_eq!(l.reset(2, &mut p, t + 8), None);
+        assert_eq!(
+            l.enforce(3, &mut p, t + 9).map(|e| e.state),
+            Some(SiteState::Estop)
+        );
+    }
+}
