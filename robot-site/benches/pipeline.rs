@@ -12,8 +12,8 @@ use std::time::Instant;
 use teleop_protocol::Validate;
 use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind};
 use teleop_robot_site::kinematics::{Chain, Joints};
-use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
 use teleop_robot_site::pipeline::intake::CmdAge;
+use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
 
 const DT_NS: u64 = 3_500_000;
 const DT: f64 = 0.0035;

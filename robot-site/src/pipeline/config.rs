@@ -144,7 +144,12 @@ impl IntakeConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         in_range("intake.max_age_s", self.max_age_s, 0.001, 10.0)?;
         in_range("intake.max_future_s", self.max_future_s, 0.0, 10.0)?;
-        in_range("intake.epoch_origin_max_m", self.epoch_origin_max_m, 0.0, 0.5)?;
+        in_range(
+            "intake.epoch_origin_max_m",
+            self.epoch_origin_max_m,
+            0.0,
+            0.5,
+        )?;
         in_range(
             "intake.epoch_origin_max_rad",
             self.epoch_origin_max_rad,
@@ -507,10 +512,9 @@ mod tests {
 
     #[test]
     fn epoch_origin_keys_map_and_are_range_checked() {
-        let c: PipelineConfig = toml::from_str(
-            "[intake]\nepoch_origin_max_m = 0.01\nepoch_origin_max_rad = 0.05\n",
-        )
-        .unwrap();
+        let c: PipelineConfig =
+            toml::from_str("[intake]\nepoch_origin_max_m = 0.01\nepoch_origin_max_rad = 0.05\n")
+                .unwrap();
         assert_eq!(
             (c.intake.epoch_origin_max_m, c.intake.epoch_origin_max_rad),
             (0.01, 0.05)
@@ -531,8 +535,7 @@ mod tests {
                 "{m} {rad}"
             );
         }
-        let e = toml::from_str::<PipelineConfig>("[intake]\nepoch_origin_m = 0.01\n")
-            .unwrap_err();
+        let e = toml::from_str::<PipelineConfig>("[intake]\nepoch_origin_m = 0.01\n").unwrap_err();
         assert!(e.to_string().contains("epoch_origin_m"), "{e}");
     }
 }

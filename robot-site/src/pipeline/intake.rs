@@ -384,7 +384,10 @@ mod tests {
             })
         );
         // 0.012, 0.016, 0.01 → |Δp| ≈ 22.4 mm: each axis small, the norm counts.
-        assert!(g.check_origin(1, &d([0.012, 0.016, 0.01], [0.0; 3])).is_err());
+        assert!(
+            g.check_origin(1, &d([0.012, 0.016, 0.01], [0.0; 3]))
+                .is_err()
+        );
         assert_eq!(g.check_origin(1, &d([0.0; 3], [0.0, 0.06, 0.08])), Ok(()));
         assert!(matches!(
             g.check_origin(2, &d([0.0; 3], [0.0, 0.0, 0.11])),
@@ -393,7 +396,10 @@ mod tests {
                 ..
             })
         ));
-        assert!(g.check_origin(1, &d([f64::NAN, 0.0, 0.0], [0.0; 3])).is_err());
+        assert!(
+            g.check_origin(1, &d([f64::NAN, 0.0, 0.0], [0.0; 3]))
+                .is_err()
+        );
     }
 
     #[test]

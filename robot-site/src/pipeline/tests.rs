@@ -116,7 +116,10 @@ fn offer_gates_seq_age_and_seeding() {
         p.offer(&cmd(4, 1, true, [0.0; 3]), aged(150_000_001), 0),
         Err(Reject::Stale { .. })
     ));
-    assert!(p.offer(&cmd(5, 1, true, [0.0; 3]), aged(150_000_000), 0).is_ok());
+    assert!(
+        p.offer(&cmd(5, 1, true, [0.0; 3]), aged(150_000_000), 0)
+            .is_ok()
+    );
     let c = p.counters();
     assert_eq!(
         (c.accepted, c.duplicate, c.stale, c.inhibited),
@@ -316,7 +319,8 @@ fn the_same_session_forgotten_while_engaged_keeps_its_anchor() {
     }
     let anchor = *p.anchor().unwrap();
     p.forget_operator("alice");
-    p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), J0, t).unwrap();
+    p.offer(&cmd(21, 1, true, [0.021, 0.0, 0.0]), J0, t)
+        .unwrap();
     let out = p.step(t, &HOME, &NO_WRENCH, 1.0);
     assert_eq!(out.state, SiteState::Engaged);
     assert!(out.event.is_none(), "no re-anchoring for the same epoch");
@@ -486,7 +490,8 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
     for k in 0..600u64 {
         if k % 3 == 0 {
             seq += 1;
-            p.offer(&cmd(seq, 1, true, [0.03, 0.0, 0.0]), J0, t).unwrap();
+            p.offer(&cmd(seq, 1, true, [0.03, 0.0, 0.0]), J0, t)
+                .unwrap();
         }
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         if k == 0 {
@@ -546,7 +551,10 @@ fn the_stale_gate_is_relative_to_the_link_latency() {
         link_ns: 200_000_000,
     };
     // A 200 ms hop: 250 ms old is 50 ms late (fresh), 360 ms is 160 ms late (stale).
-    assert!(p.offer(&cmd(1, 1, true, [0.0; 3]), on_wan(250_000_000), 0).is_ok());
+    assert!(
+        p.offer(&cmd(1, 1, true, [0.0; 3]), on_wan(250_000_000), 0)
+            .is_ok()
+    );
     let out = p.step(0, &HOME, &NO_WRENCH, 1.0);
     assert_eq!(out.state, SiteState::Engaged);
     assert!(matches!(
@@ -611,12 +619,19 @@ fn refuse_far_epoch(
             assert!(p.announcement(&Reject::EpochEnded { epoch }, t).is_none());
         }
         let out = p.step(t, meas, &NO_WRENCH, 1.0);
-        assert_ne!(out.state, SiteState::Engaged, "{op}: engaged a refused epoch");
+        assert_ne!(
+            out.state,
+            SiteState::Engaged,
+            "{op}: engaged a refused epoch"
+        );
         lag(meas, &out.q_cmd);
         t += DT_NS;
     }
     let moved = tool_dist(&start, p.q_sent());
-    assert!(moved < 1e-3, "{op}: the refused epoch moved the arm {moved} m");
+    assert!(
+        moved < 1e-3,
+        "{op}: the refused epoch moved the arm {moved} m"
+    );
     (t, seq + 1)
 }
 
@@ -633,8 +648,12 @@ fn proper_epoch_moves(
     for k in 0..600u64 {
         if k % 3 == 0 {
             let x = (0.0001 * k as f64).min(0.03);
-            p.offer(&cmd_from(op, seq, epoch, true, [x, 0.0, 0.0], [0.0; 3]), J0, t)
-                .unwrap();
+            p.offer(
+                &cmd_from(op, seq, epoch, true, [x, 0.0, 0.0], [0.0; 3]),
+                J0,
+                t,
+            )
+            .unwrap();
             seq += 1;
         }
         let out = p.step(t, meas, &NO_WRENCH, 1.0);
@@ -655,7 +674,8 @@ fn a_first_command_far_from_the_origin_is_refused_and_ends_its_epoch() {
     let mut meas = HOME;
     let (t, seq) = refuse_far_epoch(&mut p, &mut meas, "alice", 1, 1, far_p, 0);
     // Clutch-out, a new epoch at the origin: moves.
-    p.offer(&cmd(seq, 1, false, [0.2, 0.0, 0.0]), J0, t).unwrap();
+    p.offer(&cmd(seq, 1, false, [0.2, 0.0, 0.0]), J0, t)
+        .unwrap();
     let seq = proper_epoch_moves(&mut p, &mut meas, "alice", seq + 1, 2, t);
     // The rotation bound too (clutch-out first: the hold brakes to rest).
     let t = run_until_stopped(&mut p, &mut meas, 10_000_000_000);

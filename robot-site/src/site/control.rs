@@ -6,6 +6,10 @@
 //! the per-cycle path: the async side talks to it only through bounded lock-free queues
 //! (commands and requests in; snapshots, events and recorder samples out, newest wins or counted
 //! drops) and atomics. Commands it has consumed go back to the async side to be freed there.
+//! E-stops are a sticky latch, not a queued request: an atomic counter
+//! ([`ControlShared::raise_estop`]) that the thread acts on first every cycle, ahead of every
+//! queued request, and that only a reset requested after the newest e-stop clears
+//! ([`EstopLatch`], DESIGN §6.1).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -233,8 +237,10 @@ impl ControlShared {
 
     /// Sets the holder's link one-way latency (ns), `None` = unknown.
     pub fn set_link_one_way(&self, ns: Option<u64>) {
-        self.link_one_way_ns
-            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+        self.link_one_way_ns.store(
+            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
+            Ordering::Release,
+        );
     }
 
     /// The holder's link one-way latency (ns), `None` = unknown.
@@ -244,8 +250,10 @@ impl ControlShared {
 
     /// Sets the holder's command latency p95 (ns), `None` = unknown.
     pub fn set_latency_p95(&self, ns: Option<u64>) {
-        self.latency_p95_ns
-            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+        self.latency_p95_ns.store(
+            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
+            Ordering::Release,
+        );
     }
 
     /// The holder's command latency p95 (ns), `None` = unknown.
@@ -790,7 +798,8 @@ mod latch_tests {
     fn driving(p: &mut Pipeline) -> u64 {
         let mut t = 0;
         for seq in 1..=60 {
-            p.offer(&cmd(seq, 1, 0.0005 * seq as f64), FRESH, t).unwrap();
+            p.offer(&cmd(seq, 1, 0.0005 * seq as f64), FRESH, t)
+                .unwrap();
             p.step(t, &HOME, &[0.0; 6], 1.0);
             t += DT_NS;
         }
@@ -805,13 +814,16 @@ mod latch_tests {
         let t = driving(&mut p);
         let mut raised = 0;
         assert_eq!(l.enforce(raised, &mut p, t), None);
-        p.fault(FaultReason::ControllerAlarm { number: 9010 }, t).unwrap();
+        p.fault(FaultReason::ControllerAlarm { number: 9010 }, t)
+            .unwrap();
         // The operator asks for a reset (the R3 recovery starts)…
         let reset_seen = raised;
         l.defer(reset_seen);
         // …then someone hits the e-stop, while the control thread is busy in the R3 reset.
         raised += 1;
-        let ev = l.enforce(raised, &mut p, t + 1).expect("e-stop in fault acts");
+        let ev = l
+            .enforce(raised, &mut p, t + 1)
+            .expect("e-stop in fault acts");
         assert_eq!((ev.code, ev.state), (EventCode::Estop, SiteState::Estop));
         // The link is back: the deferred reset was requested before the e-stop.
         assert_eq!(l.reset_deferred(&mut p, t + 2), None);
@@ -830,7 +842,10 @@ mod latch_tests {
         assert!(!l.latched());
         let out = p.step(t + 21, &HOME, &[0.0; 6], 1.0);
         assert_eq!(out.state, SiteState::Idle);
-        assert_eq!(out.q_cmd, HOME, "the reset after the fault re-seeds from the encoders");
+        assert_eq!(
+            out.q_cmd, HOME,
+            "the reset after the fault re-seeds from the encoders"
+        );
         assert_eq!(
             p.offer(&cmd(61, 1, 0.03), FRESH, t + 22),
             Err(Reject::EpochEnded { epoch: 1 })
@@ -860,7 +875,10 @@ mod latch_tests {
             l.enforce(1, &mut p, t + 2).map(|e| e.code),
             Some(EventCode::Estop)
         );
-        assert_eq!(p.fault(FaultReason::LinkLost, t + 3).map(|e| e.state), Some(SiteState::Estop));
+        assert_eq!(
+            p.fault(FaultReason::LinkLost, t + 3).map(|e| e.state),
+            Some(SiteState::Estop)
+        );
         assert_eq!(l.enforce(1, &mut p, t + 4), None);
         assert_eq!(p.state(), SiteState::Estop);
         // Two e-stops; a reset that saw only the first does not clear the second.
