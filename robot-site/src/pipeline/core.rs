@@ -268,12 +268,13 @@ impl Pipeline {
     /// the clock offset), `now_ns` the site monotonic time. Newest accepted command wins at the
     /// next step.
     ///
-    /// Every command past the sequence gate counts as received: its `seq` is recorded and the
-    /// first engaged command of an epoch registers that epoch (DESIGN §6.1) — refused
+    /// Every command past the sequence and age gates counts as received: its `seq` is recorded
+    /// and the first engaged command of an epoch registers that epoch (DESIGN §6.1) — refused
     /// ([`Reject::EpochNotAtOrigin`], the epoch ended) if it is far from the origin, else its
     /// anchor is captured at the next step — even when the command itself cannot act: in
-    /// `fault` / `estop` (the epoch is ended: a reset never resumes motion), unsynced
-    /// ([`Reject::Unsynced`]: motion starts with the epoch's first judged command) or stale.
+    /// `fault` / `estop` (the epoch is ended: a reset never resumes motion) or unsynced
+    /// ([`Reject::Unsynced`]: motion starts with the epoch's first judged command). A command
+    /// judged stale or from the future is dropped first and counts for nothing.
     pub fn offer(
         &mut self,
         cmd: &Valid<DeltaCommand>,
@@ -307,6 +308,11 @@ impl Pipeline {
             return Err(Reject::NotSeeded);
         }
         self.intake.check_seq(&cmd.op, cmd.seq)?;
+        // Too old or from the future: dropped before it counts for anything (a burst after a
+        // partition must not register or end epochs).
+        if let CmdAge::Judged { age_ns, link_ns } = age {
+            self.intake.check_age(age_ns, link_ns)?;
+        }
         let key = OpKey::new(&cmd.op);
         let restarted = self
             .forgotten
@@ -356,9 +362,8 @@ impl Pipeline {
             self.epoch_ended = true;
             self.anchor_due = false;
         }
-        match age {
-            CmdAge::Unsynced => return Err(Reject::Unsynced),
-            CmdAge::Judged { age_ns, link_ns } => self.intake.check_age(age_ns, link_ns)?,
+        if age == CmdAge::Unsynced {
+            return Err(Reject::Unsynced);
         }
         self.counters.accepted += 1;
         self.last_accept_ns = now_ns;
