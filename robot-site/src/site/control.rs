@@ -407,6 +407,28 @@ fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Offers one admitted command to the pipeline; a refusal is reported (`/site/rejects`) and,
+/// when it must be announced (`epoch_not_at_origin`, DESIGN §6.1), announced as a pipeline event
+/// (a `SiteEvent`).
+fn offer_inbound(
+    pipeline: &mut Pipeline,
+    inb: &Inbound,
+    now_ns: u64,
+    t_wall_ns: u64,
+    mut emit: impl FnMut(ControlEvent),
+) {
+    if let Err(reject) = pipeline.offer(&inb.cmd, inb.age, now_ns) {
+        emit(ControlEvent::Rejected {
+            seq: inb.cmd.seq,
+            reject,
+            t_ns: t_wall_ns,
+        });
+        if let Some(e) = pipeline.announcement(&reject, now_ns) {
+            emit(ControlEvent::Pipeline(e));
+        }
+    }
+}
+
 /// The e-stop latch as the control thread keeps it (DESIGN §6.1): every e-stop message adds one
 /// to [`ControlShared::raise_estop`]'s counter; the thread acts on it first every cycle, and only
 /// a reset requested *after* the newest e-stop clears it. Pure (the counter is passed in), so
@@ -539,17 +561,8 @@ impl Loop {
                 }
             }
             while let Some(inb) = self.shared.inbox.pop() {
-                if let Err(reject) = self.pipeline.offer(&inb.cmd, inb.age, now) {
-                    self.shared.emit(ControlEvent::Rejected {
-                        seq: inb.cmd.seq,
-                        reject,
-                        t_ns: t_wall,
-                    });
-                    // Some refusals are announced too (`epoch_not_at_origin` → a SiteEvent).
-                    if let Some(e) = self.pipeline.announcement(&reject, now) {
-                        self.shared.emit(ControlEvent::Pipeline(e));
-                    }
-                }
+                let shared = &self.shared;
+                offer_inbound(&mut self.pipeline, &inb, now, t_wall, |e| shared.emit(e));
                 if let Err(back) = self.shared.spent.push(inb) {
                     drop(back); // the async side is not draining; free here (rare)
                 }
@@ -758,7 +771,7 @@ mod latch_tests {
     use teleop_protocol::Validate;
     use teleop_protocol::messages::{Delta, DeltaCommand, SiteState};
 
-    use super::EstopLatch;
+    use super::{ControlEvent, EstopLatch, Inbound, offer_inbound};
     use crate::kinematics::{Chain, Joints};
     use crate::pipeline::intake::{CmdAge, Reject};
     use crate::pipeline::supervisor::{EventCode, FaultReason};
@@ -894,6 +907,48 @@ mod latch_tests {
         assert_eq!(
             l.enforce(3, &mut p, t + 9).map(|e| e.state),
             Some(SiteState::Estop)
+        );
+    }
+
+    #[test]
+    fn a_far_first_command_is_reported_and_announced() {
+        let mut p = pipeline();
+        let mut seen = Vec::new();
+        let far = Inbound {
+            cmd: cmd(1, 1, 0.2),
+            age: CmdAge::Unsynced,
+        };
+        offer_inbound(&mut p, &far, 5, 7, |e| seen.push(e));
+        assert!(
+            matches!(
+                seen.as_slice(),
+                [
+                    ControlEvent::Rejected {
+                        seq: 1,
+                        reject: Reject::EpochNotAtOrigin { epoch: 1, .. },
+                        t_ns: 7
+                    },
+                    ControlEvent::Pipeline(e)
+                ] if e.code == EventCode::EpochNotAtOrigin && e.state == SiteState::Idle
+            ),
+            "{seen:?}"
+        );
+        // A plain refusal is only reported.
+        seen.clear();
+        let near = Inbound {
+            cmd: cmd(2, 2, 0.0),
+            age: CmdAge::Unsynced,
+        };
+        offer_inbound(&mut p, &near, 6, 8, |e| seen.push(e));
+        assert!(
+            matches!(
+                seen.as_slice(),
+                [ControlEvent::Rejected {
+                    reject: Reject::Unsynced,
+                    ..
+                }]
+            ),
+            "{seen:?}"
         );
     }
 }
