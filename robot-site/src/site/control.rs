@@ -709,6 +709,8 @@ impl Loop {
             // Link up (e-stop, or a fault raised by the site): reset now; the pipeline re-seeds
             // from the next encoder reading.
             Request::Reset { estops_seen } => {
+                // Every e-stop raised before this reset was requested is acted on first.
+                self.apply_estop_latch(now);
                 self.estop.reset(estops_seen, &mut self.pipeline, now)
             }
         };
