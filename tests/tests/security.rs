@@ -371,6 +371,21 @@ async fn drive(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
     }
 }
 
+/// `n` commands of one epoch ramping from the origin to `p` (DESIGN §6.1: an epoch that begins
+/// far from its origin is refused whoever sends it, so a forgery must ramp to be a real threat,
+/// and only the defence under test may stop it).
+async fn drive_ramp(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
+    for k in 1..=n {
+        let f = k as f64 / n as f64;
+        let d = Delta {
+            p: [p[0] * f, p[1] * f, p[2] * f],
+            r: [0.0; 3],
+        };
+        op.send(1, true, d, None).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(11)).await;
+    }
+}
+
 /// One lease query on `selector` with a short timeout; `None` when no reply came.
 async fn lease_get(s: &zenoh::Session, selector: &str) -> Option<LeaseReply> {
     let replies = s
@@ -607,11 +622,11 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
         let mut forged = ScriptedOperator::with_session(observer.clone(), "cell1", "alice")
             .await
             .unwrap();
-        drive(&mut forged, 60, [0.05, 0.0, 0.0]).await;
+        drive_ramp(&mut forged, 60, [0.05, 0.0, 0.0]).await;
         let mut own = ScriptedOperator::with_session(observer.clone(), "cell1", "mallory")
             .await
             .unwrap();
-        drive(&mut own, 20, [0.05, 0.0, 0.0]).await;
+        drive_ramp(&mut own, 20, [0.05, 0.0, 0.0]).await;
         // Its clock queryable under alice's key would race alice's answers to the site.
         assert_eq!(
             clock_replies(&site, "alice").await,
@@ -675,7 +690,7 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
         rb.reason.as_deref().unwrap_or("").contains("alice"),
         "{rb:?}"
     );
-    drive(&mut bob, 20, [0.05, 0.0, 0.0]).await;
+    drive_ramp(&mut bob, 20, [0.05, 0.0, 0.0]).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let s = site.status();
     // Commands go with congestion control Drop (DESIGN §4): on a loaded machine the router
@@ -811,7 +826,7 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     let mut forged = ScriptedOperator::with_session(observer.clone(), "cell1", "alice")
         .await
         .unwrap();
-    drive(&mut forged, 90, [0.05, 0.0, 0.0]).await;
+    drive_ramp(&mut forged, 90, [0.05, 0.0, 0.0]).await;
     assert_eq!(
         clock_replies(&site, "alice").await,
         2,

@@ -79,7 +79,14 @@ async fn a_restarted_operator_drives_again() {
     assert!((p2[1] - p1[1] - 0.02).abs() < 0.004, "{p1:?} → {p2:?}");
     let st = site.status();
     assert_eq!(site.sim().unwrap().alarm(), None);
-    assert!(st.counters.accepted > 300, "{:?}", st.counters);
+    // Until the site has synced each session's clock its commands move nothing (DESIGN §6.2):
+    // they are counted `unsynced`, the rest `accepted`.
+    assert!(
+        st.counters.accepted + st.counters.unsynced > 300,
+        "{:?}",
+        st.counters
+    );
+    assert!(st.counters.accepted > 200, "{:?}", st.counters);
     r2.abort();
     site.shutdown().await.unwrap();
 }
