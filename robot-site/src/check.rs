@@ -70,6 +70,47 @@ pub fn null_handshake(
     Ok(None)
 }
 
+/// The force-monitoring line: the force watchdog (DESIGN §6.2, `max_force_n`) needs an F/T
+/// source. Without one the site runs with force monitoring off (`SiteStatus.force_monitoring =
+/// false`, no `Wrench` published), which `check` says as a warning, never silently.
+pub fn force_monitoring_line(cfg: &SiteConfig) -> Line {
+    const WHAT: &str = "force monitoring";
+    let stale_ms = crate::site::control::wrench_stale_after_ns(
+        (cfg.controller.cycle_ms * 1e6).max(0.0) as u64,
+    ) as f64
+        * 1e-6;
+    match (cfg.controller.kind, cfg.controller.ft_monitor) {
+        (ControllerChoice::Sim, _) => Line::new(
+            WHAT,
+            Outcome::Pass,
+            format!(
+                "on: the simulator's F/T monitor feeds the force watchdog (a sample older than \
+                 {stale_ms:.0} ms while engaged holds the arm)"
+            ),
+            None,
+        ),
+        (ControllerChoice::Melfa, Some(a)) => Line::new(
+            WHAT,
+            Outcome::Pass,
+            format!(
+                "on: F/T monitor at {a} (a sample older than {stale_ms:.0} ms while engaged \
+                 holds the arm)"
+            ),
+            None,
+        ),
+        (ControllerChoice::Melfa, None) => Line::new(
+            WHAT,
+            Outcome::Warn,
+            format!(
+                "force monitoring off (no F/T monitor configured): the force limit \
+                 ({:.0} N) cannot act and `Wrench` is not published",
+                cfg.pipeline.watchdog.max_force_n
+            ),
+            Some("set controller.ft_monitor = \"IP:PORT\" of the F/T monitor"),
+        ),
+    }
+}
+
 fn rt_available() -> (bool, String) {
     let uid_root = std::fs::read_to_string("/proc/self/status")
         .ok()
@@ -201,6 +242,8 @@ pub fn run_check_with(cfg: &SiteConfig, origin: &str, opts: &CheckOptions) -> Re
     if let Some(h) = sim {
         h.shutdown();
     }
+
+    r.lines.push(force_monitoring_line(cfg));
 
     // Cycle matches a known controller model.
     let c = cfg.controller.cycle_ms;
@@ -551,5 +594,42 @@ lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
             ),
             None,
         ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The force-monitoring line (pure: it reads only the configuration).
+    use super::*;
+
+    #[test]
+    fn a_real_controller_without_an_ft_monitor_warns_that_force_monitoring_is_off() {
+        let mut cfg = SiteConfig::defaults().unwrap();
+        cfg.controller.kind = ControllerChoice::Melfa;
+        cfg.controller.robot = Some(([192, 168, 0, 20], 10_000).into());
+        let l = force_monitoring_line(&cfg);
+        assert_eq!(l.outcome, Outcome::Warn, "{l:?}");
+        assert!(
+            l.detail
+                .contains("force monitoring off (no F/T monitor configured)"),
+            "{l:?}"
+        );
+        let mut r = Report::default();
+        r.lines.push(l);
+        assert!(!r.failed(), "a warning, not a failure");
+
+        cfg.controller.ft_monitor = Some(([192, 168, 0, 21], 10_002).into());
+        let l = force_monitoring_line(&cfg);
+        assert_eq!(l.outcome, Outcome::Pass, "{l:?}");
+        assert!(l.detail.contains("192.168.0.21:10002"), "{l:?}");
+        assert!(l.detail.contains("50 ms"), "{l:?}");
+    }
+
+    #[test]
+    fn the_simulator_always_has_an_ft_source() {
+        let cfg = SiteConfig::defaults().unwrap();
+        let l = force_monitoring_line(&cfg);
+        assert_eq!(l.outcome, Outcome::Pass, "{l:?}");
+        assert!(l.detail.starts_with("on:"), "{l:?}");
     }
 }

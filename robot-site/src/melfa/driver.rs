@@ -19,8 +19,14 @@
 //!    command came: see [`super::shaper`]); send MOVE (joint), echoing j7/j8 from feedback,
 //!    with the hand IO window;
 //! 4. wait for the reply until the next deadline; a cycle without one counts `missed`;
-//!    `link_lost_after` consecutive misses raise [`DriverEvent::LinkLost`] and stop streaming
-//!    until [`DriverHandle::reconnect`] repeats the handshake.
+//!    from `coast_after_missed` consecutive misses on, set-points are no longer followed and the
+//!    command coasts to rest at the acceleration bound (replies stopped: never keep going at
+//!    speed on stale feedback, never stop dead — reference/melfa.md §4); `link_lost_after`
+//!    consecutive misses raise [`DriverEvent::LinkLost`], finish that coast if the arm is still
+//!    moving, and stop streaming until [`DriverHandle::reconnect`] repeats the handshake.
+//!
+//! The F/T monitor (when configured) is polled once per cycle; each [`Feedback`] carries the
+//! newest sample with the monotonic time it arrived, so the consumer can judge its age.
 
 use super::packet::{self, Command, DataType, IoType, PACKET_LEN, Packet, Payload, PoseSi};
 use super::r3::{R3Client, R3Error};
@@ -102,7 +108,11 @@ pub struct Feedback {
     /// The IO window read back (`hand_io.readback` at `hand_io.bit_top`).
     pub io_window: u16,
     /// Newest F/T monitor sample (tool frame, N and N·m), when a monitor address is configured.
+    /// It may be old: see `wrench_rx_mono_ns`.
     pub wrench_tool: Option<[f64; 6]>,
+    /// CLOCK_MONOTONIC (ns) when `wrench_tool` arrived from the F/T monitor; `None` before the
+    /// first sample. The consumer judges its age (a blind force watchdog must hold).
+    pub wrench_rx_mono_ns: Option<u64>,
     /// The reply arrived after its cycle's window.
     pub late: bool,
 }
@@ -210,6 +220,11 @@ pub struct DriverConfig {
     pub stall_threshold: Duration,
     /// Consecutive missed replies that declare the link lost (20 × 3.5 ms = 70 ms).
     pub link_lost_after: u32,
+    /// Consecutive missed replies after which the driver stops following set-points and coasts
+    /// the arm down at `max_acc_rad_s2` (reference/melfa.md §4: never stop at speed). Default 2:
+    /// one missed reply on a loaded PC is usually a late one (it is drained next cycle); two in
+    /// a row mean the replies stopped. When replies resume, set-points are followed again.
+    pub coast_after_missed: u32,
     /// Try SCHED_FIFO + mlockall on the driver thread (warns, does not fail, when refused).
     pub realtime: bool,
     /// SCHED_FIFO priority (1–99).
@@ -250,6 +265,7 @@ impl DriverConfig {
             clamp_steps: true,
             stall_threshold: cycle * 10 / 7,
             link_lost_after: 20,
+            coast_after_missed: 2,
             realtime: false,
             rt_priority: 80,
             r3_addr: Some(SocketAddr::new(robot_addr.ip(), R3_PORT)),
@@ -294,6 +310,15 @@ impl DriverConfig {
         }
         if self.link_lost_after == 0 {
             return bad("link_lost_after", "must be at least 1".to_owned());
+        }
+        if self.coast_after_missed == 0 || self.coast_after_missed > self.link_lost_after {
+            return bad(
+                "coast_after_missed",
+                format!(
+                    "{} outside 1..=link_lost_after ({})",
+                    self.coast_after_missed, self.link_lost_after
+                ),
+            );
         }
         if !(1..=99).contains(&self.rt_priority) {
             return bad(
@@ -477,6 +502,8 @@ struct Rt {
     seq_floor: Option<u64>,
     hand_out: u16,
     wrench: Option<[f64; 6]>,
+    /// When `wrench` arrived (CLOCK_MONOTONIC ns).
+    wrench_rx_mono_ns: Option<u64>,
     tx: [u8; PACKET_LEN],
     rx: [u8; 512],
 }
@@ -545,6 +572,7 @@ impl Rt {
             c_count: p.c_count,
             io_window: p.io_data,
             wrench_tool: self.wrench,
+            wrench_rx_mono_ns: self.wrench_rx_mono_ns,
             late,
         };
         self.shared.feedback.force_push(feedback);
@@ -648,6 +676,7 @@ impl Rt {
         let mut buf = [0u8; 64];
         while let Ok(n) = ft.recv(&mut buf) {
             if n == 24 {
+                self.wrench_rx_mono_ns = Some(rt::mono_now_ns());
                 self.wrench = Some(std::array::from_fn(|i| {
                     f64::from(f32::from_le_bytes([
                         buf[4 * i],
@@ -682,26 +711,60 @@ impl Rt {
         }
         self.fresh = false;
         self.take_newest();
-        let hand = self.newest.map_or(self.hand_out, |c| c.hand_out);
-        let q = if self.cfg.clamp_steps {
-            let target = self.newest.as_ref().map(|c| &c.q_rad);
-            let (q, o) = self
-                .shaper
-                .step(&self.last_sent_q, target, self.fresh, &self.limits);
-            let c = &self.shared.counters;
-            if o.speed_limited {
-                DriverCounters::bump(&c.clamped);
-            }
-            if o.accel_limited {
-                DriverCounters::bump(&c.shaped);
-            }
-            if o.coasting {
-                DriverCounters::bump(&c.coasted);
-            }
-            q
-        } else {
-            self.newest.map_or(self.last_sent_q, |c| c.q_rad)
+        // Replies stopped: the link may be gone one way only, so keep the controller's command
+        // decelerating instead of following set-points made from stale feedback at speed.
+        let coast = self.consecutive_missed >= self.cfg.coast_after_missed;
+        let hand = match self.newest {
+            Some(c) if !coast => c.hand_out,
+            _ => self.hand_out,
         };
+        let q = self.next_q(coast);
+        self.send_move(&q, hand);
+        self.cycle += 1;
+        self.next_deadline_ns += self.period_ns;
+        if self.await_reply(self.next_deadline_ns, false).is_some() {
+            self.consecutive_missed = 0;
+        } else {
+            DriverCounters::bump(&self.shared.counters.missed);
+            self.consecutive_missed += 1;
+            if self.consecutive_missed >= self.cfg.link_lost_after {
+                self.link_lost();
+            }
+        }
+        self.poll_ft();
+    }
+
+    /// The joints to send this cycle. Normally the newest set-point through the shaper (or raw
+    /// when `clamp_steps` is off). With `coast`, no set-point is followed: the previous
+    /// increment decays by `max_acc_rad_s2 · cycle²` per cycle to rest (the shaper's coast).
+    fn next_q(&mut self, coast: bool) -> [f64; 6] {
+        if !self.cfg.clamp_steps && !coast {
+            return self.newest.map_or(self.last_sent_q, |c| c.q_rad);
+        }
+        let (target, fresh) = if coast {
+            (None, false)
+        } else {
+            (self.newest.as_ref().map(|c| &c.q_rad), self.fresh)
+        };
+        let (q, o) = self
+            .shaper
+            .step(&self.last_sent_q, target, fresh, &self.limits);
+        let c = &self.shared.counters;
+        if o.speed_limited {
+            DriverCounters::bump(&c.clamped);
+        }
+        if o.accel_limited {
+            DriverCounters::bump(&c.shaped);
+        }
+        if o.coasting {
+            DriverCounters::bump(&c.coasted);
+        }
+        q
+    }
+
+    /// Sends MOVE (joint) with `q` and the hand bits; keeps the shaper and the send-period
+    /// statistics honest about what went out.
+    fn send_move(&mut self, q: &[f64; 6], hand: u16) {
         let mut p = self.base_packet(Command::Move);
         p.send_type = DataType::Joint;
         let j: [f32; 8] = std::array::from_fn(|i| {
@@ -737,27 +800,48 @@ impl Rt {
         self.shared
             .last_send_mono_ns
             .store(t_send, Ordering::Release);
-        self.cycle += 1;
-        self.next_deadline_ns += self.period_ns;
-        if self.await_reply(self.next_deadline_ns, false).is_some() {
-            self.consecutive_missed = 0;
-        } else {
-            DriverCounters::bump(&self.shared.counters.missed);
-            self.consecutive_missed += 1;
-            if self.consecutive_missed >= self.cfg.link_lost_after {
-                self.link_lost();
-            }
-        }
-        self.poll_ft();
     }
 
-    /// Off the cycle path: streaming has stopped.
+    /// The link was just declared lost, possibly while the coast that began at
+    /// `coast_after_missed` is still moving (a fast arm needs more than the window to stop):
+    /// finish it on schedule, so the last MOVE the controller may have received is at rest,
+    /// never at speed. Bounded: the coast loses `max_dstep` per cycle, so it ends within
+    /// ⌈max_step / max_dstep⌉ + 1 cycles. Late replies are still read as feedback.
+    fn coast_to_rest(&mut self) {
+        let bound = (0..6)
+            .map(|i| (self.limits.max_step_rad[i] / self.limits.max_dstep_rad[i]).ceil())
+            .fold(0.0, f64::max);
+        let bound = if bound.is_finite() {
+            bound as u32 + 1
+        } else {
+            1
+        };
+        for _ in 0..bound {
+            if self.shaper.last_step_rad().iter().all(|d| *d == 0.0)
+                || self.shared.stop.load(Ordering::Acquire)
+            {
+                return;
+            }
+            rt::sleep_until_ns(self.next_deadline_ns);
+            while let Some(n) = self.try_recv() {
+                let _ = self.process_reply(n, true);
+            }
+            let q = self.next_q(true);
+            let hand = self.hand_out;
+            self.send_move(&q, hand);
+            self.cycle += 1;
+            self.next_deadline_ns += self.period_ns;
+        }
+    }
+
+    /// Off the cycle path: streaming stops (after the coast to rest, if one is still running).
     fn link_lost(&mut self) {
         self.state(LinkState::Lost);
         DriverCounters::bump(&self.shared.counters.link_losses);
         self.shared.events.force_push(DriverEvent::LinkLost {
             missed_cycles: self.consecutive_missed,
         });
+        self.coast_to_rest();
         if let Some(addr) = self.cfg.r3_addr {
             let alarm = R3Client::connect(addr, self.cfg.r3_timeout).and_then(|mut c| c.alarm());
             if let Ok(Some(alarm)) = alarm {
@@ -890,6 +974,7 @@ impl Driver {
             seq_floor: None,
             hand_out: 0,
             wrench: None,
+            wrench_rx_mono_ns: None,
             tx: [0; PACKET_LEN],
             rx: [0; 512],
         };

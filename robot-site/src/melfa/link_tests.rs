@@ -498,3 +498,212 @@ fn a_producer_missing_cycles_mid_motion_does_not_trip_the_acceleration_alarm() {
         "unshaped, the gap must trip the simulator: {c:?}"
     );
 }
+
+/// One datagram a [`RecordingController`] received.
+#[derive(Debug, Clone, Copy)]
+struct Recorded {
+    command: packet::Command,
+    q_rad: [f64; 6],
+    answered: bool,
+}
+
+/// A controller that only answers as the protocol requires and records every packet: each
+/// NULL or MOVE gets a reply carrying FB_JOINT (the joints last commanded, as a perfect servo
+/// would report them) and the request's `CCount`, until `silent` is set; END gets no reply.
+struct RecordingController {
+    addr: std::net::SocketAddr,
+    log: std::sync::Arc<std::sync::Mutex<Vec<Recorded>>>,
+    silent: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl RecordingController {
+    fn start(q0: [f64; 6]) -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::{Arc, Mutex};
+        let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(5)))
+            .unwrap();
+        let addr = sock.local_addr().unwrap();
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let silent = Arc::new(AtomicBool::new(false));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (l, si, st) = (log.clone(), silent.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("recording-controller".into())
+            .spawn(move || {
+                let mut q = q0;
+                let mut buf = [0u8; 512];
+                let mut tx = [0u8; PACKET_LEN];
+                while !st.load(Ordering::Relaxed) {
+                    let Ok((n, from)) = sock.recv_from(&mut buf) else {
+                        continue;
+                    };
+                    let Ok(p) = packet::decode(&buf[..n]) else {
+                        continue;
+                    };
+                    if p.command == packet::Command::Move {
+                        q = p.dat.joint6_rad();
+                    }
+                    let answer = p.command != packet::Command::End && !si.load(Ordering::Relaxed);
+                    l.lock().unwrap().push(Recorded {
+                        command: p.command,
+                        q_rad: q,
+                        answered: answer,
+                    });
+                    if answer {
+                        let j: [f32; 8] =
+                            std::array::from_fn(|i| if i < 6 { q[i] as f32 } else { 0.0 });
+                        let reply = packet::Packet {
+                            command: p.command,
+                            recv_type: packet::DataType::FbJoint,
+                            dat: packet::Payload::from_joint(&j),
+                            c_count: p.c_count,
+                            ..packet::Packet::null()
+                        };
+                        packet::encode(&reply, &mut tx);
+                        let _ = sock.send_to(&tx, from);
+                    }
+                }
+            })
+            .unwrap();
+        Self {
+            addr,
+            log,
+            silent,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn packets(&self) -> Vec<Recorded> {
+        self.log.lock().unwrap().clone()
+    }
+}
+
+impl Drop for RecordingController {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn when_replies_stop_the_driver_sends_a_decaying_ramp_not_the_set_point_at_speed() {
+    // J1 cruising at 1.2 rad/s: its coast at the driver's 12 rad/s² takes ~29 cycles, longer
+    // than the 20-cycle link-loss window, so the coast must also outlast the LinkLost event.
+    let q0 = [0.3, 0.2, 1.4, 0.0, 1.0, 0.0];
+    let ctl = RecordingController::start(q0);
+    let mut dc = DriverConfig::new(ctl.addr);
+    dc.r3_addr = None;
+    let drv = Driver::start(dc).unwrap();
+    let dt_s = drv.config().cycle.as_secs_f64();
+    let limits = drv.config().max_acc_rad_s2;
+    let a_dstep = limits[0] * dt_s * dt_s;
+    let v_rad_s = 1.2;
+    let cruise_step = v_rad_s * dt_s;
+    // The producer keeps publishing at speed after the silence, as a control loop running on
+    // stale feedback would: the driver must stop following it.
+    let mut seen = 0;
+    let mut k: u64 = 0;
+    let mut silenced_at = None;
+    let t0 = Instant::now();
+    loop {
+        assert!(t0.elapsed() < Duration::from_secs(30), "never finished");
+        let last = drv.last_send_mono_ns();
+        if last == seen {
+            std::thread::sleep(Duration::from_micros(200));
+            continue;
+        }
+        seen = last;
+        k += 1;
+        let t = k as f64 * dt_s;
+        let t_acc = v_rad_s / 5.0;
+        let s = if t < t_acc {
+            0.5 * 5.0 * t * t
+        } else {
+            0.5 * 5.0 * t_acc * t_acc + v_rad_s * (t - t_acc)
+        };
+        let mut q = q0;
+        q[0] += s;
+        drv.set_command(JointCommand {
+            q_rad: q,
+            hand_out: 0,
+            seq: k,
+        });
+        if k == 200 {
+            ctl.silent.store(true, std::sync::atomic::Ordering::Relaxed);
+            silenced_at = Some(k);
+        }
+        if silenced_at.is_some() && drv.link_state() == LinkState::Lost {
+            break;
+        }
+    }
+    wait_event(&drv, |e| matches!(e, DriverEvent::LinkLost { .. }));
+    // The coast may still be finishing after the event: wait until nothing more is sent.
+    let mut n = 0;
+    wait_for("streaming to end", Duration::from_secs(5), || {
+        std::thread::sleep(Duration::from_millis(50));
+        let m = ctl.packets().len();
+        let done = m == n;
+        n = m;
+        done.then_some(())
+    });
+    let pk = ctl.packets();
+    let moves: Vec<&Recorded> = pk
+        .iter()
+        .filter(|p| p.command == packet::Command::Move)
+        .collect();
+    let first_silent = moves.iter().position(|p| !p.answered).unwrap();
+    let steps: Vec<f64> = moves
+        .windows(2)
+        .map(|w| w[1].q_rad[0] - w[0].q_rad[0])
+        .collect();
+    let after = &steps[first_silent - 1..];
+    eprintln!(
+        "link loss: steps from the first unanswered MOVE on (J1, rad): {:?}",
+        after.iter().map(|s| format!("{s:.2e}")).collect::<Vec<_>>()
+    );
+    // At speed when the replies stopped (the cruise, unless a loaded machine delayed the
+    // producer: then the shaper was catching up, still well above half the cruise).
+    let coast_from = drv.config().coast_after_missed as usize;
+    let at_speed = after[..=coast_from].iter().copied().fold(0.0, f64::max);
+    assert!(
+        at_speed > 0.5 * cruise_step,
+        "at speed when the replies stopped: {at_speed} vs {cruise_step}"
+    );
+    // Until the coast begins the set-point is still followed (within the acceleration bound);
+    // from then on: monotone non-increasing, never by more than the bound, down to rest.
+    for (k, w) in after.windows(2).enumerate() {
+        let grow = if k < coast_from { a_dstep } else { 0.0 };
+        assert!(w[1] <= w[0] + grow + 1e-6, "step {k} grew: {after:?}");
+        assert!(
+            w[0] - w[1] <= a_dstep + 1e-6,
+            "faster than the bound: {after:?}"
+        );
+        assert!(w[1] >= -1e-6, "a return trip: {after:?}");
+    }
+    let last = *after.last().unwrap();
+    assert!(
+        last.abs() < 0.01 * at_speed,
+        "the last MOVE is still at {:.0} % of the step at speed: {after:?}",
+        100.0 * last / at_speed
+    );
+    // The ramp was really sent (not silence): at least the cycles the decay needs.
+    let decay_cycles = (at_speed / a_dstep).floor() as usize;
+    assert!(
+        after.len() >= decay_cycles,
+        "{} MOVEs after the silence, the decay needs {decay_cycles}",
+        after.len()
+    );
+    // Bounded: the coast ends, then the driver stops streaming.
+    assert!(
+        after.len() <= 20 + decay_cycles + 4,
+        "{} MOVEs after the silence",
+        after.len()
+    );
+    drop(drv);
+}

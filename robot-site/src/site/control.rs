@@ -6,6 +6,16 @@
 //! the per-cycle path: the async side talks to it only through bounded lock-free queues
 //! (commands and requests in; snapshots, events and recorder samples out, newest wins or counted
 //! drops) and atomics. Commands it has consumed go back to the async side to be freed there.
+//!
+//! It also owns two safety rules at the controller side of the pipeline:
+//! - the controlled stop (DESIGN §6.1, "stopping the process is a hold"): after
+//!   [`Control::begin_stop`] the pipeline holds ([`HoldReason::Shutdown`]), commands are
+//!   discarded, and the loop keeps cycling until [`stop_verdict`] says the commanded joints are
+//!   at rest (or the controller has stopped, or [`STOP_BOUND_NS`] passed); only then does it end
+//!   and the driver send END — never END at speed (reference/melfa.md §4);
+//! - the wrench's age ([`wrench_watch`]): with an F/T source, a sample older than
+//!   [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]); without one,
+//!   `Snapshot.force_monitoring` is false and the recorder gets no wrench.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -232,8 +242,10 @@ impl ControlShared {
 
     /// Sets the holder's link one-way latency (ns), `None` = unknown.
     pub fn set_link_one_way(&self, ns: Option<u64>) {
-        self.link_one_way_ns
-            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+        self.link_one_way_ns.store(
+            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
+            Ordering::Release,
+        );
     }
 
     /// The holder's link one-way latency (ns), `None` = unknown.
@@ -243,8 +255,10 @@ impl ControlShared {
 
     /// Sets the holder's command latency p95 (ns), `None` = unknown.
     pub fn set_latency_p95(&self, ns: Option<u64>) {
-        self.latency_p95_ns
-            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
+        self.latency_p95_ns.store(
+            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
+            Ordering::Release,
+        );
     }
 
     /// The holder's command latency p95 (ns), `None` = unknown.
@@ -281,7 +295,7 @@ impl ControlShared {
 #[derive(Debug)]
 pub struct Control {
     shared: Arc<ControlShared>,
-    thread: Option<JoinHandle<DriverHandle>>,
+    thread: Option<JoinHandle<(DriverHandle, Option<StopOutcome>)>>,
 }
 
 /// Maps site monotonic time to wall-clock time with one offset taken at start, so recorded
@@ -329,9 +343,10 @@ impl Control {
                     recorder,
                     clock,
                     cycle_ns,
+                    stopping: None,
                 };
-                l.run();
-                l.driver
+                let outcome = l.run();
+                (l.driver, outcome)
             })?;
         Ok(Self {
             shared,
@@ -344,14 +359,37 @@ impl Control {
         &self.shared
     }
 
-    /// Stops the thread; the driver is handed back (shut it down to send END).
+    /// Starts the controlled stop without waiting (DESIGN §6.1, "stopping the process is a
+    /// hold"): from the next cycle the pipeline holds, operators' commands are discarded, and
+    /// the loop keeps braking until the commanded joints are at rest. Idempotent.
+    pub fn begin_stop(&self) {
+        self.shared.stop.store(true, Ordering::Release);
+    }
+
+    /// Stops the thread after the controlled stop (at rest, the controller stopped, or
+    /// [`STOP_BOUND_NS`] passed, logged); the driver is handed back (shut it down to send END).
     pub fn stop(mut self) -> Option<DriverHandle> {
         self.stop_inner()
     }
 
     fn stop_inner(&mut self) -> Option<DriverHandle> {
-        self.shared.stop.store(true, Ordering::Release);
-        self.thread.take().and_then(|t| t.join().ok())
+        self.begin_stop();
+        let (driver, outcome) = self.thread.take()?.join().ok()?;
+        match outcome {
+            Some(StopOutcome::AtRest { cycles }) => {
+                tracing::info!("control stopped: arm at rest after {cycles} braking cycles");
+            }
+            Some(StopOutcome::ControllerStopped) => {
+                tracing::info!("control stopped: the controller had already stopped (fault)");
+            }
+            Some(StopOutcome::GaveUp { step_rad }) => tracing::warn!(
+                "control stopped: still moving after {} s of braking (last commanded step \
+                 {step_rad:.2e} rad); sending END anyway",
+                STOP_BOUND_NS as f64 * 1e-9
+            ),
+            None => {}
+        }
+        Some(driver)
     }
 }
 
@@ -397,6 +435,125 @@ fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// The controlled stop gives up after this long and ENDs anyway (DESIGN §6.1: bounded, 2 s).
+pub const STOP_BOUND_NS: u64 = 2_000_000_000;
+/// The commanded joint speed below which the arm counts as at rest, rad/s (every joint). The
+/// jerk-limited brake ends at exactly zero; this only absorbs rounding.
+pub const STOP_REST_SPEED_RAD_S: f64 = 1e-3;
+/// Consecutive cycles at rest before the stop ends (one quiet cycle could be a brake's
+/// turning point; three cannot).
+pub const STOP_REST_CYCLES: u32 = 3;
+
+/// How the controlled stop ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StopOutcome {
+    /// The commanded joints came to rest.
+    AtRest {
+        /// Cycles from the stop request to rest.
+        cycles: u32,
+    },
+    /// The pipeline is in `fault`: the controller has stopped, nothing is commanded.
+    ControllerStopped,
+    /// [`STOP_BOUND_NS`] passed while still moving.
+    GaveUp {
+        /// The last commanded step, largest joint, rad.
+        step_rad: f64,
+    },
+}
+
+/// State of the controlled stop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopWatch {
+    since_ns: u64,
+    q_cmd_prev: Joints,
+    cycles: u32,
+    quiet_cycles: u32,
+}
+
+impl StopWatch {
+    /// The stop begins at `now_ns` with the command `q_cmd` just sent.
+    pub fn new(now_ns: u64, q_cmd: &Joints) -> Self {
+        Self {
+            since_ns: now_ns,
+            q_cmd_prev: *q_cmd,
+            cycles: 0,
+            quiet_cycles: 0,
+        }
+    }
+}
+
+/// The "at rest / give up" decision of the controlled stop, once per cycle with the command of
+/// that cycle: `Some` ends the loop (then the driver sends END). Pure: the clock is injected.
+pub fn stop_verdict(
+    w: &mut StopWatch,
+    now_ns: u64,
+    state: SiteState,
+    q_cmd: &Joints,
+    cycle_ns: u64,
+) -> Option<StopOutcome> {
+    // `f64::max` drops a NaN: a non-finite command counts as moving, never as rest.
+    let step_rad = (0..6)
+        .map(|i| (q_cmd[i] - w.q_cmd_prev[i]).abs())
+        .map(|d| if d.is_finite() { d } else { f64::INFINITY })
+        .fold(0.0, f64::max);
+    w.q_cmd_prev = *q_cmd;
+    w.cycles = w.cycles.saturating_add(1);
+    if state == SiteState::Fault {
+        return Some(StopOutcome::ControllerStopped);
+    }
+    let rest_step_rad = STOP_REST_SPEED_RAD_S * cycle_ns as f64 * 1e-9;
+    if step_rad <= rest_step_rad {
+        w.quiet_cycles += 1;
+    } else {
+        w.quiet_cycles = 0;
+    }
+    if w.quiet_cycles >= STOP_REST_CYCLES {
+        return Some(StopOutcome::AtRest { cycles: w.cycles });
+    }
+    if now_ns.saturating_sub(w.since_ns) >= STOP_BOUND_NS {
+        return Some(StopOutcome::GaveUp { step_rad });
+    }
+    None
+}
+
+/// The youngest a wrench sample must be while engaged: 50 ms, and never under 4 controller
+/// cycles. The driver polls the F/T monitor once per cycle and a healthy sample is one to two
+/// cycles old (3.5–7 ms on a CR800-D); 50 ms (≈ 14 cycles) lets a loaded PC miss a few polls
+/// without a spurious hold, and is still well inside the 70 ms link-loss window — at the
+/// smooth filter's 0.25 m/s the arm moves at most 12.5 mm with the force watchdog blind. The
+/// 4-cycle floor keeps slow test cycles (32 ms) from holding on every poll.
+pub const WRENCH_STALE_MIN_NS: u64 = 50_000_000;
+
+/// See [`WRENCH_STALE_MIN_NS`].
+pub fn wrench_stale_after_ns(cycle_ns: u64) -> u64 {
+    WRENCH_STALE_MIN_NS.max(cycle_ns.saturating_mul(4))
+}
+
+/// Whether the force watchdog can see.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WrenchWatch {
+    /// No F/T source configured: force monitoring is off.
+    Off,
+    /// A sample younger than the limit.
+    Fresh,
+    /// No sample yet, or the newest is too old.
+    Stale,
+}
+
+/// Judges the newest wrench sample (arrival `rx_mono_ns`) at `now_ns`. Pure.
+pub fn wrench_watch(
+    ft_configured: bool,
+    rx_mono_ns: Option<u64>,
+    now_ns: u64,
+    stale_after_ns: u64,
+) -> WrenchWatch {
+    match (ft_configured, rx_mono_ns) {
+        (false, _) => WrenchWatch::Off,
+        (true, Some(rx)) if now_ns.saturating_sub(rx) <= stale_after_ns => WrenchWatch::Fresh,
+        (true, _) => WrenchWatch::Stale,
+    }
+}
+
 struct Loop {
     /// A reset was requested while the link was down: wait for the re-handshake.
     awaiting_restore: bool,
@@ -409,19 +566,23 @@ struct Loop {
     recorder: Option<RecordSink>,
     clock: WallClock,
     cycle_ns: u64,
+    /// The controlled stop, once [`Control::begin_stop`] was seen.
+    stopping: Option<StopWatch>,
 }
 
 impl Loop {
-    fn run(&mut self) {
+    /// Runs until the controlled stop ends; returns how it ended.
+    fn run(&mut self) -> Option<StopOutcome> {
         let mut q_meas = self.driver.initial_q_rad();
         let mut q_prev = q_meas;
         let mut q_cmd_prev = q_meas;
         let mut wrench = [0.0; 6];
+        let mut wrench_rx_ns: Option<u64> = None;
         let mut cycle: u64 = 0;
         let mut connected = true;
         let dt_s = self.cycle_ns as f64 * 1e-9;
         let mut next = mono_now_ns();
-        while !self.shared.stop.load(Ordering::Acquire) {
+        loop {
             next = next_wake_ns(next, self.driver.last_send_mono_ns(), self.cycle_ns);
             sleep_until_ns(next);
             let now = mono_now_ns();
@@ -446,6 +607,7 @@ impl Loop {
                 if let Some(w) = fb.wrench_tool {
                     wrench = w;
                 }
+                wrench_rx_ns = fb.wrench_rx_mono_ns.or(wrench_rx_ns);
                 fresh = true;
             }
             if !fresh {
@@ -458,6 +620,7 @@ impl Loop {
                     self.shared.emit(ControlEvent::Pipeline(e));
                 }
             }
+            self.discard_commands_while_stopping();
             while let Some(inb) = self.shared.inbox.pop() {
                 // Until the pipeline judges `CmdAge` itself (issue 12), keep today's behaviour.
                 let age_ns = match inb.age {
@@ -476,6 +639,7 @@ impl Loop {
                 }
             }
 
+            let ft = self.watch_wrench(now, wrench_rx_ns);
             let out = self
                 .pipeline
                 .step(now, &q_meas, &wrench, self.shared.speed_scale());
@@ -520,8 +684,7 @@ impl Loop {
                 counters: *self.pipeline.counters(),
                 connected,
                 missed_replies: self.driver.counters().missed,
-                // Until the driver reports the wrench's age (issue 12 item 6).
-                force_monitoring: true,
+                force_monitoring: ft == WrenchWatch::Fresh,
                 limit: out.limit,
             };
             let _ = self.shared.snapshot.force_push(snap);
@@ -536,10 +699,64 @@ impl Loop {
                     qd_cmd_rad_s: qd_cmd,
                     q_meas_rad: q_meas,
                     qd_meas_rad_s: qd,
-                    wrench_tool: Some(wrench),
+                    wrench_tool: (ft != WrenchWatch::Off).then_some(wrench),
                 }));
             }
+            if let Some(outcome) = self.stop_step(now, out.state, &out.q_cmd) {
+                return Some(outcome);
+            }
         }
+    }
+
+    /// The controlled stop, once per cycle after the step (DESIGN §6.1): on the first cycle
+    /// after [`Control::begin_stop`], hold ([`HoldReason::Shutdown`]; `hold` acts only while
+    /// engaged — in holding / e-stop the brake already runs, idle / stopped are at rest); then
+    /// judge the commanded joints with [`stop_verdict`]. `Some` ends the loop.
+    fn stop_step(&mut self, now: u64, state: SiteState, q_cmd: &Joints) -> Option<StopOutcome> {
+        if self.stopping.is_none() {
+            if !self.shared.stop.load(Ordering::Acquire) {
+                return None;
+            }
+            self.stopping = Some(StopWatch::new(now, q_cmd));
+            if let Some(e) = self.pipeline.hold(HoldReason::Shutdown, now) {
+                self.shared.emit(ControlEvent::Pipeline(e));
+            }
+            return None;
+        }
+        let w = self.stopping.as_mut()?;
+        stop_verdict(w, now, state, q_cmd, self.cycle_ns)
+    }
+
+    /// While stopping, nobody drives: admitted commands are returned unread (a new clutch
+    /// epoch would otherwise leave the shutdown hold).
+    fn discard_commands_while_stopping(&mut self) {
+        if self.stopping.is_none() {
+            return;
+        }
+        while let Some(inb) = self.shared.inbox.pop() {
+            if let Err(back) = self.shared.spent.push(inb) {
+                drop(back);
+            }
+        }
+    }
+
+    /// Judges the wrench's age (DESIGN §6.2, force limit): with an F/T source, a sample older
+    /// than [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]), since
+    /// the force watchdog would be blind. Without one, force monitoring is off (reported, never
+    /// a hold: the site still runs without an F/T monitor).
+    fn watch_wrench(&mut self, now: u64, rx_mono_ns: Option<u64>) -> WrenchWatch {
+        let w = wrench_watch(
+            self.driver.config().ft_addr.is_some(),
+            rx_mono_ns,
+            now,
+            wrench_stale_after_ns(self.cycle_ns),
+        );
+        if w == WrenchWatch::Stale
+            && let Some(e) = self.pipeline.hold(HoldReason::WrenchStale, now)
+        {
+            self.shared.emit(ControlEvent::Pipeline(e));
+        }
+        w
     }
 
     fn on_driver_event(&mut self, ev: DriverEvent, now: u64, t_wall: u64, connected: &mut bool) {
@@ -603,6 +820,128 @@ impl Loop {
         if let Some(e) = e {
             self.shared.emit(ControlEvent::Pipeline(e));
         }
+    }
+}
+
+#[cfg(test)]
+mod stop_tests {
+    //! The controlled stop's decision and the wrench's age, with an injected clock.
+    use super::*;
+
+    const C: u64 = 3_500_000;
+
+    fn at(step_rad: f64, k: u64) -> Joints {
+        [step_rad * k as f64, 1.0, -1.0, 0.0, 0.5, 0.0]
+    }
+
+    #[test]
+    fn the_stop_ends_only_after_three_cycles_at_rest() {
+        let mut w = StopWatch::new(0, &at(0.0, 0));
+        // Braking: the command still moves (1e-4 rad per cycle ≈ 0.03 rad/s) — keep going.
+        let mut q = [0.0; 6];
+        for k in 1..=50u64 {
+            q = at(1e-4, k);
+            assert_eq!(stop_verdict(&mut w, k * C, SiteState::Holding, &q, C), None);
+        }
+        // Two quiet cycles, then a step (a brake's turning point is not rest), then three.
+        assert_eq!(
+            stop_verdict(&mut w, 51 * C, SiteState::Holding, &q, C),
+            None
+        );
+        assert_eq!(
+            stop_verdict(&mut w, 52 * C, SiteState::Holding, &q, C),
+            None
+        );
+        q[0] += 1e-5;
+        assert_eq!(
+            stop_verdict(&mut w, 53 * C, SiteState::Holding, &q, C),
+            None
+        );
+        assert_eq!(
+            stop_verdict(&mut w, 54 * C, SiteState::Stopped, &q, C),
+            None
+        );
+        assert_eq!(
+            stop_verdict(&mut w, 55 * C, SiteState::Stopped, &q, C),
+            None
+        );
+        assert_eq!(
+            stop_verdict(&mut w, 56 * C, SiteState::Stopped, &q, C),
+            Some(StopOutcome::AtRest { cycles: 56 })
+        );
+    }
+
+    #[test]
+    fn rounding_below_the_rest_speed_is_rest() {
+        let mut w = StopWatch::new(0, &at(0.0, 0));
+        let tiny = 0.5 * STOP_REST_SPEED_RAD_S * C as f64 * 1e-9;
+        let mut out = None;
+        for k in 1..=3u64 {
+            out = stop_verdict(&mut w, k * C, SiteState::Idle, &at(tiny, k), C);
+        }
+        assert_eq!(out, Some(StopOutcome::AtRest { cycles: 3 }));
+    }
+
+    #[test]
+    fn a_fault_ends_the_stop_at_once_and_motion_is_given_up_on_after_two_seconds() {
+        let mut w = StopWatch::new(0, &at(0.0, 0));
+        assert_eq!(
+            stop_verdict(&mut w, C, SiteState::Fault, &at(1e-3, 1), C),
+            Some(StopOutcome::ControllerStopped)
+        );
+        let mut w = StopWatch::new(1_000, &at(0.0, 0));
+        let mut k = 0u64;
+        let out = loop {
+            k += 1;
+            let now = 1_000 + k * C;
+            if let Some(o) = stop_verdict(&mut w, now, SiteState::Holding, &at(1e-3, k), C) {
+                assert!(now - 1_000 >= STOP_BOUND_NS, "gave up early at {now}");
+                break o;
+            }
+            assert!(now - 1_000 < STOP_BOUND_NS, "kept going past the bound");
+        };
+        assert!(
+            matches!(out, StopOutcome::GaveUp { step_rad } if (step_rad - 1e-3).abs() < 1e-9),
+            "{out:?}"
+        );
+        // A non-finite command is never rest.
+        let mut w = StopWatch::new(0, &at(0.0, 0));
+        let nan = [f64::NAN; 6];
+        for k in 1..10u64 {
+            assert_eq!(
+                stop_verdict(&mut w, k * C, SiteState::Holding, &nan, C),
+                None
+            );
+        }
+    }
+
+    #[test]
+    fn a_wrench_has_an_age_and_no_source_means_monitoring_off() {
+        let stale = wrench_stale_after_ns(C);
+        assert_eq!(stale, 50_000_000);
+        assert_eq!(
+            wrench_stale_after_ns(32_000_000),
+            128_000_000,
+            "4 slow cycles"
+        );
+        assert_eq!(wrench_watch(false, Some(10), 10, stale), WrenchWatch::Off);
+        assert_eq!(wrench_watch(false, None, 10, stale), WrenchWatch::Off);
+        assert_eq!(wrench_watch(true, None, 10, stale), WrenchWatch::Stale);
+        let rx = 1_000_000_000;
+        assert_eq!(wrench_watch(true, Some(rx), rx, stale), WrenchWatch::Fresh);
+        assert_eq!(
+            wrench_watch(true, Some(rx), rx + stale, stale),
+            WrenchWatch::Fresh
+        );
+        assert_eq!(
+            wrench_watch(true, Some(rx), rx + stale + 1, stale),
+            WrenchWatch::Stale
+        );
+        // A sample stamped after `now` (another thread's clock read) is fresh, not a panic.
+        assert_eq!(
+            wrench_watch(true, Some(rx), rx - 5, stale),
+            WrenchWatch::Fresh
+        );
     }
 }
 

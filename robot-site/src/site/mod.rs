@@ -2,7 +2,8 @@
 //! MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
 //!
 //! Start order: simulator → driver (NULL handshake, seeded from the encoders) → control thread
-//! → recorder → Zenoh. Stop order is the reverse, and the driver sends END last. The site always
+//! → recorder → Zenoh. Stop order is the reverse, except that the control thread starts its
+//! controlled stop (a hold) before Zenoh closes; the driver sends END last, at rest. The site always
 //! comes up `idle`: nothing moves until an operator holds the lease and clutches in.
 
 pub mod clock;
@@ -188,7 +189,10 @@ impl RunningSite {
         self.net.session()
     }
 
-    /// Stops everything in order: Zenoh, control thread, driver (END), recorder, simulator.
+    /// Stops everything in order (DESIGN §6.1, stopping the process is a hold): the control
+    /// thread holds first (brake to rest; commands are no longer read), then Zenoh closes, the
+    /// control thread ends once the arm is at rest (at most 2 s), the driver sends END, then the
+    /// recorder and the simulator stop.
     pub async fn shutdown(self) -> Result<u64, SiteError> {
         let RunningSite {
             net,
@@ -197,7 +201,9 @@ impl RunningSite {
             sim,
             ..
         } = self;
+        control.begin_stop();
         net.close().await;
+        // Blocks while the arm brakes (bounded, 2 s); nothing else is left to run meanwhile.
         if let Some(d) = control.stop() {
             d.shutdown()?;
         }
