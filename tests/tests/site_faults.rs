@@ -1,15 +1,27 @@
 //! Controller faults through the live site: an alarm in the simulator becomes `fault` with an
 //! event; a reset over Zenoh clears it, the arm re-seeds from its encoders, and a new clutch epoch
 //! drives it again without a jump.
+//!
+//! Stopping the process is a hold (DESIGN §6.1): with the arm moving at 0.1 m/s, SIGTERM to a
+//! `teleop-robot-site` process (against the simulator's core) and `RunningSite::shutdown` (against
+//! a controller that only records packets) brake the joint command to rest before END, asserted on
+//! every packet the controller received.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
-use std::time::Duration;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use teleop_protocol::decode;
 use teleop_protocol::keys::LeaseAction;
 use teleop_protocol::messages::*;
-use teleop_tests::{ScriptedOperator, session_to};
+use teleop_robot_site::config::{ControllerChoice, SiteConfig};
+use teleop_robot_site::kinematics::Chain;
+use teleop_robot_site::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
+use teleop_robot_site::melfa::sim::{SimConfig, SimCore};
+use teleop_tests::{ChildGuard, ScriptedOperator, free_port, session_to, workspace_binary};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
@@ -95,6 +107,444 @@ async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
         "{at_reset:?} → {after:?}"
     );
     assert_eq!(site.sim().unwrap().alarm(), None);
+    renew.abort();
+    site.shutdown().await.unwrap();
+}
+
+/// How a [`FakeController`] answers.
+enum Answer {
+    /// The simulator's core: its Mxt filter, servo lag and alarms (speed / acceleration exceed).
+    Sim(Box<SimCore>),
+    /// Record only: a reply with FB_JOINT = the joints last commanded (NULL: the start pose).
+    Echo([f64; 6]),
+}
+
+/// One packet the controller received.
+#[derive(Debug, Clone, Copy)]
+struct Received {
+    command: Command,
+    q_rad: [f64; 6],
+}
+
+/// A controller on loopback UDP that records every packet it receives and answers NULL and
+/// MOVE as the protocol requires (END gets no reply).
+struct FakeController {
+    addr: SocketAddr,
+    log: Arc<Mutex<Vec<Received>>>,
+    alarm: Arc<Mutex<Option<String>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FakeController {
+    fn start(mut answer: Answer) -> Self {
+        let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(5)))
+            .unwrap();
+        let addr = sock.local_addr().unwrap();
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let alarm = Arc::new(Mutex::new(None));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (l, a, st) = (log.clone(), alarm.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("fake-controller".into())
+            .spawn(move || {
+                let t0 = Instant::now();
+                let mut buf = [0u8; 512];
+                let mut tx = [0u8; PACKET_LEN];
+                while !st.load(Ordering::Relaxed) {
+                    let Ok((n, from)) = sock.recv_from(&mut buf) else {
+                        continue;
+                    };
+                    let Ok(p) = packet::decode(&buf[..n]) else {
+                        continue;
+                    };
+                    l.lock().unwrap().push(Received {
+                        command: p.command,
+                        q_rad: p.dat.joint6_rad(),
+                    });
+                    let reply = match &mut answer {
+                        Answer::Sim(core) => {
+                            let r = core.handle(&buf[..n], t0.elapsed().as_nanos() as u64);
+                            if let Some(al) = core.alarm() {
+                                *a.lock().unwrap() = Some(al.to_string());
+                            }
+                            r
+                        }
+                        Answer::Echo(q) => {
+                            if p.command == Command::Move {
+                                *q = p.dat.joint6_rad();
+                            }
+                            (p.command != Command::End).then(|| {
+                                let j: [f32; 8] =
+                                    std::array::from_fn(|i| if i < 6 { q[i] as f32 } else { 0.0 });
+                                let r = Packet {
+                                    command: p.command,
+                                    recv_type: DataType::FbJoint,
+                                    dat: Payload::from_joint(&j),
+                                    c_count: p.c_count,
+                                    ..Packet::null()
+                                };
+                                packet::encode(&r, &mut tx);
+                                tx
+                            })
+                        }
+                    };
+                    if let Some(r) = reply {
+                        let _ = sock.send_to(&r, from);
+                    }
+                }
+            })
+            .unwrap();
+        Self {
+            addr,
+            log,
+            alarm,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn packets(&self) -> Vec<Received> {
+        self.log.lock().unwrap().clone()
+    }
+}
+
+impl Drop for FakeController {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The largest per-joint step between consecutive MOVEs (rad) and the tool speed (m/s) they
+/// imply at the 3.5 ms cycle.
+fn steps(moves: &[Received], chain: &Chain) -> Vec<(f64, f64)> {
+    moves
+        .windows(2)
+        .map(|w| {
+            let joint = (0..6)
+                .map(|i| (w[1].q_rad[i] - w[0].q_rad[i]).abs())
+                .fold(0.0, f64::max);
+            let a = chain.fk_tool(&w[0].q_rad).translation.vector;
+            let b = chain.fk_tool(&w[1].q_rad).translation.vector;
+            (joint, (b - a).norm() / 0.0035)
+        })
+        .collect()
+}
+
+/// Drives the arm along +y until the tool moves at 0.1 m/s (judged from the MOVEs the
+/// controller received), then `stop`s the site while the operator is still commanding; asserts
+/// on every packet: the joint steps decay to rest before END, END is last, the stop is bounded.
+async fn stop_at_speed_brakes_before_end<F, Fut>(ctl: &FakeController, ep: &str, stop: F)
+where
+    F: FnOnce() -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    let chain = Chain::rv5as().unwrap();
+    let mut alice = ScriptedOperator::connect(ep, "cell1", "alice")
+        .await
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        if alice
+            .lease(LeaseAction::Acquire)
+            .await
+            .is_ok_and(|r| r.granted)
+        {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "no lease");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let renew = alice.spawn_renewer();
+    // Let the site sync the operator's clock before the epoch starts.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let v_m_s = 0.1;
+    let sender = tokio::spawn(async move {
+        let t0 = Instant::now();
+        loop {
+            let y = v_m_s * t0.elapsed().as_secs_f64();
+            let d = Delta {
+                p: [0.0, y.min(0.3), 0.0],
+                r: [0.0; 3],
+            };
+            if alice.send(1, true, d, None).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    });
+    // At speed: the last 20 MOVEs all at 0.1 m/s ± 20 %.
+    let t0 = Instant::now();
+    let at_stop = loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "never reached 0.1 m/s; alarm {:?}",
+            ctl.alarm.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let moves: Vec<Received> = ctl
+            .packets()
+            .into_iter()
+            .filter(|p| p.command == Command::Move)
+            .collect();
+        if moves.len() < 40 {
+            continue;
+        }
+        let s = steps(&moves[moves.len() - 21..], &chain);
+        if s.iter().all(|(_, v)| (v - v_m_s).abs() < 0.2 * v_m_s) {
+            break ctl.packets().len();
+        }
+    };
+    stop().await;
+    sender.abort();
+    renew.abort();
+
+    let pk = ctl.packets();
+    assert_eq!(
+        pk.last().map(|p| p.command),
+        Some(Command::End),
+        "END comes last"
+    );
+    assert_eq!(
+        pk.iter().filter(|p| p.command == Command::End).count(),
+        1,
+        "one END"
+    );
+    let moves: Vec<Received> = pk
+        .iter()
+        .copied()
+        .filter(|p| p.command == Command::Move)
+        .collect();
+    let before = pk[..at_stop]
+        .iter()
+        .filter(|p| p.command == Command::Move)
+        .count();
+    let s = steps(&moves, &chain);
+    let at_speed = s[before - 21..before - 1]
+        .iter()
+        .map(|(j, _)| *j)
+        .fold(0.0, f64::max);
+    let after: Vec<f64> = s[before - 1..].iter().map(|(j, _)| *j).collect();
+    let last = *after.last().unwrap();
+    eprintln!(
+        "stop at speed: step at speed {at_speed:.3e} rad ({:.3} m/s); {} MOVEs after the stop \
+         request, the last {last:.3e} rad ({:.2} % of the step at speed); steps: {:?}",
+        s[before - 2].1,
+        after.len(),
+        100.0 * last / at_speed,
+        after.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>()
+    );
+    assert!(
+        last < 0.01 * at_speed,
+        "END at {:.0} % of the step at speed",
+        100.0 * last / at_speed
+    );
+    // Monotone non-increasing within 5 % of the step at speed (f32 rounding, a control cycle
+    // the driver's shaper bridged), never above the speed at the request.
+    for (k, w) in after.windows(2).enumerate() {
+        assert!(
+            w[1] <= w[0] + 0.05 * at_speed,
+            "step {k} grew {:.2e} → {:.2e}: {after:?}",
+            w[0],
+            w[1]
+        );
+    }
+    assert!(
+        after.iter().all(|v| *v <= 1.1 * at_speed),
+        "accelerated while stopping"
+    );
+    // Bounded: 2 s at 3.5 ms is 572 cycles; a jerk-limited brake from 0.1 m/s needs far fewer.
+    assert!(after.len() <= 600, "{} MOVEs after the stop", after.len());
+    assert!(after.len() >= 5, "braked, not stopped dead");
+    assert_eq!(*ctl.alarm.lock().unwrap(), None, "no controller alarm");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sigterm_at_speed_brakes_to_rest_before_end_against_the_simulator() {
+    let bin = workspace_binary("teleop-robot-site").unwrap();
+    let ctl = FakeController::start(Answer::Sim(Box::new(
+        SimCore::new(SimConfig::default()).unwrap(),
+    )));
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let child = std::process::Command::new(&bin)
+        .args(["--robot", &ctl.addr.to_string(), "--listen", &ep])
+        .env("RUST_LOG", "info")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut child = ChildGuard(child);
+    let pid = child.0.id().to_string();
+    stop_at_speed_brakes_before_end(&ctl, &ep, move || async move {
+        let st = std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap();
+        assert!(st.success());
+        let t0 = Instant::now();
+        loop {
+            if let Some(code) = child.0.try_wait().unwrap() {
+                assert!(code.success(), "exit {code:?}");
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(15),
+                "no exit after SIGTERM"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn shutdown_at_speed_brakes_to_rest_before_end_against_a_recording_controller() {
+    // The start pose of the simulator (home), reported by a controller that only records.
+    let home = SimCore::new(SimConfig::default()).unwrap().joints();
+    let ctl = FakeController::start(Answer::Echo(home));
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut cfg = SiteConfig::defaults().unwrap();
+    cfg.zenoh.listen = vec![ep.clone()];
+    cfg.zenoh.multicast = false;
+    cfg.controller.kind = ControllerChoice::Melfa;
+    cfg.controller.robot = Some(ctl.addr);
+    let site = teleop_robot_site::site::start(&cfg, Default::default())
+        .await
+        .unwrap();
+    // No F/T monitor configured: force monitoring is off, and says so.
+    let obs = session_to(&ep).await.unwrap();
+    let st = teleop_tests::site_status(&obs, "cell1").await.unwrap();
+    assert!(!st.force_monitoring, "{st:?}");
+    stop_at_speed_brakes_before_end(&ctl, &ep, move || async move {
+        site.shutdown().await.unwrap();
+    })
+    .await;
+}
+
+/// An F/T monitor on loopback UDP: answers each request with one 24-byte sample (six f32, N
+/// and N·m, all zero: free space) until `silent` is set.
+struct FtMonitor {
+    addr: SocketAddr,
+    silent: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FtMonitor {
+    fn start() -> Self {
+        let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(5)))
+            .unwrap();
+        let addr = sock.local_addr().unwrap();
+        let silent = Arc::new(AtomicBool::new(false));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (si, st) = (silent.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("ft-monitor".into())
+            .spawn(move || {
+                let mut buf = [0u8; 64];
+                while !st.load(Ordering::Relaxed) {
+                    if let Ok((_, from)) = sock.recv_from(&mut buf)
+                        && !si.load(Ordering::Relaxed)
+                    {
+                        let _ = sock.send_to(&[0u8; 24], from);
+                    }
+                }
+            })
+            .unwrap();
+        Self {
+            addr,
+            silent,
+            stop,
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for FtMonitor {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stale_wrench_while_engaged_holds_with_wrench_stale() {
+    let home = SimCore::new(SimConfig::default()).unwrap().joints();
+    let ctl = FakeController::start(Answer::Echo(home));
+    let ft = FtMonitor::start();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut cfg = SiteConfig::defaults().unwrap();
+    cfg.zenoh.listen = vec![ep.clone()];
+    cfg.zenoh.multicast = false;
+    cfg.controller.kind = ControllerChoice::Melfa;
+    cfg.controller.robot = Some(ctl.addr);
+    cfg.controller.ft_monitor = Some(ft.addr);
+    let site = teleop_robot_site::site::start(&cfg, Default::default())
+        .await
+        .unwrap();
+    let obs = session_to(&ep).await.unwrap();
+    let mut st = teleop_tests::site_status(&obs, "cell1").await.unwrap();
+    for _ in 0..20 {
+        if st.force_monitoring {
+            break;
+        }
+        st = teleop_tests::site_status(&obs, "cell1").await.unwrap();
+    }
+    assert!(st.force_monitoring, "a live F/T monitor: {st:?}");
+    let events = obs
+        .declare_subscriber("teleop/cell1/site/events")
+        .await
+        .unwrap();
+
+    let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice")
+        .await
+        .unwrap();
+    assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
+    let renew = alice.spawn_renewer();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let silent = ft.silent.clone();
+    let sender = tokio::spawn(async move {
+        for k in 0..2000u64 {
+            let d = Delta {
+                p: [0.0, 0.00001 * k as f64, 0.0],
+                r: [0.0; 3],
+            };
+            if alice.send(1, true, d, None).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    });
+    teleop_tests::wait_state(&obs, "cell1", SiteState::Engaged)
+        .await
+        .unwrap();
+    // The F/T monitor goes quiet while the operator keeps driving.
+    silent.store(true, Ordering::Relaxed);
+    let hold = loop {
+        let e = tokio::time::timeout(Duration::from_secs(5), events.recv_async())
+            .await
+            .expect("a wrench_stale hold within 5 s")
+            .unwrap();
+        let e: SiteEvent = decode(&e.payload().to_bytes()).unwrap();
+        if e.code == "wrench_stale" {
+            break e;
+        }
+        assert_ne!(e.state, SiteState::Fault, "{e:?}");
+    };
+    assert_eq!(hold.kind, EventKind::Watchdog, "{hold:?}");
+    assert_eq!(hold.state, SiteState::Holding, "{hold:?}");
+    let st = teleop_tests::site_status(&obs, "cell1").await.unwrap();
+    assert!(!st.force_monitoring, "blind: {st:?}");
+    assert_ne!(st.state, SiteState::Engaged, "{st:?}");
+    sender.abort();
     renew.abort();
     site.shutdown().await.unwrap();
 }
