@@ -613,6 +613,9 @@ fn when_replies_stop_the_driver_sends_a_decaying_ramp_not_the_set_point_at_speed
     let t0 = Instant::now();
     loop {
         assert!(t0.elapsed() < Duration::from_secs(30), "never finished");
+        if silenced_at.is_some() && drv.link_state() == LinkState::Lost {
+            break;
+        }
         let last = drv.last_send_mono_ns();
         if last == seen {
             std::thread::sleep(Duration::from_micros(200));
@@ -637,9 +640,6 @@ fn when_replies_stop_the_driver_sends_a_decaying_ramp_not_the_set_point_at_speed
         if k == 200 {
             ctl.silent.store(true, std::sync::atomic::Ordering::Relaxed);
             silenced_at = Some(k);
-        }
-        if silenced_at.is_some() && drv.link_state() == LinkState::Lost {
-            break;
         }
     }
     wait_event(&drv, |e| matches!(e, DriverEvent::LinkLost { .. }));
