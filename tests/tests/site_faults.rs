@@ -277,7 +277,9 @@ where
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     });
-    // At speed: the last 20 MOVEs all at 0.1 m/s ± 20 %.
+    // At a steady speed: the last 40 MOVEs all at 0.1 m/s ± 20 % and within 0.025 m/s of each
+    // other (the smooth filter has finished accelerating; it ripples ± 0.008 m/s following
+    // 100 Hz targets).
     let t0 = Instant::now();
     let at_stop = loop {
         assert!(
@@ -294,8 +296,11 @@ where
         if moves.len() < 40 {
             continue;
         }
-        let s = steps(&moves[moves.len() - 21..], &chain);
-        if s.iter().all(|(_, v)| (v - v_m_s).abs() < 0.2 * v_m_s) {
+        let s = steps(&moves[moves.len() - 41..], &chain);
+        let (lo, hi) = s.iter().fold((f64::MAX, 0.0f64), |(lo, hi), (_, v)| {
+            (lo.min(*v), hi.max(*v))
+        });
+        if (lo - v_m_s).abs() < 0.2 * v_m_s && (hi - v_m_s).abs() < 0.2 * v_m_s && hi - lo < 0.025 {
             break ctl.packets().len();
         }
     };
@@ -343,11 +348,20 @@ where
         "END at {:.0} % of the step at speed",
         100.0 * last / at_speed
     );
-    // Monotone non-increasing within 5 % of the step at speed (f32 rounding, a control cycle
-    // the driver's shaper bridged), never above the speed at the request.
+    // Monotone non-increasing: within 1 % of the step at speed (f32 rounding) once the
+    // pipeline's jerk-limited brake has ramped in (`brake_ramp_s`, plus the cycles until the
+    // request is seen); within 5 % while it ramps in (the acceleration left at the request
+    // decays with bounded jerk instead of flipping), never above the speed at the request.
+    let ramp_s = SiteConfig::defaults()
+        .unwrap()
+        .pipeline
+        .watchdog
+        .brake_ramp_s;
+    let onset = (ramp_s / 0.0035).ceil() as usize + 3;
     for (k, w) in after.windows(2).enumerate() {
+        let tol = if k < onset { 0.05 } else { 0.01 };
         assert!(
-            w[1] <= w[0] + 0.05 * at_speed,
+            w[1] <= w[0] + tol * at_speed,
             "step {k} grew {:.2e} → {:.2e}: {after:?}",
             w[0],
             w[1]
