@@ -5,14 +5,21 @@
 //! blocking; when the queue is full the sample is dropped and counted); a named writer thread
 //! serialises them and finishes a chunk (and flushes the file) every [`FLUSH_EVERY`], so a killed
 //! process leaves a file readable up to the last chunk and loses at most about that much time
-//! (tests/tests/recorder_kill.rs measures it). This module never blocks its producers.
+//! (tests/tests/recorder_kill.rs measures it).
+//!
+//! Owns: the queue and its bounds — [`QUEUE_CAPACITY`] slots, of which JSON records (whose bytes
+//! an outside sender controls) may take at most [`JSON_MAX_ENTRIES`] and [`JSON_BUDGET_BYTES`]
+//! of heap in all, so a flood can neither grow memory nor crowd out the control cycles; every
+//! drop is counted ([`RecordSink::dropped`], `SiteStatus.counters.recorder_dropped`).
+//! Must never: block a producer, allocate on the control thread's push, or hold more queued JSON
+//! bytes than the budget.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -24,6 +31,11 @@ mod schemas;
 
 /// Samples the queue holds before dropping (about 7 s of cycles at 286 Hz plus headroom).
 pub const QUEUE_CAPACITY: usize = 4096;
+/// Heap bytes queued JSON records may hold in all (their `Vec` capacities); a record that
+/// would pass it is dropped and counted.
+pub const JSON_BUDGET_BYTES: usize = 16 << 20;
+/// Queue slots JSON records may take; the rest stay free for the control cycles.
+pub const JSON_MAX_ENTRIES: usize = QUEUE_CAPACITY / 2;
 /// Longest time between finished chunks: the recording a SIGKILL can lose. A quarter second keeps
 /// the loss well under the 1 s budget even when the writer thread is scheduled late, at the cost
 /// of about 4 chunks (and their message indexes, a few hundred bytes each) per second.
@@ -111,23 +123,143 @@ pub enum Record {
 pub struct RecordSink {
     queue: Arc<ArrayQueue<Record>>,
     dropped: Arc<AtomicU64>,
+    json: Arc<JsonBudget>,
+}
+
+/// What queued JSON records hold, against their bounds.
+#[derive(Debug)]
+struct JsonBudget {
+    bytes: AtomicUsize,
+    entries: AtomicUsize,
+    max_bytes: usize,
+    max_entries: usize,
+}
+
+impl JsonBudget {
+    fn new(max_bytes: usize, max_entries: usize) -> Self {
+        Self {
+            bytes: AtomicUsize::new(0),
+            entries: AtomicUsize::new(0),
+            max_bytes,
+            max_entries,
+        }
+    }
+
+    /// Reserves room for one record of `bytes`; false (nothing reserved) if it does not fit.
+    fn reserve(&self, bytes: usize) -> bool {
+        let before = self.bytes.fetch_add(bytes, Ordering::AcqRel);
+        if before.saturating_add(bytes) > self.max_bytes {
+            self.bytes.fetch_sub(bytes, Ordering::AcqRel);
+            return false;
+        }
+        if self.entries.fetch_add(1, Ordering::AcqRel) >= self.max_entries {
+            self.entries.fetch_sub(1, Ordering::AcqRel);
+            self.bytes.fetch_sub(bytes, Ordering::AcqRel);
+            return false;
+        }
+        true
+    }
+
+    fn release(&self, bytes: usize) {
+        self.bytes.fetch_sub(bytes, Ordering::AcqRel);
+        self.entries.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Record {
+    /// Heap bytes the record holds while queued (0 for a cycle sample).
+    fn heap_bytes(&self) -> Option<usize> {
+        match self {
+            Record::Cycle(_) => None,
+            Record::Json { data, .. } => Some(data.capacity()),
+        }
+    }
 }
 
 impl RecordSink {
-    /// Queues a record; never blocks. Returns false (and counts) when the queue is full.
+    fn with_bounds(capacity: usize, json_max_bytes: usize, json_max_entries: usize) -> Self {
+        Self {
+            queue: Arc::new(ArrayQueue::new(capacity)),
+            dropped: Arc::new(AtomicU64::new(0)),
+            json: Arc::new(JsonBudget::new(json_max_bytes, json_max_entries)),
+        }
+    }
+
+    /// Queues a record; never blocks. Returns false (and counts) when the queue is full or a
+    /// JSON record does not fit the JSON bounds.
     pub fn push(&self, r: Record) -> bool {
+        let json_bytes = r.heap_bytes();
+        if let Some(n) = json_bytes {
+            if !self.json.reserve(n) {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+                return false;
+            }
+        }
         match self.queue.push(r) {
             Ok(()) => true,
             Err(_) => {
+                if let Some(n) = json_bytes {
+                    self.json.release(n);
+                }
                 self.dropped.fetch_add(1, Ordering::Relaxed);
                 false
             }
         }
     }
 
-    /// Records dropped because the queue was full.
+    /// Queues a JSON message (see [`RecordSink::push`]).
+    pub fn push_json(&self, topic: JsonTopic, log_time_ns: u64, data: Vec<u8>) -> bool {
+        self.push(Record::Json {
+            topic,
+            log_time_ns,
+            data,
+        })
+    }
+
+    /// Queues a copy of `bytes` as a JSON message, copying only if it fits the JSON bounds (a
+    /// flood that has spent the budget costs no copy at all).
+    pub fn push_json_copy(&self, topic: JsonTopic, log_time_ns: u64, bytes: &[u8]) -> bool {
+        if !self.json.reserve(bytes.len()) {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+            return false;
+        }
+        let data = bytes.to_vec();
+        // `to_vec` allocates exactly `len`; account for what it really holds.
+        let extra = data.capacity() - bytes.len();
+        self.json.bytes.fetch_add(extra, Ordering::AcqRel);
+        match self.queue.push(Record::Json {
+            topic,
+            log_time_ns,
+            data,
+        }) {
+            Ok(()) => true,
+            Err(r) => {
+                if let Some(n) = r.heap_bytes() {
+                    self.json.release(n);
+                }
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// Takes the oldest record (the writer's side), releasing its JSON budget.
+    fn pop(&self) -> Option<Record> {
+        let r = self.queue.pop()?;
+        if let Some(n) = r.heap_bytes() {
+            self.json.release(n);
+        }
+        Some(r)
+    }
+
+    /// Records dropped because the queue was full or the JSON budget was spent.
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Heap bytes queued JSON records hold now.
+    pub fn queued_json_bytes(&self) -> usize {
+        self.json.bytes.load(Ordering::Acquire)
     }
 }
 
@@ -149,12 +281,9 @@ impl Recorder {
             source,
         })?;
         let mut writer = Channels::open(BufWriter::new(file), metadata)?;
-        let sink = RecordSink {
-            queue: Arc::new(ArrayQueue::new(QUEUE_CAPACITY)),
-            dropped: Arc::new(AtomicU64::new(0)),
-        };
+        let sink = RecordSink::with_bounds(QUEUE_CAPACITY, JSON_BUDGET_BYTES, JSON_MAX_ENTRIES);
         let stop = Arc::new(AtomicBool::new(false));
-        let (q, s) = (sink.queue.clone(), stop.clone());
+        let (q, s) = (sink.clone(), stop.clone());
         let thread = std::thread::Builder::new()
             .name("mcap-writer".into())
             .spawn(move || writer.run(&q, &s))
@@ -318,7 +447,7 @@ impl<W: Write + std::io::Seek> Channels<W> {
         }
     }
 
-    fn run(&mut self, q: &ArrayQueue<Record>, stop: &AtomicBool) -> Result<u64, RecordError> {
+    fn run(&mut self, q: &RecordSink, stop: &AtomicBool) -> Result<u64, RecordError> {
         let mut last_flush = Instant::now();
         loop {
             let stopping = stop.load(Ordering::Acquire);
@@ -445,13 +574,66 @@ mod tests {
 
     #[test]
     fn full_queue_drops_and_counts() {
-        let sink = RecordSink {
-            queue: Arc::new(ArrayQueue::new(2)),
-            dropped: Arc::new(AtomicU64::new(0)),
-        };
+        let sink = RecordSink::with_bounds(2, 1 << 20, 2);
         assert!(sink.push(Record::Cycle(sample(0))));
         assert!(sink.push(Record::Cycle(sample(1))));
         assert!(!sink.push(Record::Cycle(sample(2))));
+        assert_eq!(sink.dropped(), 1);
+    }
+
+    fn json(bytes: usize) -> Record {
+        Record::Json {
+            topic: JsonTopic::OperatorCmd,
+            log_time_ns: 1,
+            data: vec![b'x'; bytes],
+        }
+    }
+
+    #[test]
+    fn json_bytes_are_bounded_drops_counted_and_cycles_keep_their_slots() {
+        // 60 KiB payloads against a 1 MiB budget: 17 fit, every further one is dropped.
+        let sink = RecordSink::with_bounds(64, 1 << 20, 32);
+        let mut kept = 0;
+        for _ in 0..100 {
+            kept += usize::from(sink.push(json(60 << 10)));
+            assert!(sink.queued_json_bytes() <= 1 << 20);
+        }
+        assert_eq!(kept, (1 << 20) / (60 << 10));
+        assert_eq!(sink.dropped(), 100 - kept as u64);
+        // Small JSON until the entry bound, then drops; cycle samples still get their slots.
+        while sink.push(json(8)) {}
+        assert!(sink.queue.len() <= 32);
+        for i in 0..32 {
+            assert!(sink.push(Record::Cycle(sample(i))), "cycle {i} crowded out");
+        }
+        // Draining gives the budget back.
+        while sink.pop().is_some() {}
+        assert_eq!(sink.queued_json_bytes(), 0);
+        assert!(sink.push(json(60 << 10)));
+        // A single record above the whole budget never fits.
+        assert!(!sink.push(json(2 << 20)));
+    }
+
+    #[test]
+    fn copies_only_within_the_budget() {
+        let sink = RecordSink::with_bounds(64, 200 << 10, 32);
+        let payload = vec![b'x'; 60 << 10];
+        let kept = (0..10)
+            .filter(|_| sink.push_json_copy(JsonTopic::OperatorCmd, 1, &payload))
+            .count();
+        assert_eq!(kept, 3);
+        assert_eq!(sink.dropped(), 7);
+        assert_eq!(sink.queued_json_bytes(), 3 * (60 << 10));
+        while sink.pop().is_some() {}
+        assert_eq!(sink.queued_json_bytes(), 0);
+    }
+
+    #[test]
+    fn a_full_queue_returns_the_json_budget() {
+        let sink = RecordSink::with_bounds(1, 1 << 20, 8);
+        assert!(sink.push(Record::Cycle(sample(0))));
+        assert!(!sink.push(json(1000)));
+        assert_eq!(sink.queued_json_bytes(), 0);
         assert_eq!(sink.dropped(), 1);
     }
 }

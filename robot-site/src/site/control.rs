@@ -476,6 +476,7 @@ impl Loop {
                 }
             }
 
+            self.watch_link(now);
             let out = self
                 .pipeline
                 .step(now, &q_meas, &wrench, self.shared.speed_scale());
@@ -538,6 +539,25 @@ impl Loop {
                     qd_meas_rad_s: qd,
                     wrench_tool: Some(wrench),
                 }));
+            }
+        }
+    }
+
+    /// The lease-expiry hold, the latency hold and the latency speed scale, from the atomics
+    /// the Zenoh side writes (`site::watch::decide`; issue 12 item 8): decided here every cycle,
+    /// where no publisher can stall them.
+    fn watch_link(&mut self, now: u64) {
+        let d = super::watch::decide(
+            self.pipeline.state(),
+            now,
+            self.shared.lease_deadline(),
+            self.shared.latency_p95(),
+            self.shared.link_one_way(),
+        );
+        self.shared.set_speed_scale(d.speed_scale);
+        if let Some(reason) = d.hold {
+            if let Some(e) = self.pipeline.hold(reason, now) {
+                self.shared.emit(ControlEvent::Pipeline(e));
             }
         }
     }

@@ -7,8 +7,11 @@
 
 pub mod clock;
 pub mod control;
+pub mod intake;
 pub mod lease;
 pub mod net;
+pub mod publish;
+pub mod watch;
 
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -127,12 +130,14 @@ pub async fn start(
         None => None,
     };
     let cycle_ns = cfg.cycle().as_nanos() as u64;
+    // The one monotonic → wall mapping, shared by the control thread and the Zenoh side.
+    let wall_clock = WallClock::now_offset();
     let control = Control::start(
         pipeline,
         driver,
         cycle_ns,
         recorder.as_ref().map(|r| r.sink()),
-        WallClock::now_offset(),
+        wall_clock,
     )
     .map_err(SiteError::Thread)?;
 
@@ -155,6 +160,7 @@ pub async fn start(
         info,
         control.shared().clone(),
         recorder.as_ref().map(|r| r.sink()),
+        wall_clock,
     )
     .await?;
     tracing::info!(

@@ -1,39 +1,46 @@
-//! The site's Zenoh side (DESIGN §4): command and e-stop intake, the lease, config and
-//! robot-description queryables, the reset queryable, liveliness, per-operator clock sync,
-//! latency-aware speed scaling, and publishing feedback, status and events.
+//! The site's Zenoh side (DESIGN §4): declares the entities and spawns the tasks; every decision
+//! is made by a pure handler elsewhere, with the time passed in.
 //!
-//! The lease is served on two queryables that share one handler ([`Inner::on_lease`]): the
-//! DESIGN §4 key `teleop/{cell}/site/lease` (operator in the `op=` parameter; refused with a
-//! reason naming the keyed form when `lease.legacy_selector = false`) and the keyed
-//! `teleop/{cell}/site/lease/*` (operator in the key, so a router ACL can bind it).
+//! - commands, e-stops, lease queries, liveliness and clock replies → [`Desk`]
+//!   (`site::intake`), under one short lock; after each, the values the control thread needs
+//!   ([`Signals`]: lease deadline, link one-way latency, latency p95) are written into
+//!   `ControlShared` atomics, still under the lock so they are never written out of order. The
+//!   control thread decides the lease-expiry hold, the latency hold and the speed scale from
+//!   them (`site::watch`); nothing here can stall them.
+//! - feedback, status and events → `site::publish`, its own task.
 //!
-//! Runs on tokio. Touches the control thread only through [`ControlShared`]; never blocks it.
-//! Locks here are short, never held across an `.await`, and never shared with the control
-//! thread.
+//! The lease is served on two queryables that share one handler: the DESIGN §4 key
+//! `teleop/{cell}/site/lease` (operator in the `op=` parameter; refused with a reason naming the
+//! keyed form when `lease.legacy_selector = false`) and the keyed `teleop/{cell}/site/lease/*`
+//! (operator in the key, so a router ACL can bind it).
+//!
+//! Owns: the Zenoh session, its entities and tasks, and moving bytes between them and the
+//! handlers: a payload's size is checked before it is copied (above the protocol cap it is never
+//! copied), and the recorder takes a copy only within its byte budget.
+//! Must never: block the control thread, read the wall clock for a receive time or an exchange
+//! stamp (only the one `WallClock` mapping), hold a lock across an `.await`, or share a lock with
+//! the control thread.
 
-use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use teleop_protocol::keys::{LeaseAction, LeaseForm, parse_lease_params};
+use teleop_protocol::keys::LeaseForm;
 use teleop_protocol::messages::*;
-use teleop_protocol::pose::iso_to_pose;
-use teleop_protocol::time::{ClockExchange, unix_now_ns};
-use teleop_protocol::{Keys, OperatorId, decode, decode_valid, encode};
+use teleop_protocol::time::ClockExchange;
+use teleop_protocol::{Keys, MAX_PAYLOAD_BYTES, decode, encode};
 use zenoh::Wait;
-use zenoh::bytes::Encoding;
+use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
 
-use super::clock::ClockSync;
-use super::control::{ControlEvent, ControlShared, Inbound, Request, Snapshot};
-use super::lease::{Lease, LeaseOutcome};
+use super::clock::Now;
+use super::control::{ControlShared, Request, Snapshot, WallClock};
+use super::intake::{CmdVerdict, Counter, Desk, Notice, Payload, Refusal, Signals};
+use super::publish::{self, Outgoing, Publishers, StatusParts};
 use crate::melfa::mono_now_ns;
-use crate::pipeline::intake::CmdAge;
-use crate::pipeline::latency::{LatencyAction, LatencyWindow, speed_scale};
 use crate::pipeline::supervisor::HoldReason;
-use crate::record::{JsonTopic, Record, RecordSink};
+use crate::record::{JsonTopic, RecordSink};
 
 /// Zenoh-side failures.
 #[derive(Debug, thiserror::Error)]
@@ -51,7 +58,7 @@ fn zerr(e: impl std::fmt::Display) -> NetError {
 /// Counters kept on the Zenoh side.
 #[derive(Debug, Default)]
 pub struct NetCounters {
-    /// Payloads that failed decoding or validation.
+    /// Payloads that failed the size cap, decoding or validation.
     pub invalid: AtomicU64,
     /// Commands from an operator without the lease.
     pub unauthorized: AtomicU64,
@@ -85,34 +92,68 @@ pub struct NetInfo {
     pub urdf: String,
 }
 
-struct Inner {
-    keys: Keys,
-    info: NetInfo,
-    shared: Arc<ControlShared>,
+/// How often the lease expiry is announced and the signals refreshed (the latency p95 ages out
+/// of its window between commands), ms.
+const REFRESH_MS: u64 = 50;
+
+pub(super) struct Inner {
+    pub(super) keys: Keys,
+    pub(super) info: NetInfo,
+    pub(super) shared: Arc<ControlShared>,
     recorder: Option<RecordSink>,
     counters: NetCounters,
-    lease: Mutex<Lease>,
-    clocks: Mutex<HashMap<OperatorId, ClockSync>>,
-    latency: Mutex<LatencyWindow>,
-    last_latency_ms: Mutex<Option<f64>>,
-    fault: Mutex<Option<FaultInfo>>,
+    pub(super) desk: Mutex<Desk>,
+    pub(super) fault: Mutex<Option<FaultInfo>>,
+    clock: WallClock,
+    events: tokio::sync::mpsc::Sender<Outgoing>,
+    clock_wake: tokio::sync::Notify,
     log_limit: AtomicU64,
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A poisoned lock only means a panic elsewhere mid-update of plain data; keep going.
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// The payload of a sample, its size checked before any copy.
+fn with_payload<R>(z: &ZBytes, f: impl FnOnce(Payload<'_>) -> R) -> R {
+    let len = z.len();
+    if len > MAX_PAYLOAD_BYTES {
+        f(Payload::TooLarge { len })
+    } else {
+        f(Payload::of(&z.to_bytes()))
+    }
+}
+
 impl Inner {
-    fn record(&self, topic: JsonTopic, data: Vec<u8>) {
+    /// The site's time now: monotonic, mapped once to wall time.
+    pub(super) fn now(&self) -> Now {
+        Now::at(&self.clock, mono_now_ns())
+    }
+
+    pub(super) fn record(&self, topic: JsonTopic, log_time_ns: u64, data: Vec<u8>) {
         if let Some(r) = &self.recorder {
-            r.push(Record::Json {
-                topic,
-                log_time_ns: unix_now_ns(),
-                data,
-            });
+            r.push_json(topic, log_time_ns, data);
         }
+    }
+
+    fn notify(&self, notice: Notice, state: Option<SiteState>) {
+        let _ = self.events.try_send((notice, state));
+    }
+
+    /// Tells the control thread (called with the desk locked, so writes never reorder).
+    fn signal(&self, s: Signals) {
+        self.shared.set_lease_deadline(s.lease_deadline_ns);
+        self.shared.set_link_one_way(s.link_one_way_ns);
+        self.shared.set_latency_p95(s.latency_p95_ns);
+    }
+
+    /// Runs `f` on the desk and then signals the control thread, under one lock.
+    fn with_desk<R>(&self, now: Now, f: impl FnOnce(&mut Desk) -> R) -> R {
+        let mut d = lock(&self.desk);
+        let r = f(&mut d);
+        self.signal(d.signals(now));
+        r
     }
 
     /// At most ~1 warning per second about bad input.
@@ -123,277 +164,191 @@ impl Inner {
         }
     }
 
-    fn reject(&self, op: Option<&str>, seq: Option<u64>, code: &str, reason: String) {
-        let j = serde_json::json!({"t_ns": unix_now_ns(), "op": op, "seq": seq,
-                                   "code": code, "reason": reason});
-        self.record(JsonTopic::Rejects, j.to_string().into_bytes());
+    fn reject(&self, r: &Refusal, t_ns: u64) {
+        let j = serde_json::json!({"t_ns": t_ns, "op": r.op, "seq": r.seq,
+                                   "code": r.code, "reason": r.reason});
+        self.record(JsonTopic::Rejects, t_ns, j.to_string().into_bytes());
     }
 
-    fn on_cmd(&self, key: &str, payload: &[u8]) {
-        let recv_wall = unix_now_ns();
-        let now = mono_now_ns();
-        self.record(JsonTopic::OperatorCmd, payload.to_vec());
-        let key_op = self.keys.operator_of(key);
-        let cmd = match decode_valid::<DeltaCommand>(payload) {
-            Ok(c) => c,
-            Err(e) => {
-                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
-                self.warn_limited(|| format!("invalid command on {key}: {e}"));
-                self.reject(
-                    key_op.as_ref().map(|o| o.as_str()),
-                    None,
-                    e.code(),
-                    e.to_string(),
+    fn on_cmd(&self, key: &str, payload: Payload<'_>) {
+        let now = self.now();
+        if let (Some(r), Some(bytes)) = (&self.recorder, payload.recordable()) {
+            r.push_json_copy(JsonTopic::OperatorCmd, now.wall_ns, bytes);
+        }
+        let verdict = {
+            let mut d = lock(&self.desk);
+            let v = d.on_cmd(key, payload, now);
+            if matches!(v, CmdVerdict::Admit { .. }) {
+                // Before the command reaches the inbox: the renewed deadline is what the
+                // control thread sees when it engages on it.
+                self.signal(d.signals(now));
+            }
+            v
+        };
+        match verdict {
+            CmdVerdict::Admit {
+                inbound,
+                first_unsynced,
+            } => {
+                if first_unsynced {
+                    let op = inbound.cmd.op.clone();
+                    self.notify(
+                        Notice {
+                            kind: EventKind::Watchdog,
+                            code: "clock_unsynced".into(),
+                            message: format!(
+                                "{op}'s clock offset is unknown (no clock exchange with its \
+                                 session yet): its commands do not move the arm"
+                            ),
+                            op: Some(op),
+                        },
+                        None,
+                    );
+                }
+                self.shared.admit(inbound);
+            }
+            CmdVerdict::Refuse(r) => {
+                match r.counter {
+                    Counter::Invalid => {
+                        self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                        self.warn_limited(|| format!("invalid command on {key}: {}", r.reason));
+                    }
+                    Counter::Unauthorized => {
+                        self.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                self.reject(&r, now.wall_ns);
+            }
+        }
+    }
+
+    fn on_estop(&self, payload: Payload<'_>) {
+        // The latch first, for every message, valid or not: someone pressed a button.
+        self.shared.raise_estop();
+        let now = self.now();
+        let v = self.with_desk(now, |d| d.on_estop(payload));
+        let former = v.former_holder.as_ref().map(|o| o.to_string());
+        let source = match (&v.estop, &v.error) {
+            (Some(e), _) => {
+                self.counters.estops.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "E-STOP from {:?}: {:?}; lease revoked from {former:?}",
+                    e.source,
+                    e.reason
                 );
-                return;
+                e.source.clone()
+            }
+            (None, err) => {
+                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!("E-STOP with an invalid payload ({err:?}); stopping anyway");
+                "unknown".to_owned()
             }
         };
-        let Some(op) = key_op.filter(|o| o.as_str() == cmd.op) else {
+        *lock(&self.fault) = Some(v.fault);
+        self.notify(
+            Notice {
+                kind: EventKind::Estop,
+                code: "estop_received".into(),
+                message: format!("e-stop from {source}"),
+                op: None,
+            },
+            Some(SiteState::Estop),
+        );
+    }
+
+    fn on_lease(&self, form: LeaseForm, key: &str, params: &str) -> LeaseReply {
+        let now = self.now();
+        let a = self.with_desk(now, |d| d.on_lease(form, key, params, now));
+        if a.malformed {
             self.counters.invalid.fetch_add(1, Ordering::Relaxed);
-            self.warn_limited(|| format!("command on {key} claims op {:?}", cmd.op));
-            self.reject(
-                Some(&cmd.op),
-                Some(cmd.seq),
-                "op_mismatch",
-                format!("op {:?} does not match key {key}", cmd.op),
-            );
+            self.warn_limited(|| {
+                format!("lease query {key}?{params} refused: {:?}", a.reply.reason)
+            });
+        }
+        if let Some(op) = &a.new_holder {
+            // A fresh holder may count its seq from 1 again; sync its clock now, not at the
+            // next tick.
+            let _ = self.shared.forget.force_push(op.to_string());
+            self.clock_wake.notify_one();
+        }
+        if let Some(n) = a.notice {
+            self.notify(n, None);
+        }
+        a.reply
+    }
+
+    fn on_liveliness(&self, key: &str, kind: SampleKind) {
+        let Some(op) = self.keys.operator_of(key) else {
             return;
         };
-        {
-            let mut lease = lock(&self.lease);
-            if !lease.is_held_by(&op, now) {
-                drop(lease);
-                self.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
-                self.reject(
-                    Some(op.as_str()),
-                    Some(cmd.seq),
-                    "unauthorized",
-                    format!("{op} does not hold the lease"),
-                );
-                return;
-            }
-            lease.touch(&op, now);
+        let now = self.now();
+        let appeared = kind == SampleKind::Put;
+        let out = self.with_desk(now, |d| d.on_token(&op, appeared, now));
+        if out.forget {
+            let _ = self.shared.forget.force_push(op.to_string());
         }
-        let latency_ns = lock(&self.clocks)
-            .get(&op)
-            .and_then(|c| c.latency_ns(cmd.t_ns, recv_wall));
-        let age = match latency_ns {
-            Some(l) => {
-                lock(&self.latency).push(now, l as f64 * 1e-9);
-                *lock(&self.last_latency_ms) = Some(l as f64 * 1e-6);
-                CmdAge::Judged {
-                    age_ns: l,
-                    link_ns: 0,
-                }
-            }
-            None => CmdAge::Unsynced,
-        };
-        self.shared.admit(Inbound { cmd, age });
-    }
-
-    fn on_estop(&self, payload: &[u8]) -> Option<EStop> {
-        match decode_valid::<EStop>(payload) {
-            Ok(e) => {
-                self.counters.estops.fetch_add(1, Ordering::Relaxed);
-                self.shared.request(Request::Estop);
-                let former = lock(&self.lease).revoke();
-                tracing::warn!(
-                    "E-STOP from {:?}: {:?}; lease revoked from {:?}",
-                    e.source,
-                    e.reason,
-                    former.as_ref().map(|o| o.as_str())
-                );
-                *lock(&self.fault) = Some(FaultInfo {
-                    code: "estop".into(),
-                    message: format!("e-stop by {}: {}", e.source, e.reason),
-                });
-                Some(e.into_inner())
-            }
-            Err(err) => {
-                // An e-stop that does not decode is still someone pressing a button: stop.
-                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
-                self.shared.request(Request::Estop);
-                lock(&self.lease).revoke();
-                tracing::warn!("E-STOP with an undecodable payload ({err}); stopping anyway");
-                *lock(&self.fault) = Some(FaultInfo {
-                    code: "estop".into(),
-                    message: format!("e-stop with invalid payload: {err}"),
-                });
-                None
-            }
+        if out.revoked {
+            self.shared
+                .request(Request::Hold(HoldReason::LivelinessLost));
+            self.notify(
+                Notice {
+                    kind: EventKind::Lease,
+                    code: "lease_revoked".into(),
+                    message: format!("{op} lost liveliness; lease revoked"),
+                    op: Some(op.to_string()),
+                },
+                None,
+            );
         }
     }
 
-    /// Who asks for what in a lease query on `key` with `params` in `form`, or why the query
-    /// is refused before the lease is looked at.
-    fn lease_request(
-        &self,
-        form: LeaseForm,
-        key: &str,
-        params: &str,
-    ) -> Result<(OperatorId, LeaseAction), String> {
-        match form {
-            LeaseForm::Legacy if !self.info.lease_legacy_selector => Err(format!(
-                "the selector {}?op=ID;action=ACTION is disabled at this site \
-                 (lease.legacy_selector = false): query {}/ID?action=acquire|renew|release \
-                 instead (operator: [lease] keyed = true)",
-                self.keys.lease(),
-                self.keys.lease()
-            )),
-            LeaseForm::Legacy => parse_lease_params(params).map_err(|e| e.to_string()),
-            LeaseForm::Keyed => self
-                .keys
-                .parse_keyed_lease(key, params)
-                .map_err(|e| e.to_string()),
-        }
+    /// One clock exchange with the holder, if there is one.
+    async fn exchange_clock(&self, session: &zenoh::Session) {
+        let Some((op, generation)) = lock(&self.desk).clock_target(self.now()) else {
+            return;
+        };
+        let t0 = self.now();
+        let Ok(replies) = session
+            .get(self.keys.clock(&op))
+            .timeout(Duration::from_millis(500))
+            .await
+        else {
+            return;
+        };
+        let Ok(reply) = replies.recv_async().await else {
+            return;
+        };
+        let t2 = self.now();
+        let Ok(sample) = reply.result() else { return };
+        let Ok(c) = with_payload(sample.payload(), |p| match p {
+            Payload::Bytes(b) => decode::<ClockReply>(b).map_err(|_| ()),
+            Payload::TooLarge { .. } => Err(()),
+        }) else {
+            return;
+        };
+        let x = ClockExchange {
+            t0_site_ns: t0.wall_ns,
+            t1_remote_ns: c.t_ns,
+            t2_site_ns: t2.wall_ns,
+        };
+        self.with_desk(t2, |d| d.on_clock_reply(&op, generation, x));
     }
 
-    /// Answers one lease query (either form): the reply, and the event to publish if the
-    /// holder changed.
-    fn on_lease(
-        &self,
-        form: LeaseForm,
-        key: &str,
-        params: &str,
-    ) -> (LeaseReply, Option<(EventKind, String, String)>) {
-        let now = mono_now_ns();
-        let wall_of = |mono: u64| unix_now_ns().saturating_add(mono.saturating_sub(now));
-        let (op, action) = match self.lease_request(form, key, params) {
-            Ok(x) => x,
-            Err(reason) => {
-                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
-                self.warn_limited(|| format!("lease query {key}?{params} refused: {reason}"));
-                return (
-                    LeaseReply {
-                        granted: false,
-                        holder: None,
-                        expires_ns: None,
-                        reason: Some(reason),
-                    },
-                    None,
-                );
-            }
-        };
-        let mut lease = lock(&self.lease);
-        let outcome = lease.request(&op, action, now);
-        let holder = lease.holder(now).map(|(h, e)| (h.to_string(), wall_of(e)));
-        drop(lease);
-        let (granted, reason, event) = match outcome {
-            LeaseOutcome::Granted { changed, .. } => {
-                let ev = changed.then(|| {
-                    lock(&self.clocks).entry(op.clone()).or_default().clear();
-                    // A fresh session may count its seq from 1 again.
-                    let _ = self.shared.forget.force_push(op.to_string());
-                    (
-                        EventKind::Lease,
-                        "lease_granted".to_owned(),
-                        format!("lease granted to {op}"),
-                    )
-                });
-                (true, None, ev)
-            }
-            LeaseOutcome::Released => {
-                self.shared.request(Request::Hold(HoldReason::LeaseLost));
-                (
-                    true,
-                    None,
-                    Some((
-                        EventKind::Lease,
-                        "lease_released".to_owned(),
-                        format!("{op} released the lease"),
-                    )),
-                )
-            }
-            LeaseOutcome::Refused(r) => (false, Some(r), None),
-        };
-        (
-            LeaseReply {
-                granted,
-                holder: holder.as_ref().map(|h| h.0.clone()),
-                expires_ns: holder.map(|h| h.1),
-                reason,
-            },
-            event,
-        )
-    }
-
-    fn holder(&self) -> Option<(OperatorId, u64)> {
-        let now = mono_now_ns();
-        lock(&self.lease)
-            .holder(now)
-            .map(|(h, e)| (h.clone(), e.saturating_sub(now)))
-    }
-
-    /// Latency p95 of the holder's commands over the last second, else half the clock RTT.
-    fn update_speed_scale(&self) -> (Option<LatencyMs>, bool, LatencyAction) {
-        let now = mono_now_ns();
-        let holder = self.holder();
-        let est = holder
-            .as_ref()
-            .and_then(|(op, _)| lock(&self.clocks).get(op).and_then(|c| c.estimate()));
-        let pct = lock(&self.latency).percentiles(now);
-        let synced = est.is_some();
-        let latency_s = match (synced, pct) {
-            (false, _) => None,
-            (true, Some(p)) => Some(p.p95_s),
-            (true, None) => est.map(|e| e.rtt_ns as f64 * 0.5e-9),
-        };
-        let action = speed_scale(latency_s);
-        if let LatencyAction::Scale(s) = action {
-            self.shared.set_speed_scale(s);
-        }
-        let ms = pct.map(|p| LatencyMs {
-            last: p.last_s * 1e3,
-            p50: p.p50_s * 1e3,
-            p99: p.p99_s * 1e3,
-        });
-        (ms, synced, action)
-    }
-
-    fn status(&self, snap: Option<&Snapshot>, state_override: Option<SiteState>) -> SiteStatus {
-        let (latency_ms, synced, _) = self.update_speed_scale();
-        let lease = self.holder().map(|(h, rem)| LeaseInfo {
-            holder: h.to_string(),
-            expires_ns: unix_now_ns().saturating_add(rem),
-        });
-        let pc = snap.map(|s| s.counters).unwrap_or_default();
-        let state = state_override
-            .or(snap.map(|s| s.state))
-            .unwrap_or(SiteState::Idle);
-        let fault = match state {
-            SiteState::Fault | SiteState::Estop => lock(&self.fault).clone(),
-            _ => None,
-        };
-        SiteStatus {
-            t_ns: unix_now_ns(),
-            state,
-            filter: self.info.filter,
-            lease,
-            fault,
-            latency_ms,
+    pub(super) fn status(&self, snap: Option<&Snapshot>, state: Option<SiteState>) -> SiteStatus {
+        let now = self.now();
+        let view = lock(&self.desk).status_view(now);
+        publish::status(StatusParts {
+            info: &self.info,
+            snap,
+            state_override: state,
+            view,
             speed_scale: self.shared.speed_scale(),
-            controller: ControllerInfo {
-                kind: self.info.controller,
-                cycle_ms: self.info.cycle_ms,
-                connected: snap.is_some_and(|s| s.connected),
-            },
-            counters: Counters {
-                accepted: pc.accepted,
-                stale: pc.stale + pc.from_future,
-                invalid: self.counters.invalid.load(Ordering::Relaxed),
-                unauthorized: self.counters.unauthorized.load(Ordering::Relaxed),
-                duplicate: pc.duplicate,
-                watchdog_holds: pc.watchdog_holds,
-                missed_replies: snap.map_or(0, |s| s.missed_replies),
-                faults: pc.faults,
-                unsynced: pc.unsynced,
-                epoch_not_at_origin: pc.epoch_not_at_origin,
-                recorder_dropped: 0,
-            },
-            clock_synced: synced,
-            force_monitoring: snap.is_some_and(|s| s.force_monitoring),
-            limit: snap.and_then(|s| s.limit).map(|l| l.code().to_owned()),
-        }
+            invalid: self.counters.invalid.load(Ordering::Relaxed),
+            unauthorized: self.counters.unauthorized.load(Ordering::Relaxed),
+            recorder_dropped: self.recorder.as_ref().map_or(0, |r| r.dropped()),
+            fault: lock(&self.fault).clone(),
+            t_ns: now.wall_ns,
+        })
     }
 }
 
@@ -439,27 +394,36 @@ pub fn zenoh_config(z: &crate::config::ZenohConfig) -> Result<zenoh::Config, Net
     Ok(c)
 }
 
+type Queryable = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
+
 impl Net {
-    /// Opens the session and declares everything.
+    /// Opens the session and declares everything. `clock` is the site's one monotonic → wall
+    /// mapping (the control thread's).
     pub async fn start(
         zcfg: zenoh::Config,
         keys: Keys,
         info: NetInfo,
         shared: Arc<ControlShared>,
         recorder: Option<RecordSink>,
+        clock: WallClock,
     ) -> Result<Self, NetError> {
         let session = zenoh::open(zcfg).await.map_err(zerr)?;
+        let (ev_tx, ev_rx) = tokio::sync::mpsc::channel::<Outgoing>(256);
         let inner = Arc::new(Inner {
-            lease: Mutex::new(Lease::new(info.lease_ttl_ns)),
+            desk: Mutex::new(Desk::new(
+                keys.clone(),
+                info.lease_legacy_selector,
+                info.lease_ttl_ns,
+            )),
             keys,
             info,
             shared,
             recorder,
             counters: NetCounters::default(),
-            clocks: Mutex::new(HashMap::new()),
-            latency: Mutex::new(LatencyWindow::new(1_000_000_000)),
-            last_latency_ms: Mutex::new(None),
             fault: Mutex::new(None),
+            clock,
+            events: ev_tx,
+            clock_wake: tokio::sync::Notify::new(),
             log_limit: AtomicU64::new(0),
         });
         let k = inner.keys.clone();
@@ -468,19 +432,16 @@ impl Net {
         let cmd_sub = session
             .declare_subscriber(k.cmd_all())
             .callback(move |s| {
-                i.on_cmd(s.key_expr().as_str(), &s.payload().to_bytes());
+                let key = s.key_expr().as_str();
+                with_payload(s.payload(), |p| i.on_cmd(key, p));
             })
             .await
             .map_err(zerr)?;
 
-        let (estop_tx, mut estop_rx) = tokio::sync::mpsc::channel::<Option<EStop>>(16);
         let i = inner.clone();
         let estop_sub = session
             .declare_subscriber(k.estop())
-            .callback(move |s| {
-                let e = i.on_estop(&s.payload().to_bytes());
-                let _ = estop_tx.try_send(e);
-            })
+            .callback(move |s| with_payload(s.payload(), |p| i.on_estop(p)))
             .await
             .map_err(zerr)?;
 
@@ -504,11 +465,13 @@ impl Net {
         };
         use CongestionControl::{Block, Drop};
         use Priority::{Data, InteractiveLow};
-        let p_js = json_pub(k.joint_states(), InteractiveLow, true, Drop).await?;
-        let p_ee = json_pub(k.ee_pose(), InteractiveLow, true, Drop).await?;
-        let p_wr = json_pub(k.wrench(), InteractiveLow, true, Drop).await?;
-        let p_st = json_pub(k.status(), Data, false, Block).await?;
-        let p_ev = json_pub(k.events(), Data, false, Block).await?;
+        let publishers = Publishers {
+            joint_states: json_pub(k.joint_states(), InteractiveLow, true, Drop).await?,
+            ee_pose: json_pub(k.ee_pose(), InteractiveLow, true, Drop).await?,
+            wrench: json_pub(k.wrench(), InteractiveLow, true, Drop).await?,
+            status: json_pub(k.status(), Data, false, Block).await?,
+            events: json_pub(k.events(), Data, false, Block).await?,
+        };
 
         let mut tasks = Vec::new();
 
@@ -527,18 +490,12 @@ impl Net {
             .declare_queryable(reset_key(&k))
             .await
             .map_err(zerr)?;
-        let (ev_tx, mut ev_rx) = tokio::sync::mpsc::channel::<(EventKind, String, String)>(256);
 
         for (q, form) in [
             (q_lease, LeaseForm::Legacy),
             (q_lease_keyed, LeaseForm::Keyed),
         ] {
-            tasks.push(tokio::spawn(serve_lease(
-                inner.clone(),
-                q,
-                form,
-                ev_tx.clone(),
-            )));
+            tasks.push(tokio::spawn(serve_lease(inner.clone(), q, form)));
         }
         let i = inner.clone();
         tasks.push(tokio::spawn(async move {
@@ -559,16 +516,19 @@ impl Net {
             }
         }));
         let i = inner.clone();
-        let etx = ev_tx.clone();
         tasks.push(tokio::spawn(async move {
             while let Ok(q) = q_reset.recv_async().await {
                 let ok = i.shared.request_reset();
                 *lock(&i.fault) = None;
-                let _ = etx.try_send((
-                    EventKind::Reset,
-                    "reset_requested".into(),
-                    format!("reset requested ({})", q.parameters().as_str()),
-                ));
+                i.notify(
+                    Notice {
+                        kind: EventKind::Reset,
+                        code: "reset_requested".into(),
+                        message: format!("reset requested ({})", q.parameters().as_str()),
+                        op: None,
+                    },
+                    None,
+                );
                 let body = serde_json::json!({"accepted": ok}).to_string();
                 let _ = q
                     .reply(q.key_expr().clone(), body)
@@ -577,7 +537,8 @@ impl Net {
             }
         }));
 
-        // Operators' liveliness: the holder's loss → hold and release.
+        // Operators' liveliness: a token is a session (its clock); the holder's loss → hold
+        // and release.
         let live = session
             .liveliness()
             .declare_subscriber(k.alive_operator_all())
@@ -585,29 +546,13 @@ impl Net {
             .await
             .map_err(zerr)?;
         let i = inner.clone();
-        let etx = ev_tx.clone();
         tasks.push(tokio::spawn(async move {
             while let Ok(s) = live.recv_async().await {
-                if s.kind() != SampleKind::Delete {
-                    continue;
-                }
-                let Some(op) = i.keys.operator_of(s.key_expr().as_str()) else {
-                    continue;
-                };
-                lock(&i.clocks).remove(&op);
-                let _ = i.shared.forget.force_push(op.to_string());
-                if lock(&i.lease).revoke_if(&op) {
-                    i.shared.request(Request::Hold(HoldReason::LivelinessLost));
-                    let _ = etx.try_send((
-                        EventKind::Lease,
-                        "lease_revoked".into(),
-                        format!("{op} lost liveliness; lease revoked"),
-                    ));
-                }
+                i.on_liveliness(s.key_expr().as_str(), s.kind());
             }
         }));
 
-        // Clock sync with the lease holder.
+        // Clock sync with the lease holder: at clock_sync_hz, and at once for a new holder.
         let i = inner.clone();
         let s = session.clone();
         tasks.push(tokio::spawn(async move {
@@ -615,125 +560,29 @@ impl Net {
             let mut tick = tokio::time::interval(period);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = i.clock_wake.notified() => {}
+                }
+                i.exchange_clock(&s).await;
+            }
+        }));
+
+        // Lease expiry announcements and the signals' refresh.
+        let i = inner.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(REFRESH_MS));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
                 tick.tick().await;
-                let Some((op, _)) = i.holder() else { continue };
-                let t0 = unix_now_ns();
-                let Ok(replies) = s
-                    .get(i.keys.clock(&op))
-                    .timeout(Duration::from_millis(500))
-                    .await
-                else {
-                    continue;
-                };
-                if let Ok(reply) = replies.recv_async().await {
-                    let t2 = unix_now_ns();
-                    if let Ok(sample) = reply.result() {
-                        if let Ok(c) = decode::<ClockReply>(&sample.payload().to_bytes()) {
-                            lock(&i.clocks).entry(op).or_default().add(ClockExchange {
-                                t0_site_ns: t0,
-                                t1_remote_ns: c.t_ns,
-                                t2_site_ns: t2,
-                            });
-                        }
-                    }
+                let now = i.now();
+                if let Some(n) = i.with_desk(now, |d| d.tick(now)) {
+                    i.notify(n, None);
                 }
             }
         }));
 
-        // Publisher: feedback at feedback_hz, status at status_hz and on change, events.
-        let i = inner.clone();
-        tasks.push(tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / i.info.feedback_hz));
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            let status_every_ns = (1e9 / i.info.status_hz) as u64;
-            let mut last_status = 0u64;
-            let mut last_state: Option<SiteState> = None;
-            let mut seq = 0u64;
-            loop {
-                tokio::select! {
-                    _ = tick.tick() => {}
-                    Some(e) = estop_rx.recv() => {
-                        let src = e.map_or_else(|| "unknown".to_owned(), |e| e.source);
-                        publish_event(&i, &p_ev, EventKind::Estop, "estop_received",
-                                      &format!("e-stop from {src}"), SiteState::Estop).await;
-                    }
-                    Some((kind, code, msg)) = ev_rx.recv() => {
-                        let st = last_state.unwrap_or(SiteState::Idle);
-                        publish_event(&i, &p_ev, kind, &code, &msg, st).await;
-                    }
-                }
-                let now = mono_now_ns();
-                // Expired lease → hold.
-                let expired = lock(&i.lease).expire(now);
-                if let Some(op) = expired {
-                    i.shared.request(Request::Hold(HoldReason::LeaseLost));
-                    publish_event(
-                        &i,
-                        &p_ev,
-                        EventKind::Lease,
-                        "lease_expired",
-                        &format!("lease of {op} expired"),
-                        last_state.unwrap_or(SiteState::Idle),
-                    )
-                    .await;
-                }
-                let (_, _, action) = i.update_speed_scale();
-                if action == LatencyAction::Hold {
-                    i.shared.request(Request::Hold(HoldReason::LatencyHigh));
-                }
-                let snap = i.shared.latest();
-                while let Some(ev) = i.shared.events.pop() {
-                    // Every transition gets its own status, even one shorter than a tick.
-                    if let ControlEvent::Pipeline(pe) = &ev {
-                        let st = i.status(snap.as_ref(), Some(pe.state));
-                        if let Ok(b) = encode(&st) {
-                            i.record(JsonTopic::Status, b.clone());
-                            let _ = p_st.put(b).await;
-                        }
-                    }
-                    handle_control_event(&i, &p_ev, ev).await;
-                }
-                if let Some(s) = &snap {
-                    seq += 1;
-                    let js = JointState {
-                        t_ns: s.t_ns,
-                        seq,
-                        name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
-                        position: s.q_meas_rad.to_vec(),
-                        velocity: s.qd_meas_rad_s.to_vec(),
-                    };
-                    put_json(&p_js, &js).await;
-                    let ee = EePose {
-                        t_ns: s.t_ns,
-                        frame: "base".into(),
-                        measured: iso_to_pose(&s.measured),
-                        target: s.target.as_ref().map(iso_to_pose),
-                        commanded: Some(iso_to_pose(&s.commanded)),
-                    };
-                    put_json(&p_ee, &ee).await;
-                    let w = &s.wrench_tool;
-                    let wr = Wrench {
-                        t_ns: s.t_ns,
-                        frame: "tool".into(),
-                        force: [w[0], w[1], w[2]],
-                        torque: [w[3], w[4], w[5]],
-                    };
-                    put_json(&p_wr, &wr).await;
-                }
-                let state = snap.as_ref().map(|s| s.state);
-                if state != last_state || now.saturating_sub(last_status) >= status_every_ns {
-                    let st = i.status(snap.as_ref(), None);
-                    if let Ok(b) = encode(&st) {
-                        i.record(JsonTopic::Status, b.clone());
-                        let _ = p_st.put(b).await;
-                    }
-                    last_status = now;
-                    last_state = state;
-                }
-                // Free commands the control thread handed back.
-                while i.shared.spent.pop().is_some() {}
-            }
-        }));
+        tasks.push(tokio::spawn(publish::run(inner.clone(), publishers, ev_rx)));
 
         Ok(Self {
             inner,
@@ -773,17 +622,9 @@ impl Net {
 }
 
 /// Answers the lease queries of one queryable (`form` says which key it is on).
-async fn serve_lease(
-    i: Arc<Inner>,
-    q_lease: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
-    form: LeaseForm,
-    etx: tokio::sync::mpsc::Sender<(EventKind, String, String)>,
-) {
+async fn serve_lease(i: Arc<Inner>, q_lease: Queryable, form: LeaseForm) {
     while let Ok(q) = q_lease.recv_async().await {
-        let (reply, ev) = i.on_lease(form, q.key_expr().as_str(), q.parameters().as_str());
-        if let Some(ev) = ev {
-            let _ = etx.try_send(ev);
-        }
+        let reply = i.on_lease(form, q.key_expr().as_str(), q.parameters().as_str());
         if let Ok(bytes) = encode(&reply) {
             let _ = q
                 .reply(q.key_expr().clone(), bytes)
@@ -796,114 +637,4 @@ async fn serve_lease(
 /// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to DESIGN §4).
 pub fn reset_key(k: &Keys) -> String {
     format!("{}/reset", k.site_all().trim_end_matches("/*"))
-}
-
-async fn put_json<T: serde::Serialize>(p: &zenoh::pubsub::Publisher<'_>, msg: &T) {
-    if let Ok(b) = encode(msg) {
-        let _ = p.put(b).await;
-    }
-}
-
-async fn publish_event(
-    i: &Inner,
-    p: &zenoh::pubsub::Publisher<'_>,
-    kind: EventKind,
-    code: &str,
-    message: &str,
-    state: SiteState,
-) {
-    let e = SiteEvent {
-        t_ns: unix_now_ns(),
-        kind,
-        code: code.to_owned(),
-        message: message.to_owned(),
-        state,
-        op: None,
-    };
-    match kind {
-        EventKind::Fault | EventKind::Estop => tracing::warn!("{code}: {message}"),
-        _ => tracing::info!("{code}: {message}"),
-    }
-    if let Ok(b) = encode(&e) {
-        i.record(JsonTopic::Events, b.clone());
-        let _ = p.put(b).await;
-    }
-}
-
-async fn handle_control_event(i: &Inner, p: &zenoh::pubsub::Publisher<'_>, ev: ControlEvent) {
-    match ev {
-        ControlEvent::Pipeline(e) => {
-            if let crate::pipeline::supervisor::EventCode::Fault(f) = e.code {
-                let mut fault = lock(&i.fault);
-                if fault.is_none() {
-                    *fault = Some(FaultInfo {
-                        code: f.code().to_owned(),
-                        message: format!("fault: {}", f.code()),
-                    });
-                }
-            }
-            if e.code.as_str() == "reset" {
-                *lock(&i.fault) = None;
-            }
-            let msg = format!("{} → {}", e.code.as_str(), e.state.as_str());
-            publish_event(i, p, e.code.kind(), e.code.as_str(), &msg, e.state).await;
-        }
-        ControlEvent::Rejected { seq, reject, t_ns } => {
-            let j = serde_json::json!({"t_ns": t_ns, "op": null, "seq": seq,
-                                       "code": reject.code(), "reason": reject.to_string()});
-            i.record(JsonTopic::Rejects, j.to_string().into_bytes());
-        }
-        ControlEvent::LinkLost { missed_cycles, .. } => {
-            *lock(&i.fault) = Some(FaultInfo {
-                code: "link_lost".into(),
-                message: format!("no controller reply for {missed_cycles} cycles"),
-            });
-            publish_event(
-                i,
-                p,
-                EventKind::Fault,
-                "link_lost",
-                &format!("no controller reply for {missed_cycles} consecutive cycles"),
-                SiteState::Fault,
-            )
-            .await;
-        }
-        ControlEvent::Alarm { number, .. } => {
-            *lock(&i.fault) = Some(FaultInfo {
-                code: "controller_alarm".into(),
-                message: format!("controller alarm {number}"),
-            });
-            publish_event(
-                i,
-                p,
-                EventKind::Fault,
-                "controller_alarm",
-                &format!("controller alarm {number}"),
-                SiteState::Fault,
-            )
-            .await;
-        }
-        ControlEvent::LinkRestored { .. } => {
-            publish_event(
-                i,
-                p,
-                EventKind::State,
-                "link_restored",
-                "controller link restored",
-                SiteState::Fault,
-            )
-            .await;
-        }
-        ControlEvent::ResetFailed { .. } => {
-            publish_event(
-                i,
-                p,
-                EventKind::Fault,
-                "reset_failed",
-                "controller reset failed",
-                SiteState::Fault,
-            )
-            .await;
-        }
-    }
 }
