@@ -374,7 +374,10 @@ mod tests {
         // A new token: a new session, the offset is unknown again; the old exchange is refused.
         b.token_appeared(&a, None);
         assert!(b.get(&a).unwrap().estimate().is_none(), "new session");
-        assert!(!b.add(&a, g, x(100, 10, 5)), "stale exchange of the old session");
+        assert!(
+            !b.add(&a, g, x(100, 10, 5)),
+            "stale exchange of the old session"
+        );
         // Two tokens live: the older one going does not end the session.
         assert!(!b.token_gone(&a));
         let g2 = b.generation(&a).unwrap();
@@ -394,7 +397,10 @@ mod tests {
         b.granted(&a, false);
         assert!(b.get(&a).unwrap().estimate().is_some(), "renew keeps it");
         b.granted(&a, true);
-        assert!(b.get(&a).unwrap().estimate().is_none(), "no token: new session");
+        assert!(
+            b.get(&a).unwrap().estimate().is_none(),
+            "no token: new session"
+        );
         b.granted(&c, true);
         assert!(b.get(&a).is_none(), "tokenless session ends with the lease");
         assert_eq!(b.len(), 1);

@@ -290,7 +290,8 @@ impl Desk {
             }
             None => CmdAge::Unsynced,
         };
-        let first_unsynced = age == CmdAge::Unsynced && !std::mem::replace(&mut self.unsynced_told, true);
+        let first_unsynced =
+            age == CmdAge::Unsynced && !std::mem::replace(&mut self.unsynced_told, true);
         CmdVerdict::Admit {
             inbound: Inbound { cmd, age },
             first_unsynced,
@@ -361,8 +362,8 @@ impl Desk {
                     self.latency = LatencyWindow::new(LATENCY_WINDOW_NS);
                     self.unsynced_told = false;
                 }
-                let notice =
-                    changed.then(|| Notice::lease("lease_granted", format!("lease granted to {op}"), &op));
+                let notice = changed
+                    .then(|| Notice::lease("lease_granted", format!("lease granted to {op}"), &op));
                 (true, None, notice, changed.then(|| op.clone()))
             }
             LeaseOutcome::Released => (
@@ -591,10 +592,18 @@ mod tests {
         d.on_token(&op("alice"), true, at(0));
         assert!(lease(&mut d, "alice", "acquire", at(0)).reply.granted);
         // 2 s old by its stamp: without an offset the age cannot be judged at all.
-        let (inb, first) = admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 1, at(10), 2000)), at(10)));
+        let (inb, first) = admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 1, at(10), 2000)),
+            at(10),
+        ));
         assert_eq!(inb.age, CmdAge::Unsynced);
         assert!(first);
-        let (inb, first) = admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 2, at(20), 0)), at(20)));
+        let (inb, first) = admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 2, at(20), 0)),
+            at(20),
+        ));
         assert_eq!(inb.age, CmdAge::Unsynced);
         assert!(!first, "announced once");
         let s = d.signals(at(20));
@@ -610,7 +619,11 @@ mod tests {
         lease(&mut d, "alice", "acquire", at(0));
         assert!(exchange(&mut d, at(10), 400), "a 200 ms WAN hop");
         // Sent 230 ms before it arrived (site clock, after the 3 s offset).
-        let (inb, first) = admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 1, at(500), 230)), at(500)));
+        let (inb, first) = admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 1, at(500), 230)),
+            at(500),
+        ));
         assert_eq!(
             inb.age,
             CmdAge::Judged {
@@ -622,7 +635,11 @@ mod tests {
         // A burst of 2 s old commands (a partition healing) moves the p95, never the link.
         for k in 0..20 {
             let now = at(600 + k);
-            d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 2 + k, now, 2000)), now);
+            d.on_cmd(
+                &cmd_key("alice"),
+                Payload::of(&cmd("alice", 2 + k, now, 2000)),
+                now,
+            );
         }
         let s = d.signals(at(620));
         assert!(s.clock_synced);
@@ -643,7 +660,11 @@ mod tests {
         assert!(r.reason.contains(&(MAX_PAYLOAD_BYTES + 1).to_string()));
         assert_eq!(r.op.as_deref(), Some("alice"));
         // Only the length: the same refusal from a length alone (what the Zenoh callback passes).
-        let r2 = refused(d.on_cmd(&cmd_key("alice"), Payload::TooLarge { len: 10 << 20 }, at(2)));
+        let r2 = refused(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::TooLarge { len: 10 << 20 },
+            at(2),
+        ));
         assert_eq!(r2.code, "too_large");
         // At the cap it is decoded (and refused as bad JSON here), and may be recorded.
         let at_cap = vec![b' '; MAX_PAYLOAD_BYTES];
@@ -659,19 +680,35 @@ mod tests {
         );
         let r = refused(d.on_cmd(&cmd_key("alice"), Payload::of(evil.as_bytes()), at(1)));
         assert_eq!(r.counter, Counter::Invalid);
-        assert!(r.reason.chars().count() <= MAX_REASON_CHARS + 1, "{}", r.reason.len());
+        assert!(
+            r.reason.chars().count() <= MAX_REASON_CHARS + 1,
+            "{}",
+            r.reason.len()
+        );
     }
 
     #[test]
     fn unauthorized_without_the_lease() {
         let mut d = desk();
-        let r = refused(d.on_cmd(&cmd_key("mallory"), Payload::of(&cmd("mallory", 1, at(1), 0)), at(1)));
+        let r = refused(d.on_cmd(
+            &cmd_key("mallory"),
+            Payload::of(&cmd("mallory", 1, at(1), 0)),
+            at(1),
+        ));
         assert_eq!((r.code, r.counter), ("unauthorized", Counter::Unauthorized));
         lease(&mut d, "alice", "acquire", at(2));
-        let r = refused(d.on_cmd(&cmd_key("mallory"), Payload::of(&cmd("mallory", 2, at(3), 0)), at(3)));
+        let r = refused(d.on_cmd(
+            &cmd_key("mallory"),
+            Payload::of(&cmd("mallory", 2, at(3), 0)),
+            at(3),
+        ));
         assert_eq!((r.code, r.seq), ("unauthorized", Some(2)));
         // An expired lease authorises nothing.
-        let r = refused(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 1, at(1002), 0)), at(1002)));
+        let r = refused(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 1, at(1002), 0)),
+            at(1002),
+        ));
         assert_eq!(r.counter, Counter::Unauthorized);
     }
 
@@ -680,13 +717,25 @@ mod tests {
         let mut d = desk();
         lease(&mut d, "alice", "acquire", at(0));
         // Mallory claims to be Alice on her own key.
-        let r = refused(d.on_cmd(&cmd_key("mallory"), Payload::of(&cmd("alice", 1, at(1), 0)), at(1)));
+        let r = refused(d.on_cmd(
+            &cmd_key("mallory"),
+            Payload::of(&cmd("alice", 1, at(1), 0)),
+            at(1),
+        ));
         assert_eq!((r.code, r.counter), ("op_mismatch", Counter::Invalid));
         assert_eq!(r.op.as_deref(), Some("alice"));
-        let r = refused(d.on_cmd(&cmd_key("alice"), Payload::of(b"{\"op\":\"alice\",\"junk"), at(1)));
+        let r = refused(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(b"{\"op\":\"alice\",\"junk"),
+            at(1),
+        ));
         assert_eq!((r.code, r.counter), ("bad_json", Counter::Invalid));
         // A key outside this cell or not a cmd key is a mismatch even with a valid command.
-        let r = refused(d.on_cmd("teleop/cell2/operator/alice/cmd", Payload::of(&cmd("alice", 1, at(1), 0)), at(1)));
+        let r = refused(d.on_cmd(
+            "teleop/cell2/operator/alice/cmd",
+            Payload::of(&cmd("alice", 1, at(1), 0)),
+            at(1),
+        ));
         assert_eq!(r.code, "op_mismatch");
     }
 
@@ -702,10 +751,18 @@ mod tests {
         lease(&mut d, "alice", "renew", at(300));
         assert_eq!(d.signals(at(300)).lease_deadline_ns, Some(1300 * MS));
         // An accepted command touches it.
-        admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 1, at(500), 0)), at(500)));
+        admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 1, at(500), 0)),
+            at(500),
+        ));
         assert_eq!(d.signals(at(500)).lease_deadline_ns, Some(1500 * MS));
         // A refused one does not.
-        d.on_cmd(&cmd_key("mallory"), Payload::of(&cmd("mallory", 1, at(600), 0)), at(600));
+        d.on_cmd(
+            &cmd_key("mallory"),
+            Payload::of(&cmd("mallory", 1, at(600), 0)),
+            at(600),
+        );
         assert_eq!(d.signals(at(600)).lease_deadline_ns, Some(1500 * MS));
         let r = lease(&mut d, "alice", "release", at(700));
         assert_eq!(r.notice.unwrap().code, "lease_released");
@@ -717,7 +774,11 @@ mod tests {
         assert_eq!(d.signals(at(801)).lease_deadline_ns, None, "e-stop revokes");
         lease(&mut d, "alice", "acquire", at(900));
         assert!(d.on_token(&op("alice"), false, at(901)).revoked);
-        assert_eq!(d.signals(at(901)).lease_deadline_ns, None, "liveliness lost");
+        assert_eq!(
+            d.signals(at(901)).lease_deadline_ns,
+            None,
+            "liveliness lost"
+        );
         // Expiry: the deadline passes, the tick announces it once.
         lease(&mut d, "bob", "acquire", at(1000));
         assert_eq!(d.tick(at(1999)), None);
@@ -730,7 +791,11 @@ mod tests {
     fn expiry_noticed_by_a_command_is_still_announced() {
         let mut d = desk();
         lease(&mut d, "alice", "acquire", at(0));
-        refused(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 1, at(1500), 0)), at(1500)));
+        refused(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 1, at(1500), 0)),
+            at(1500),
+        ));
         assert_eq!(d.tick(at(1501)).unwrap().message, "lease of alice expired");
     }
 
@@ -748,7 +813,11 @@ mod tests {
         let a = lease(&mut d, "alice", "acquire", at(1200));
         assert_eq!(a.new_holder, Some(alice.clone()), "a fresh grant");
         assert!(d.signals(at(1200)).clock_synced, "re-grant kept the offset");
-        let (inb, _) = admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 5, at(1210), 30)), at(1210)));
+        let (inb, _) = admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 5, at(1210), 30)),
+            at(1210),
+        ));
         assert!(matches!(inb.age, CmdAge::Judged { age_ns, .. } if age_ns == 30 * MS as i64));
         // Another operator holding in between does not clear it either.
         lease(&mut d, "alice", "release", at(1300));
@@ -759,7 +828,11 @@ mod tests {
         // A new token: a new session, unknown again until an exchange.
         assert!(d.on_token(&alice, true, at(1500)).forget);
         assert!(!d.signals(at(1500)).clock_synced);
-        let (inb, first) = admitted(d.on_cmd(&cmd_key("alice"), Payload::of(&cmd("alice", 6, at(1510), 0)), at(1510)));
+        let (inb, first) = admitted(d.on_cmd(
+            &cmd_key("alice"),
+            Payload::of(&cmd("alice", 6, at(1510), 0)),
+            at(1510),
+        ));
         assert_eq!(inb.age, CmdAge::Unsynced);
         assert!(first);
         assert!(exchange(&mut d, at(1520), 20));
@@ -768,7 +841,10 @@ mod tests {
         assert!(d.on_token(&alice, false, at(1590)).revoked);
         assert!(d.clock_target(at(1590)).is_none(), "no holder now");
         lease(&mut d, "alice", "acquire", at(1595));
-        assert!(d.signals(at(1595)).clock_synced, "the new session kept its offset");
+        assert!(
+            d.signals(at(1595)).clock_synced,
+            "the new session kept its offset"
+        );
         // Its token goes: the session ends (and the lease with it).
         d.on_token(&alice, false, at(1600));
         assert_eq!(d.sessions(), 0);
@@ -803,7 +879,10 @@ mod tests {
             d.on_token(&op(&format!("bot{i}")), true, at(2));
         }
         assert!(d.sessions() <= super::super::clock::MAX_SESSIONS);
-        assert!(d.signals(at(3)).clock_synced, "the holder's session survives");
+        assert!(
+            d.signals(at(3)).clock_synced,
+            "the holder's session survives"
+        );
     }
 
     #[test]
@@ -812,7 +891,12 @@ mod tests {
         let a = lease(&mut d, "alice", "acquire", at(0));
         assert!(a.malformed && !a.reply.granted);
         assert_eq!(d.signals(at(0)).lease_deadline_ns, None);
-        let k = d.on_lease(LeaseForm::Keyed, "teleop/cell1/site/lease/alice", "action=acquire", at(0));
+        let k = d.on_lease(
+            LeaseForm::Keyed,
+            "teleop/cell1/site/lease/alice",
+            "action=acquire",
+            at(0),
+        );
         assert!(k.reply.granted && !k.malformed);
     }
 

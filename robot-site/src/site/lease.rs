@@ -260,9 +260,8 @@ mod tests {
     #[test]
     fn legacy_form_refused_when_disabled() {
         let keys = Keys::new(&teleop_protocol::CellId::new("cell1").unwrap());
-        let q = |legacy, form, key: &str, params: &str| {
-            parse_query(&keys, legacy, form, key, params)
-        };
+        let q =
+            |legacy, form, key: &str, params: &str| parse_query(&keys, legacy, form, key, params);
         let lease = keys.lease();
         assert_eq!(
             q(true, LeaseForm::Legacy, &lease, "op=alice;action=acquire"),
@@ -273,7 +272,12 @@ mod tests {
             Err(r) if r.contains("legacy_selector = false")
         ));
         assert_eq!(
-            q(false, LeaseForm::Keyed, &format!("{lease}/bob"), "action=renew"),
+            q(
+                false,
+                LeaseForm::Keyed,
+                &format!("{lease}/bob"),
+                "action=renew"
+            ),
             Ok((op("bob"), LeaseAction::Renew))
         );
         assert!(q(true, LeaseForm::Legacy, &lease, "op=a/b;action=acquire").is_err());

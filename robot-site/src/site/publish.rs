@@ -176,12 +176,7 @@ pub fn pipeline_notice(e: &PipelineEvent, holder: Option<&OperatorId>) -> Notice
     notice_of(e.code.as_str(), e.code.kind(), e.state, holder)
 }
 
-fn notice_of(
-    code: &str,
-    kind: EventKind,
-    state: SiteState,
-    holder: Option<&OperatorId>,
-) -> Notice {
+fn notice_of(code: &str, kind: EventKind, state: SiteState, holder: Option<&OperatorId>) -> Notice {
     Notice {
         kind,
         code: code.to_owned(),
@@ -309,7 +304,12 @@ async fn publish_event(i: &Inner, p: &Publishers, notice: &Notice, state: SiteSt
     }
 }
 
-async fn publish_status(i: &Inner, p: &Publishers, snap: Option<&Snapshot>, state: Option<SiteState>) {
+async fn publish_status(
+    i: &Inner,
+    p: &Publishers,
+    snap: Option<&Snapshot>,
+    state: Option<SiteState>,
+) {
     let st = i.status(snap, state);
     if let Ok(b) = encode(&st) {
         i.record(JsonTopic::Status, st.t_ns, b.clone());
@@ -472,7 +472,10 @@ mod tests {
         let s = snap(false);
         let st = status(parts(&info, Some(&s)));
         let c = st.counters;
-        assert_eq!((c.unsynced, c.epoch_not_at_origin, c.recorder_dropped), (4, 2, 9));
+        assert_eq!(
+            (c.unsynced, c.epoch_not_at_origin, c.recorder_dropped),
+            (4, 2, 9)
+        );
         assert_eq!((c.invalid, c.unauthorized, c.missed_replies), (5, 6, 3));
         assert!(!st.force_monitoring);
         assert_eq!(st.limit.as_deref(), Some("reach"));
@@ -499,11 +502,28 @@ mod tests {
         assert_eq!(out.fault, FaultUpdate::Keep);
         assert_eq!(out.notice.unwrap().0.code, "lease_lost");
         // The refused epoch's event names the holder, and the SiteEvent carries it.
-        let n = notice_of(EPOCH_NOT_AT_ORIGIN, EventKind::Watchdog, SiteState::Idle, Some(&alice));
+        let n = notice_of(
+            EPOCH_NOT_AT_ORIGIN,
+            EventKind::Watchdog,
+            SiteState::Idle,
+            Some(&alice),
+        );
         assert_eq!(n.op.as_deref(), Some("alice"));
         let e = event(&n, SiteState::Idle, 5);
-        assert_eq!((e.op.as_deref(), e.code.as_str()), (Some("alice"), EPOCH_NOT_AT_ORIGIN));
-        assert_eq!(notice_of(EPOCH_NOT_AT_ORIGIN, EventKind::Watchdog, SiteState::Idle, None).op, None);
+        assert_eq!(
+            (e.op.as_deref(), e.code.as_str()),
+            (Some("alice"), EPOCH_NOT_AT_ORIGIN)
+        );
+        assert_eq!(
+            notice_of(
+                EPOCH_NOT_AT_ORIGIN,
+                EventKind::Watchdog,
+                SiteState::Idle,
+                None
+            )
+            .op,
+            None
+        );
         let fault = PipelineEvent {
             code: EventCode::Fault(FaultReason::LinkLost),
             state: SiteState::Fault,
@@ -528,6 +548,9 @@ mod tests {
         );
         assert!(out.notice.is_none());
         let j: serde_json::Value = serde_json::from_slice(&out.reject.unwrap()).unwrap();
-        assert_eq!((j["op"].as_str(), j["seq"].as_u64()), (Some("alice"), Some(3)));
+        assert_eq!(
+            (j["op"].as_str(), j["seq"].as_u64()),
+            (Some("alice"), Some(3))
+        );
     }
 }

@@ -36,7 +36,9 @@ pub fn decide(
     latency_p95_ns: Option<u64>,
     link_one_way_ns: Option<u64>,
 ) -> LinkDecision {
-    let latency_s = latency_p95_ns.or(link_one_way_ns).map(|ns| ns as f64 * 1e-9);
+    let latency_s = latency_p95_ns
+        .or(link_one_way_ns)
+        .map(|ns| ns as f64 * 1e-9);
     let action = speed_scale(latency_s);
     let engaged = state == SiteState::Engaged;
     let lease_gone = lease_deadline_ns.is_none_or(|d| d <= now_ns);
@@ -63,25 +65,59 @@ mod tests {
     #[test]
     fn lease_deadline_reached_while_engaged_holds() {
         let d = |state, now_ms, deadline_ms: Option<u64>| {
-            decide(state, now_ms * MS, deadline_ms.map(|x| x * MS), Some(10 * MS), None).hold
+            decide(
+                state,
+                now_ms * MS,
+                deadline_ms.map(|x| x * MS),
+                Some(10 * MS),
+                None,
+            )
+            .hold
         };
         assert_eq!(d(SiteState::Engaged, 999, Some(1000)), None);
-        assert_eq!(d(SiteState::Engaged, 1000, Some(1000)), Some(HoldReason::LeaseLost));
-        assert_eq!(d(SiteState::Engaged, 5, None), Some(HoldReason::LeaseLost), "released");
+        assert_eq!(
+            d(SiteState::Engaged, 1000, Some(1000)),
+            Some(HoldReason::LeaseLost)
+        );
+        assert_eq!(
+            d(SiteState::Engaged, 5, None),
+            Some(HoldReason::LeaseLost),
+            "released"
+        );
         // Not moving: nothing to hold.
-        for s in [SiteState::Idle, SiteState::Holding, SiteState::Stopped, SiteState::Fault, SiteState::Estop] {
+        for s in [
+            SiteState::Idle,
+            SiteState::Holding,
+            SiteState::Stopped,
+            SiteState::Fault,
+            SiteState::Estop,
+        ] {
             assert_eq!(d(s, 2000, Some(1000)), None, "{s:?}");
         }
     }
 
     #[test]
     fn latency_p95_above_500_ms_holds() {
-        let d = |p95_ms: u64| decide(SiteState::Engaged, 0, Some(1000 * MS), Some(p95_ms * MS), None);
+        let d = |p95_ms: u64| {
+            decide(
+                SiteState::Engaged,
+                0,
+                Some(1000 * MS),
+                Some(p95_ms * MS),
+                None,
+            )
+        };
         assert_eq!(d(500).hold, None);
         assert_eq!(d(501).hold, Some(HoldReason::LatencyHigh));
         assert_eq!(d(501).speed_scale, MIN_SCALE);
         // The lease reason wins when both apply.
-        let both = decide(SiteState::Engaged, 2000 * MS, Some(1000 * MS), Some(900 * MS), None);
+        let both = decide(
+            SiteState::Engaged,
+            2000 * MS,
+            Some(1000 * MS),
+            Some(900 * MS),
+            None,
+        );
         assert_eq!(both.hold, Some(HoldReason::LeaseLost));
         // Not engaged: no hold, but the scale still follows.
         let idle = decide(SiteState::Idle, 0, None, Some(900 * MS), None);
@@ -91,7 +127,14 @@ mod tests {
     #[test]
     fn scale_follows_the_p95_then_the_link_then_the_minimum() {
         let s = |p95: Option<u64>, link: Option<u64>| {
-            decide(SiteState::Engaged, 0, Some(MS), p95.map(|x| x * MS), link.map(|x| x * MS)).speed_scale
+            decide(
+                SiteState::Engaged,
+                0,
+                Some(MS),
+                p95.map(|x| x * MS),
+                link.map(|x| x * MS),
+            )
+            .speed_scale
         };
         assert_eq!(s(Some(40), Some(250)), 1.0, "p95 first");
         assert!((s(Some(175), None) - 0.625).abs() < 1e-12);
@@ -99,6 +142,9 @@ mod tests {
         assert!((s(None, Some(175)) - 0.625).abs() < 1e-12, "link stands in");
         assert_eq!(s(None, None), MIN_SCALE);
         // Standing in, the link holds too when it alone is above 500 ms.
-        assert_eq!(decide(SiteState::Engaged, 0, Some(MS), None, Some(700 * MS)).hold, Some(HoldReason::LatencyHigh));
+        assert_eq!(
+            decide(SiteState::Engaged, 0, Some(MS), None, Some(700 * MS)).hold,
+            Some(HoldReason::LatencyHigh)
+        );
     }
 }
