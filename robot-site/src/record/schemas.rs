@@ -30,9 +30,11 @@ pub const WRENCH: &[u8] = br#"{
   "torque":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3}},
  "required":["t_ns","frame","force","torque"]}"#;
 
-/// `DeltaCommand` as received. Not required to be valid: rejects are recorded too.
+/// `DeltaCommand` as received. Not required to be valid: rejects are recorded too. A payload
+/// above the 64 KiB protocol cap is never copied (only its `/site/rejects` entry, `too_large`),
+/// and one that does not fit the recorder's byte budget is dropped and counted.
 pub const DELTA_COMMAND: &[u8] = br#"{
- "title":"teleop.DeltaCommand","description":"every command received, valid or not; invalid ones have a matching /site/rejects entry"}"#;
+ "title":"teleop.DeltaCommand","description":"every command received within the 64 KiB cap and the recorder's byte budget, valid or not; invalid ones have a matching /site/rejects entry (a payload above the cap has only that entry)"}"#;
 
 /// A rejected command: `{"t_ns","op","seq","reason","code"}`.
 pub const REJECT: &[u8] = br#"{
