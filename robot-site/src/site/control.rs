@@ -727,6 +727,7 @@ impl Loop {
                 }
             }
 
+            self.watch_link(now);
             let ft = self.watch_wrench(now, wrench_rx_ns);
             let out = self
                 .pipeline
@@ -846,6 +847,25 @@ impl Loop {
             self.shared.emit(ControlEvent::Pipeline(e));
         }
         w
+    }
+
+    /// The lease-expiry hold, the latency hold and the latency speed scale, from the atomics
+    /// the Zenoh side writes (`site::watch::decide`; issue 12 item 8): decided here every cycle,
+    /// where no publisher can stall them.
+    fn watch_link(&mut self, now: u64) {
+        let d = super::watch::decide(
+            self.pipeline.state(),
+            now,
+            self.shared.lease_deadline(),
+            self.shared.latency_p95(),
+            self.shared.link_one_way(),
+        );
+        self.shared.set_speed_scale(d.speed_scale);
+        if let Some(reason) = d.hold {
+            if let Some(e) = self.pipeline.hold(reason, now) {
+                self.shared.emit(ControlEvent::Pipeline(e));
+            }
+        }
     }
 
     fn on_driver_event(&mut self, ev: DriverEvent, now: u64, t_wall: u64, connected: &mut bool) {
