@@ -1,6 +1,7 @@
 //! Site configuration (DESIGN §8): TOML parsed into raw structs that reject unknown keys by
-//! name, then validated into [`SiteConfig`]. The only place configuration is checked; it does no
-//! I/O beyond reading the file it is given.
+//! name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
+//! ([`SiteConfig::effective`]). The only place configuration is checked, and it checks what
+//! will run, after every override; it does no I/O beyond reading the file it is given.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -241,13 +242,60 @@ pub struct SiteConfig {
     pub record: Option<PathBuf>,
 }
 
-impl SiteConfig {
-    /// Defaults: cell1, peer on tcp/127.0.0.1:7447, simulator, smooth filter.
-    pub fn defaults() -> Result<Self, ConfigError> {
-        Self::from_raw(RawSiteConfig::default())
-    }
+/// What the command line sets over the file (DESIGN §8): `--cell`, `--robot` / `--sim`,
+/// `--filter`, `--record`, `--listen`, `--connect`, `--mode`. The site reads no environment
+/// variable for its configuration (`RUST_LOG` only sets the log filter).
+///
+/// Applied by [`SiteConfig::effective`] *before* the one validation, so a flag can never
+/// bring in a combination the file alone would be refused for (issue 12 item 3).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Overrides {
+    /// `--cell`.
+    pub cell: Option<String>,
+    /// `--robot IP:PORT`: drive a real controller there (`controller.kind = "melfa"`).
+    pub robot: Option<SocketAddr>,
+    /// `--sim`: the embedded simulator (`controller.kind = "sim"`).
+    pub sim: bool,
+    /// `--filter`.
+    pub filter: Option<FilterKind>,
+    /// `--record`.
+    pub record: Option<PathBuf>,
+    /// `--listen` (replaces the file's list when not empty).
+    pub listen: Vec<String>,
+    /// `--connect` (replaces the file's list when not empty).
+    pub connect: Vec<String>,
+    /// `--mode`.
+    pub mode: Option<ZenohMode>,
+}
 
-    /// Reads and validates a TOML file.
+/// Which values came from the command line, so a refusal can say where they came from.
+#[derive(Debug, Clone, Copy, Default)]
+struct Origins {
+    kind: Option<&'static str>,
+    filter: Option<&'static str>,
+}
+
+impl Origins {
+    fn of(o: &Overrides) -> Self {
+        Self {
+            kind: if o.robot.is_some() {
+                Some("--robot")
+            } else if o.sim {
+                Some("--sim")
+            } else {
+                None
+            },
+            filter: o.filter.map(|_| "--filter"),
+        }
+    }
+}
+
+fn from_flag(flag: Option<&str>) -> String {
+    flag.map(|f| format!(", from {f}")).unwrap_or_default()
+}
+
+impl RawSiteConfig {
+    /// Reads a TOML file (syntax, types and unknown keys only; nothing is validated yet).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
@@ -256,17 +304,76 @@ impl SiteConfig {
         Self::parse(&text, &path.display().to_string())
     }
 
-    /// Parses and validates TOML text.
+    /// Parses TOML text (syntax, types and unknown keys only).
     pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let raw: RawSiteConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
             origin: origin.to_owned(),
             message: e.to_string(),
-        })?;
-        Self::from_raw(raw)
+        })
+    }
+}
+
+impl SiteConfig {
+    /// Defaults: cell1, peer on tcp/127.0.0.1:7447, simulator, smooth filter.
+    pub fn defaults() -> Result<Self, ConfigError> {
+        Self::from_raw(RawSiteConfig::default())
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::from_raw(RawSiteConfig::load(path)?)
+    }
+
+    /// Parses and validates TOML text.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        Self::from_raw(RawSiteConfig::parse(text, origin)?)
     }
 
     /// Validates a raw configuration.
     pub fn from_raw(raw: RawSiteConfig) -> Result<Self, ConfigError> {
+        Self::from_raw_with(raw, &Overrides::default())
+    }
+
+    /// The effective configuration of every entry path (`run`, `check`, `print-config`): the
+    /// file (or the defaults), then every override, then one validation of the result.
+    pub fn effective(file: Option<&Path>, overrides: &Overrides) -> Result<Self, ConfigError> {
+        let raw = match file {
+            Some(p) => RawSiteConfig::load(p)?,
+            None => RawSiteConfig::default(),
+        };
+        Self::from_raw_with(raw, overrides)
+    }
+
+    /// Applies `o` to `raw`, then validates the result once ([`SiteConfig::validate`]).
+    pub fn from_raw_with(mut raw: RawSiteConfig, o: &Overrides) -> Result<Self, ConfigError> {
+        if o.robot.is_some() && o.sim {
+            return Err(ConfigError::Invalid {
+                key: "controller.kind",
+                problem: "--robot and --sim exclude each other".into(),
+            });
+        }
+        if let Some(c) = &o.cell {
+            raw.cell = Some(c.clone());
+        }
+        if let Some(r) = o.robot {
+            raw.controller.kind = ControllerChoice::Melfa;
+            raw.controller.robot = Some(r);
+        }
+        if o.sim {
+            raw.controller.kind = ControllerChoice::Sim;
+        }
+        if let Some(r) = &o.record {
+            raw.record = Some(r.clone());
+        }
+        if !o.listen.is_empty() {
+            raw.zenoh.listen = o.listen.clone();
+        }
+        if !o.connect.is_empty() {
+            raw.zenoh.connect = o.connect.clone();
+        }
+        if let Some(m) = o.mode {
+            raw.zenoh.mode = m;
+        }
         let cell = CellId::new(raw.cell.unwrap_or_else(|| "cell1".into())).map_err(|e| {
             ConfigError::Invalid {
                 key: "cell",
@@ -282,41 +389,72 @@ impl SiteConfig {
                 })?,
             None => PipelineConfig::default(),
         };
-        let c = &raw.controller;
+        if let Some(f) = o.filter {
+            pipeline.filter = f;
+        }
+        pipeline.cycle_s = raw.controller.cycle_ms * 1e-3;
+        let cfg = Self {
+            cell,
+            zenoh: raw.zenoh,
+            controller: raw.controller,
+            pipeline,
+            publish: raw.publish,
+            lease: raw.lease,
+            record: raw.record,
+        };
+        cfg.check(Origins::of(o))?;
+        Ok(cfg)
+    }
+
+    /// Checks this configuration as it stands (every rule of the file, the real-controller
+    /// rules included). [`SiteConfig::effective`] calls it after the overrides; a caller that
+    /// edits the fields of a loaded configuration may call it again.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.check(Origins::default())
+    }
+
+    fn check(&self, from: Origins) -> Result<(), ConfigError> {
+        let c = &self.controller;
         if !(c.cycle_ms.is_finite() && (1.0..=20.0).contains(&c.cycle_ms)) {
             return Err(ConfigError::Invalid {
                 key: "controller.cycle_ms",
                 problem: format!("{} is outside [1, 20] ms", c.cycle_ms),
             });
         }
-        pipeline.cycle_s = c.cycle_ms * 1e-3;
         if c.kind == ControllerChoice::Melfa {
+            let melfa = format!("controller.kind = \"melfa\"{}", from_flag(from.kind));
             if c.robot.is_none() {
                 return Err(ConfigError::Invalid {
                     key: "controller.robot",
-                    problem: "is required with kind = \"melfa\" (e.g. \"192.168.0.20:10000\")"
-                        .into(),
+                    problem: format!(
+                        "is required with {melfa} (e.g. \"192.168.0.20:10000\")"
+                    ),
                 });
             }
-            if pipeline.filter == FilterKind::None {
+            if self.pipeline.filter == FilterKind::None {
                 return Err(ConfigError::Invalid {
                     key: "pipeline.filter",
-                    problem: "\"none\" is for evaluation only and refused with a real controller"
-                        .into(),
+                    problem: format!(
+                        "= \"none\"{} is for evaluation only and refused with a real \
+                         controller ({melfa})",
+                        from.filter.map(|f| format!(" (from {f})")).unwrap_or_default()
+                    ),
                 });
             }
-            if !pipeline.safety.enabled {
+            if !self.pipeline.safety.enabled {
                 return Err(ConfigError::Invalid {
                     key: "pipeline.safety.enabled",
-                    problem: "the safety layer cannot be switched off with a real controller"
-                        .into(),
+                    problem: format!(
+                        "= false is refused with a real controller ({melfa}): the safety \
+                         layer cannot be switched off there"
+                    ),
                 });
             }
         }
         for (key, hz) in [
-            ("publish.feedback_hz", raw.publish.feedback_hz),
-            ("publish.status_hz", raw.publish.status_hz),
-            ("lease.clock_sync_hz", raw.lease.clock_sync_hz),
+            ("publish.feedback_hz", self.publish.feedback_hz),
+            ("publish.status_hz", self.publish.status_hz),
+            ("lease.clock_sync_hz", self.lease.clock_sync_hz),
         ] {
             if !(hz.is_finite() && (0.5..=1000.0).contains(&hz)) {
                 return Err(ConfigError::Invalid {
@@ -325,34 +463,26 @@ impl SiteConfig {
                 });
             }
         }
-        if raw.publish.status_hz < 5.0 {
+        if self.publish.status_hz < 5.0 {
             return Err(ConfigError::Invalid {
                 key: "publish.status_hz",
                 problem: "must be at least 5 Hz (DESIGN §4)".into(),
             });
         }
-        if raw.lease.clock_sync_hz < 2.0 {
+        if self.lease.clock_sync_hz < 2.0 {
             return Err(ConfigError::Invalid {
                 key: "lease.clock_sync_hz",
                 problem: "must be at least 2 Hz".into(),
             });
         }
-        if !(100..=60_000).contains(&raw.lease.ttl_ms) {
+        if !(100..=60_000).contains(&self.lease.ttl_ms) {
             return Err(ConfigError::Invalid {
                 key: "lease.ttl_ms",
-                problem: format!("{} is outside [100, 60000] ms", raw.lease.ttl_ms),
+                problem: format!("{} is outside [100, 60000] ms", self.lease.ttl_ms),
             });
         }
-        pipeline.validate()?;
-        Ok(Self {
-            cell,
-            zenoh: raw.zenoh,
-            controller: raw.controller,
-            pipeline,
-            publish: raw.publish,
-            lease: raw.lease,
-            record: raw.record,
-        })
+        self.pipeline.validate()?;
+        Ok(())
     }
 
     /// Control cycle.

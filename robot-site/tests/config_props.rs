@@ -5,7 +5,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
 use proptest::prelude::*;
-use teleop_robot_site::config::{RawSiteConfig, SiteConfig};
+use teleop_protocol::messages::FilterKind;
+use teleop_robot_site::config::{ControllerChoice, Overrides, RawSiteConfig, SiteConfig};
 
 /// The example files, plus one that opens every table the loader knows.
 const EXAMPLES: [&str; 3] = [
@@ -215,4 +216,141 @@ fn unknown_key_in_the_workspace_box_is_named() {
     let text = EXAMPLES[2].replace("max_m = [", "x_colour = 1\nmax_m = [");
     let msg = SiteConfig::parse(&text, "t.toml").unwrap_err().to_string();
     assert!(msg.contains("x_colour"), "{msg}");
+}
+
+/// A real controller the tests never reach (the address is only parsed here).
+const ROBOT: &str = "192.0.2.20:10000";
+
+fn robot_flag() -> Overrides {
+    Overrides {
+        robot: Some(ROBOT.parse().unwrap()),
+        ..Overrides::default()
+    }
+}
+
+/// Site files that a simulator may run but a real controller must never (issue 12 item 3).
+const UNSAFE_FOR_A_ROBOT: [(&str, &str); 3] = [
+    ("[pipeline]\nfilter = \"none\"\n", "pipeline.filter"),
+    (
+        "[pipeline.safety]\nenabled = false\n",
+        "pipeline.safety.enabled",
+    ),
+    (
+        "[pipeline]\nfilter = \"none\"\n[pipeline.safety]\nenabled = false\n",
+        "pipeline.filter",
+    ),
+];
+
+#[test]
+fn robot_flag_over_an_unsafe_file_is_refused_naming_the_key() {
+    for (text, key) in UNSAFE_FOR_A_ROBOT {
+        let raw = RawSiteConfig::parse(text, "unsafe.toml").unwrap();
+        // The file alone runs the simulator.
+        SiteConfig::from_raw(raw.clone()).unwrap_or_else(|e| panic!("{text}: {e}"));
+        let e = SiteConfig::from_raw_with(raw.clone(), &robot_flag())
+            .expect_err(text)
+            .to_string();
+        assert!(e.contains(key), "{text}: {e} should name {key}");
+        assert!(e.contains("controller.kind = \"melfa\""), "{e}");
+        assert!(e.contains("--robot"), "{e} should say the flag made it melfa");
+        // `--sim` over a file that says melfa takes the simulator, which may run it.
+        let mut melfa = raw;
+        melfa.controller.kind = ControllerChoice::Melfa;
+        melfa.controller.robot = Some(ROBOT.parse().unwrap());
+        let e = SiteConfig::from_raw(melfa.clone()).expect_err(text).to_string();
+        assert!(e.contains(key), "{e}");
+        let sim = Overrides {
+            sim: true,
+            ..Overrides::default()
+        };
+        SiteConfig::from_raw_with(melfa, &sim).unwrap_or_else(|e| panic!("{text}: {e}"));
+    }
+}
+
+#[test]
+fn filter_flag_none_with_a_robot_is_refused_whichever_side_says_robot() {
+    let none = Overrides {
+        filter: Some(FilterKind::None),
+        ..robot_flag()
+    };
+    let e = SiteConfig::from_raw_with(RawSiteConfig::default(), &none)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("pipeline.filter") && e.contains("--filter"), "{e}");
+    let file = format!("[controller]\nkind = \"melfa\"\nrobot = \"{ROBOT}\"\n");
+    let filter_only = Overrides {
+        filter: Some(FilterKind::None),
+        ..Overrides::default()
+    };
+    let raw = RawSiteConfig::parse(&file, "cell.toml").unwrap();
+    let e = SiteConfig::from_raw_with(raw.clone(), &filter_only)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("pipeline.filter"), "{e}");
+    // And a safe filter over that file is fine.
+    let paper = Overrides {
+        filter: Some(FilterKind::Paper),
+        ..Overrides::default()
+    };
+    let ok = SiteConfig::from_raw_with(raw, &paper).unwrap();
+    assert_eq!(ok.pipeline.filter, FilterKind::Paper);
+}
+
+#[test]
+fn robot_and_sim_flags_exclude_each_other() {
+    let both = Overrides {
+        sim: true,
+        ..robot_flag()
+    };
+    let e = SiteConfig::from_raw_with(RawSiteConfig::default(), &both).unwrap_err();
+    assert!(e.to_string().contains("--sim"), "{e}");
+}
+
+#[test]
+fn effective_reads_the_file_then_the_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("unsafe.toml");
+    std::fs::write(&path, "[pipeline.safety]\nenabled = false\n").unwrap();
+    assert!(SiteConfig::effective(Some(&path), &Overrides::default()).is_ok());
+    let e = SiteConfig::effective(Some(&path), &robot_flag())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("pipeline.safety.enabled"), "{e}");
+    // Without a file: the defaults, then the flags.
+    let cfg = SiteConfig::effective(None, &robot_flag()).unwrap();
+    assert_eq!(cfg.controller.kind, ControllerChoice::Melfa);
+    assert_eq!(cfg.controller.robot, Some(ROBOT.parse().unwrap()));
+    assert!(cfg.validate().is_ok());
+    // A loaded configuration edited afterwards is checked again by `validate`.
+    let mut edited = cfg;
+    edited.pipeline.safety.enabled = false;
+    assert!(edited.validate().is_err());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(128))]
+
+    /// A flag is the same as writing its value in the file: `--robot` over any valid file
+    /// gets the verdict (and the configuration) of that file with `kind = "melfa"` written in.
+    #[test]
+    fn robot_flag_equals_melfa_in_the_file(text in valid_file()) {
+        let by_flag = SiteConfig::from_raw_with(
+            RawSiteConfig::parse(&text, "t.toml").unwrap(),
+            &robot_flag(),
+        );
+        let written = text.replace(
+            "kind = \"sim\"",
+            &format!("kind = \"melfa\"\nrobot = \"{ROBOT}\""),
+        );
+        let in_file = SiteConfig::parse(&written, "t.toml");
+        match (&by_flag, &in_file) {
+            (Ok(a), Ok(b)) => prop_assert_eq!(a.to_json(), b.to_json()),
+            (Err(a), Err(b)) => {
+                let (a, b) = (a.to_string(), b.to_string());
+                prop_assert!(a.contains("pipeline.filter") == b.contains("pipeline.filter"), "{} / {}", a, b);
+            }
+            _ => prop_assert!(false, "flag {:?} / file {:?}\n{}", by_flag.err(), in_file.err(), written),
+        }
+        prop_assert_eq!(by_flag.is_ok(), !text.contains("filter = \"none\""));
+    }
 }

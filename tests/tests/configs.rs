@@ -1,10 +1,17 @@
-//! Every example configuration in configs/ loads and validates; unknown keys are named.
+//! Every example configuration in configs/ loads and validates; unknown keys are named; and
+//! the `teleop-robot-site` binary, given `--robot` over a file a real controller must never run
+//! (no filter, no safety layer), refuses on every entry path naming the key and sends the
+//! controller nothing (issue 12 item 3).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
+use std::net::UdpSocket;
 use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use teleop_robot_site::config::SiteConfig;
+use teleop_tests::{ChildGuard, free_port, workspace_binary};
 
 fn configs_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
@@ -55,4 +62,150 @@ fn unknown_keys_fail_naming_the_key() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("scael"), "{e}");
+}
+
+/// Site files that the simulator may run and a real controller must not, with the key a
+/// refusal must name.
+const UNSAFE_FOR_A_ROBOT: [(&str, &str, &str); 3] = [
+    ("no-filter.toml", "[pipeline]\nfilter = \"none\"\n", "pipeline.filter"),
+    (
+        "no-safety.toml",
+        "[pipeline.safety]\nenabled = false\n",
+        "pipeline.safety.enabled",
+    ),
+    (
+        "no-safety-melfa-file.toml",
+        "[controller]\nkind = \"melfa\"\nrobot = \"127.0.0.1:9\"\n[pipeline.safety]\nenabled = false\n",
+        "pipeline.safety.enabled",
+    ),
+];
+
+/// A UDP socket standing in for the controller: it records whatever reaches it.
+struct FakeRobot(UdpSocket);
+
+impl FakeRobot {
+    fn bind() -> Self {
+        let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+        s.set_nonblocking(true).unwrap();
+        Self(s)
+    }
+    fn addr(&self) -> String {
+        self.0.local_addr().unwrap().to_string()
+    }
+    /// Datagrams received so far.
+    fn drain(&self) -> usize {
+        let mut buf = [0u8; 2048];
+        let mut n = 0;
+        while self.0.recv(&mut buf).is_ok() {
+            n += 1;
+        }
+        n
+    }
+}
+
+/// Runs the site binary with `args` until it exits (at most 20 s, then it is killed and the
+/// test fails); returns (exit success, stdout + stderr).
+fn run_site(args: &[&str]) -> (bool, String) {
+    let bin = workspace_binary("teleop-robot-site").unwrap();
+    let mut child = ChildGuard(
+        Command::new(bin)
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(st) = child.0.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "teleop-robot-site {args:?} is still running after 20 s: it did not refuse"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    use std::io::Read;
+    if let Some(mut o) = child.0.stdout.take() {
+        o.read_to_string(&mut out).unwrap();
+    }
+    if let Some(mut e) = child.0.stderr.take() {
+        e.read_to_string(&mut out).unwrap();
+    }
+    (status.success(), out)
+}
+
+#[test]
+fn robot_flag_over_an_unsafe_file_is_refused_and_nothing_reaches_the_controller() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, text, key) in UNSAFE_FOR_A_ROBOT {
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        let file = path.to_str().unwrap();
+        let robot = FakeRobot::bind();
+        let listen = format!("tcp/127.0.0.1:{}", free_port());
+        for cmd in ["run", "check", "print-config"] {
+            let (ok, out) = run_site(&[
+                cmd,
+                "--config",
+                file,
+                "--robot",
+                &robot.addr(),
+                "--listen",
+                &listen,
+            ]);
+            assert!(!ok, "{cmd} --robot with {name} exited 0:\n{out}");
+            assert!(out.contains(key), "{cmd} with {name}: {out} should name {key}");
+            assert!(
+                out.contains("controller.kind = \"melfa\""),
+                "{cmd} with {name}: {out}"
+            );
+            // Some time for a straggling datagram to land: not one reached the controller.
+            std::thread::sleep(Duration::from_millis(100));
+            assert_eq!(
+                robot.drain(),
+                0,
+                "{cmd} with {name}: the site sent the controller datagrams"
+            );
+        }
+        // `--sim` over the same file runs the simulator instead: accepted.
+        let (ok, out) = run_site(&["print-config", "--config", file, "--sim"]);
+        assert!(ok, "{name} with --sim: {out}");
+    }
+}
+
+/// The control for the test above: the same fake controller, a safe file, `run --robot`: the
+/// site does go on to the handshake, and the fake controller sees its datagrams. So a zero
+/// count above means nothing was sent, not that nothing could be seen.
+#[test]
+fn robot_flag_over_a_safe_file_goes_on_to_the_handshake() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("safe.toml");
+    std::fs::write(&path, "[pipeline]\nfilter = \"smooth\"\n").unwrap();
+    let robot = FakeRobot::bind();
+    let bin = workspace_binary("teleop-robot-site").unwrap();
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let _site = ChildGuard(
+        Command::new(bin)
+            .args(["run", "--config", path.to_str().unwrap()])
+            .args(["--robot", &robot.addr(), "--listen", &listen])
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = Instant::now();
+    while robot.drain() == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "no handshake datagram in 20 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }

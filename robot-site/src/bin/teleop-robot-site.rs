@@ -5,11 +5,10 @@ use std::io::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Parser, Subcommand};
 use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::cli;
-use teleop_robot_site::config::{ControllerChoice, SiteConfig, ZenohMode};
+use teleop_robot_site::config::{Overrides, SiteConfig, ZenohMode};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -33,7 +32,7 @@ struct RunArgs {
     #[arg(long, global = true)]
     cell: Option<String>,
     /// Real MELFA controller address (Mxt UDP), e.g. 192.168.0.20:10000.
-    #[arg(long, global = true)]
+    #[arg(long, global = true, conflicts_with = "sim")]
     robot: Option<std::net::SocketAddr>,
     /// Use the embedded controller simulator (the default without --robot).
     #[arg(long, global = true)]
@@ -124,45 +123,20 @@ enum Cmd {
     Check,
 }
 
+/// The effective configuration: the file (or the defaults) with every flag applied, validated
+/// once after the flags (`SiteConfig::effective`), for every entry path.
 fn load(args: &RunArgs) -> anyhow::Result<SiteConfig> {
-    let mut cfg = match &args.config {
-        Some(p) => SiteConfig::load(p)?,
-        None => SiteConfig::defaults()?,
+    let overrides = Overrides {
+        cell: args.cell.clone(),
+        robot: args.robot,
+        sim: args.sim,
+        filter: args.filter,
+        record: args.record.clone(),
+        listen: args.listen.clone(),
+        connect: args.connect.clone(),
+        mode: args.mode,
     };
-    if let Some(c) = &args.cell {
-        cfg.cell = c.parse().with_context(|| format!("--cell {c:?}"))?;
-    }
-    if args.robot.is_some() && args.sim {
-        anyhow::bail!("--robot and --sim exclude each other");
-    }
-    if let Some(r) = args.robot {
-        cfg.controller.kind = ControllerChoice::Melfa;
-        cfg.controller.robot = Some(r);
-    }
-    if args.sim {
-        cfg.controller.kind = ControllerChoice::Sim;
-    }
-    if let Some(f) = args.filter {
-        if f == FilterKind::None && cfg.controller.kind == ControllerChoice::Melfa {
-            anyhow::bail!(
-                "--filter none is for evaluation only and refused with a real controller"
-            );
-        }
-        cfg.pipeline.filter = f;
-    }
-    if let Some(r) = &args.record {
-        cfg.record = Some(r.clone());
-    }
-    if !args.listen.is_empty() {
-        cfg.zenoh.listen = args.listen.clone();
-    }
-    if !args.connect.is_empty() {
-        cfg.zenoh.connect = args.connect.clone();
-    }
-    if let Some(m) = args.mode {
-        cfg.zenoh.mode = m;
-    }
-    Ok(cfg)
+    Ok(SiteConfig::effective(args.config.as_deref(), &overrides)?)
 }
 
 fn main() -> ExitCode {
