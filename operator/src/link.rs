@@ -14,6 +14,11 @@
 //!   Zenoh callbacks never wait on a client.
 //! - Link state (`no_site`, `no_lease`, `held_by_other`, `ready`, `engaged`) is published with
 //!   the site status on the Unity status topic whenever it changes and at least once a second.
+//!   While the clutch is held out by something other than the hand (the lease was lost, or the
+//!   site ended the epoch), that status also carries `clutch_out: {code, message}`.
+//! - Site events: a `SiteEvent` naming this operator whose code ends its epoch
+//!   ([`EPOCH_ENDING_CODES`], e.g. `epoch_not_at_origin`, DESIGN §6.1) is counted in
+//!   [`Link::epoch_refusals`]; the main loop clutches out on a change, as for a lost lease.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,7 +28,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use teleop_protocol::keys::{LeaseAction, LeaseForm};
 use teleop_protocol::messages::{
-    ClockReply, DeltaCommand, EStop, EePose, JointState, LeaseReply, SiteStatus, Wrench,
+    ClockReply, DeltaCommand, EStop, EePose, JointState, LeaseReply, SiteEvent, SiteStatus, Wrench,
 };
 use teleop_protocol::time::unix_now_ns;
 use teleop_protocol::{CellId, Keys, OperatorId, decode_valid, encode};
@@ -209,6 +214,26 @@ impl Default for LinkSettings {
     }
 }
 
+/// Codes of the site events that end the named operator's clutch epoch (DESIGN §6.1).
+pub const EPOCH_ENDING_CODES: [&str; 1] = ["epoch_not_at_origin"];
+
+/// Why the clutch is held out although the hand may still hold it; shown to the VR client as
+/// `clutch_out` in `/teleop/status` until the operator engages again.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClutchOut {
+    /// Machine-readable: `lease_lost`, or the site event's code (`epoch_not_at_origin`).
+    pub code: String,
+    /// Human-readable, with what to do.
+    pub message: String,
+}
+
+/// The last epoch-ending site event for this operator, and how many there were.
+#[derive(Debug, Default)]
+struct Refusals {
+    count: u64,
+    last: Option<ClutchOut>,
+}
+
 #[derive(Debug, Default)]
 struct LeaseView {
     held: bool,
@@ -223,6 +248,8 @@ struct Shared {
     site_alive: AtomicBool,
     engaged: AtomicBool,
     lease: Mutex<LeaseView>,
+    refusals: Mutex<Refusals>,
+    clutch_out: Mutex<Option<ClutchOut>>,
     last_status: Mutex<Option<Value>>,
     status_gate: Mutex<(Option<Instant>, Option<String>, Option<LinkState>)>,
     bridge: Option<Bridge>,
@@ -235,6 +262,25 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl Shared {
+    /// A site event: counts those that end this operator's epoch.
+    fn on_event(&self, ev: &SiteEvent) {
+        if ev.op.as_deref() != Some(self.op.as_str())
+            || !EPOCH_ENDING_CODES.contains(&ev.code.as_str())
+        {
+            return;
+        }
+        tracing::warn!(code = %ev.code, message = %ev.message, "the site ended this operator's epoch");
+        let mut r = lock(&self.refusals);
+        r.count += 1;
+        r.last = Some(ClutchOut {
+            code: ev.code.clone(),
+            message: format!(
+                "{}; release the clutch and engage again to start a new epoch",
+                ev.message
+            ),
+        });
+    }
+
     fn state(&self) -> LinkState {
         if !self.site_alive.load(Ordering::Relaxed) {
             return LinkState::NoSite;
@@ -288,6 +334,12 @@ impl Shared {
         };
         obj.insert("link".into(), state.as_str().into());
         obj.insert("operator".into(), self.op.as_str().into());
+        if let Some(c) = lock(&self.clutch_out).as_ref() {
+            obj.insert(
+                "clutch_out".into(),
+                serde_json::json!({"code": c.code, "message": c.message}),
+            );
+        }
         let text = Value::Object(obj).to_string();
         bridge.publish(topic, msgs::string_msg(&text));
     }
@@ -377,6 +429,8 @@ impl Link {
             site_alive: AtomicBool::new(false),
             engaged: AtomicBool::new(false),
             lease: Mutex::new(LeaseView::default()),
+            refusals: Mutex::new(Refusals::default()),
+            clutch_out: Mutex::new(None),
             last_status: Mutex::new(None),
             status_gate: Mutex::new((None, None, None)),
             bridge: bridge.clone(),
@@ -415,6 +469,15 @@ impl Link {
                 })
                 .await
                 .map_err(zerr("subscribing to the site's liveliness"))?,
+        );
+        let sh = shared.clone();
+        subs.push(
+            subscribe(&session, keys.events(), "events", move |bytes| {
+                let ev = decode_valid::<SiteEvent>(bytes)?.into_inner();
+                sh.on_event(&ev);
+                Ok(())
+            })
+            .await?,
         );
         if let Some(b) = &bridge {
             subs.extend(forwarders(&session, &keys, settings, b, &shared).await?);
@@ -482,6 +545,37 @@ impl Link {
     /// the clutch epoch: the caller must clutch out ([`crate::input::InputMapper::interrupt`]).
     pub fn lease_losses(&self) -> u64 {
         lock(&self.shared.lease).losses
+    }
+
+    /// How many site events so far ended this operator's epoch ([`EPOCH_ENDING_CODES`]). A
+    /// change means the site refused the epoch: the caller must clutch out
+    /// ([`crate::input::InputMapper::interrupt`]); [`Link::last_refusal`] says why.
+    pub fn epoch_refusals(&self) -> u64 {
+        lock(&self.shared.refusals).count
+    }
+
+    /// The last epoch-ending site event for this operator, as a [`ClutchOut`].
+    pub fn last_refusal(&self) -> Option<ClutchOut> {
+        lock(&self.shared.refusals).last.clone()
+    }
+
+    /// Sets (or clears) why the clutch is held out; shown as `clutch_out` in the status topic,
+    /// published at once on a change.
+    pub fn set_clutch_out(&self, why: Option<ClutchOut>) {
+        let changed = {
+            let mut c = lock(&self.shared.clutch_out);
+            let changed = *c != why;
+            *c = why;
+            changed
+        };
+        if changed {
+            self.shared.publish_status(true);
+        }
+    }
+
+    /// Why the clutch is held out, if it is (what the status topic shows).
+    pub fn clutch_out(&self) -> Option<ClutchOut> {
+        lock(&self.shared.clutch_out).clone()
     }
 
     /// Tells the link whether the clutch is in (shown as `engaged` / `ready`).

@@ -7,6 +7,13 @@
 //! command, which is published. A client that disconnects while holding the clutch clutches
 //! out; `/teleop/estop` publishes an e-stop and clutches out. On shutdown the clutch is
 //! released (a few `engaged=false` commands), the lease released and the token withdrawn.
+//!
+//! When the site ends the epoch from its side — the lease was lost, or a `SiteEvent` naming
+//! this operator refused the epoch (`epoch_not_at_origin`, DESIGN §6.1) — the mapper clutches
+//! out and stays out while the clutch is held ([`InputMapper::interrupt`]); the status topic
+//! says why (`clutch_out`) until the operator engages again. A synthetic source cannot let go
+//! by itself, so after a refused epoch it re-clutches ([`Reclutch`]): released for
+//! [`RECLUTCH_S`], then a new epoch.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -20,9 +27,13 @@ use zenoh::Session;
 
 use crate::config::Config;
 use crate::input::{InputMapper, InputMode, InputSettings, Now};
-use crate::link::{self, Link, LinkError, LinkState};
+use crate::link::{self, ClutchOut, Link, LinkError, LinkState};
 use crate::rosbridge::{BridgeError, BridgeServer, ClientEvent, ClientEventKind, Inbound};
+use crate::tasks::Reclutch;
 pub use crate::tasks::{VrSample, VrSource};
+
+/// How long a synthetic source lets go of the clutch after the site refused its epoch, s.
+pub const RECLUTCH_S: f64 = 0.2;
 
 /// Why the operator stopped or could not start.
 #[derive(Debug, thiserror::Error)]
@@ -196,6 +207,9 @@ async fn main_loop(
     let mut publish_errors = 0u64;
     let mut source_done = false;
     let mut lease_losses = link.lease_losses();
+    let mut epoch_refusals = link.epoch_refusals();
+    let reclutch_ticks = (RECLUTCH_S / period.as_secs_f64().max(1e-3)).ceil() as u32;
+    let mut reclutch = Reclutch::new(reclutch_ticks);
     loop {
         tokio::select! {
             _ = stop.changed() => break,
@@ -234,7 +248,7 @@ async fn main_loop(
                     } else {
                         let s = src.sample(t_s);
                         mapper.set_pose(s.pose, mono());
-                        mapper.set_clutch(s.engaged);
+                        mapper.set_clutch(reclutch.clutch(s.engaged));
                         mapper.set_gripper(s.gripper);
                     }
                 }
@@ -244,6 +258,21 @@ async fn main_loop(
                     if mapper.clutch_requested() {
                         tracing::warn!("lease lost: clutch out until the clutch is released and engaged again");
                         mapper.interrupt();
+                        link.set_clutch_out(Some(ClutchOut {
+                            code: "lease_lost".into(),
+                            message: "the lease was lost; release the clutch and engage again".into(),
+                        }));
+                    }
+                }
+                let refusals = link.epoch_refusals();
+                if refusals != epoch_refusals {
+                    epoch_refusals = refusals;
+                    // Whatever the clutch does now: the site has ended this epoch.
+                    tracing::warn!("the site refused this epoch: clutch out until the clutch is released and engaged again");
+                    mapper.interrupt();
+                    link.set_clutch_out(link.last_refusal());
+                    if source.is_some() {
+                        reclutch.start();
                     }
                 }
                 mapper.set_lease_held(link.lease_held());
@@ -263,6 +292,9 @@ async fn main_loop(
                     break;
                 }
                 link.set_engaged(mapper.engaged());
+                if mapper.engaged() {
+                    link.set_clutch_out(None);
+                }
             }
         }
     }

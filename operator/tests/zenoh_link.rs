@@ -395,3 +395,258 @@ async fn a_lost_lease_clutches_out_until_the_clutch_is_released() {
     op_session.close().await.unwrap();
     site.close().await.unwrap();
 }
+
+/// A fake site that grants every lease request, with its liveliness token; the returned
+/// values must be kept alive.
+async fn granting_site(
+    site: &Session,
+    keys: &Keys,
+) -> (
+    zenoh::liveliness::LivelinessToken,
+    zenoh::query::Queryable<()>,
+) {
+    let alive = site
+        .liveliness()
+        .declare_token(keys.alive_site())
+        .await
+        .unwrap();
+    let lease = site
+        .declare_queryable(keys.lease())
+        .callback(|q| {
+            use zenoh::Wait;
+            let granted = !q.parameters().as_str().contains("action=release");
+            let reply = LeaseReply {
+                granted,
+                holder: granted.then(|| "alice".to_owned()),
+                expires_ns: Some(unix_now_ns() + 1_000_000_000),
+                reason: None,
+            };
+            let _ = q
+                .reply(q.key_expr().clone(), encode(&reply).unwrap())
+                .wait();
+        })
+        .await
+        .unwrap();
+    (alive, lease)
+}
+
+/// The site's `SiteEvent` refusing `op`'s epoch (DESIGN §6.1), or another `code`.
+async fn site_event(site: &Session, keys: &Keys, code: &str, op: Option<&str>) {
+    let ev = teleop_protocol::messages::SiteEvent {
+        t_ns: unix_now_ns(),
+        kind: teleop_protocol::messages::EventKind::Watchdog,
+        code: code.into(),
+        message: "first command of epoch 1 is 0.200 m from the origin (limit 0.020 m)".into(),
+        state: teleop_protocol::messages::SiteState::Idle,
+        op: op.map(str::to_owned),
+    };
+    site.put(keys.events(), encode(&ev).unwrap()).await.unwrap();
+}
+
+/// Commands received on `cmds` for `window`.
+async fn commands_for(
+    cmds: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    window: Duration,
+) -> Vec<DeltaCommand> {
+    let until = tokio::time::Instant::now() + window;
+    let mut out = Vec::new();
+    while let Ok(Ok(s)) = tokio::time::timeout_at(until, cmds.recv_async()).await {
+        out.push(
+            decode_valid::<DeltaCommand>(&s.payload().to_bytes())
+                .unwrap()
+                .into_inner(),
+        );
+    }
+    out
+}
+
+/// Waits for a command matching `f`, returning it.
+async fn command_where(
+    cmds: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    what: &str,
+    mut f: impl FnMut(&DeltaCommand) -> bool,
+) -> DeltaCommand {
+    within(what, async {
+        loop {
+            let s = cmds.recv_async().await.unwrap();
+            let c = decode_valid::<DeltaCommand>(&s.payload().to_bytes())
+                .unwrap()
+                .into_inner();
+            if f(&c) {
+                return c;
+            }
+        }
+    })
+    .await
+}
+
+/// A person's hand on the VR client (rosbridge): the site refuses alice's epoch
+/// (`epoch_not_at_origin`). The agent clutches out at once, stays out while the clutch is
+/// held, says why in `/teleop/status`, and engages a new epoch only after a release; an event
+/// naming another operator, or another code, changes nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_refused_epoch_clutches_out_until_the_clutch_is_released() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let site = session(Some(&ep), None).await;
+    let op_session = session(None, Some(&ep)).await;
+    let keys = Keys::new(&CellId::default());
+    let _site = granting_site(&site, &keys).await;
+    let cmds = site.declare_subscriber(keys.cmd_all()).await.unwrap();
+
+    let mut raw = RawConfig::default();
+    raw.operator.id = "alice".into();
+    raw.rosbridge.bind = "127.0.0.1:0".into();
+    let config = Config::from_raw(raw).unwrap();
+    let handle = run::start(op_session.clone(), &config, None).await.unwrap();
+    let (ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{}", handle.rosbridge_addr().unwrap()))
+            .await
+            .unwrap();
+    let (mut tx, mut rx) = ws.split();
+    tx.send(Message::text(
+        json!({"op":"subscribe","topic":"/teleop/status"}).to_string(),
+    ))
+    .await
+    .unwrap();
+    // The status messages the VR client sees (the inner JSON).
+    let statuses: Arc<Mutex<Vec<Value>>> = Arc::default();
+    let st = statuses.clone();
+    let reader = tokio::spawn(async move {
+        while let Some(Ok(m)) = rx.next().await {
+            let Message::Text(t) = m else { continue };
+            let v: Value = serde_json::from_str(t.as_str()).unwrap();
+            if v["topic"] == "/teleop/status" {
+                let inner = serde_json::from_str(v["msg"]["data"].as_str().unwrap()).unwrap();
+                st.lock().unwrap().push(inner);
+            }
+        }
+    });
+    // The hand: a pose every 20 ms, sliding 1 mm/s in x, and the clutch as `clutch` says.
+    let clutch = Arc::new(AtomicBool::new(true));
+    let c = clutch.clone();
+    let hand = tokio::spawn(async move {
+        let t0 = tokio::time::Instant::now();
+        loop {
+            let x = 0.5 + 0.001 * t0.elapsed().as_secs_f64();
+            let pose = json!({"op":"publish","topic":"/teleop/target_pose","msg":{
+                "pose":{"position":{"x":x,"y":0.0,"z":0.4},"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}}});
+            let engage = json!({"op":"publish","topic":"/teleop/engage","msg":{"data":c.load(Ordering::Relaxed)}});
+            if tx.send(Message::text(pose.to_string())).await.is_err()
+                || tx.send(Message::text(engage.to_string())).await.is_err()
+            {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+
+    let first = command_where(&cmds, "an engaged command", |c| c.engaged).await;
+    assert_eq!(first.epoch, 1, "{first:?}");
+
+    // Another operator's refusal, and another code for alice: ignored.
+    site_event(&site, &keys, "epoch_not_at_origin", Some("bob")).await;
+    site_event(&site, &keys, "epoch_not_at_origin", None).await;
+    site_event(&site, &keys, "command_timeout", Some("alice")).await;
+    let after = commands_for(&cmds, Duration::from_millis(600)).await;
+    assert!(after.len() > 5, "{after:?}");
+    assert!(
+        after.iter().all(|c| c.engaged && c.epoch == 1),
+        "an event not refusing alice's epoch clutched out: {:?}",
+        after.iter().find(|c| !c.engaged || c.epoch != 1)
+    );
+
+    // Alice's refusal: clutch out at once, the hand still holding the clutch.
+    site_event(&site, &keys, "epoch_not_at_origin", Some("alice")).await;
+    let out = command_where(&cmds, "a clutch-out", |c| !c.engaged).await;
+    assert_eq!(out.epoch, 1);
+    let held = commands_for(&cmds, Duration::from_millis(1000)).await;
+    assert!(
+        held.iter().all(|c| !c.engaged),
+        "engaged again while the clutch was never released: {:?}",
+        held.iter().find(|c| c.engaged)
+    );
+    within("clutch_out in /teleop/status", async {
+        loop {
+            let found = statuses.lock().unwrap().iter().any(|s| {
+                s["clutch_out"]["code"] == "epoch_not_at_origin"
+                    && s["clutch_out"]["message"]
+                        .as_str()
+                        .is_some_and(|m| m.contains("0.200 m") && m.contains("release"))
+                    && s["link"] == "ready"
+            });
+            if found {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+
+    // Release, then engage again: a new epoch, from the pose of that moment.
+    clutch.store(false, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let n_status = statuses.lock().unwrap().len();
+    clutch.store(true, Ordering::Relaxed);
+    let again = command_where(&cmds, "a new engaged epoch", |c| c.engaged).await;
+    assert_eq!(again.epoch, 2, "{again:?}");
+    assert!(
+        again.delta.p.iter().all(|v| v.abs() < 1e-3),
+        "a new epoch starts at its origin: {again:?}"
+    );
+    within("clutch_out cleared in /teleop/status", async {
+        loop {
+            let cleared = statuses.lock().unwrap()[n_status..]
+                .iter()
+                .any(|s| s["link"] == "engaged" && s.get("clutch_out").is_none());
+            if cleared {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert_eq!(
+        handle.link_state(),
+        teleop_operator::link::LinkState::Engaged
+    );
+
+    hand.abort();
+    reader.abort();
+    handle.shutdown().await.unwrap();
+    op_session.close().await.unwrap();
+    site.close().await.unwrap();
+}
+
+/// The synthetic operator (a source that never lets go of the clutch by itself) re-clutches
+/// after a refused epoch: a few released commands, then a new epoch, so a demo goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_synthetic_operator_reclutches_after_a_refused_epoch() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let site = session(Some(&ep), None).await;
+    let op_session = session(None, Some(&ep)).await;
+    let keys = Keys::new(&CellId::default());
+    let _site = granting_site(&site, &keys).await;
+    let cmds = site.declare_subscriber(keys.cmd_all()).await.unwrap();
+    let handle = start_alice(&op_session).await;
+    let first = command_where(&cmds, "an engaged command", |c| c.engaged).await;
+    assert_eq!(first.epoch, 1);
+    site_event(&site, &keys, "epoch_not_at_origin", Some("alice")).await;
+    let out = command_where(&cmds, "a clutch-out", |c| !c.engaged).await;
+    assert_eq!(out.epoch, 1);
+    let again = command_where(&cmds, "the re-clutch", |c| c.engaged).await;
+    assert_eq!(again.epoch, 2, "{again:?}");
+    assert!(
+        again.delta.p.iter().all(|v| v.abs() < 1e-3),
+        "the new epoch starts at its origin: {again:?}"
+    );
+    // And it goes on: engaged commands keep flowing in the new epoch.
+    let more = commands_for(&cmds, Duration::from_millis(300)).await;
+    assert!(
+        more.iter().filter(|c| c.engaged && c.epoch == 2).count() > 5,
+        "{more:?}"
+    );
+    handle.shutdown().await.unwrap();
+    op_session.close().await.unwrap();
+    site.close().await.unwrap();
+}

@@ -426,9 +426,7 @@ impl SiteConfig {
             if c.robot.is_none() {
                 return Err(ConfigError::Invalid {
                     key: "controller.robot",
-                    problem: format!(
-                        "is required with {melfa} (e.g. \"192.168.0.20:10000\")"
-                    ),
+                    problem: format!("is required with {melfa} (e.g. \"192.168.0.20:10000\")"),
                 });
             }
             if self.pipeline.filter == FilterKind::None {
@@ -437,7 +435,9 @@ impl SiteConfig {
                     problem: format!(
                         "= \"none\"{} is for evaluation only and refused with a real \
                          controller ({melfa})",
-                        from.filter.map(|f| format!(" (from {f})")).unwrap_or_default()
+                        from.filter
+                            .map(|f| format!(" (from {f})"))
+                            .unwrap_or_default()
                     ),
                 });
             }

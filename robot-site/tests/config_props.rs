@@ -252,12 +252,17 @@ fn robot_flag_over_an_unsafe_file_is_refused_naming_the_key() {
             .to_string();
         assert!(e.contains(key), "{text}: {e} should name {key}");
         assert!(e.contains("controller.kind = \"melfa\""), "{e}");
-        assert!(e.contains("--robot"), "{e} should say the flag made it melfa");
+        assert!(
+            e.contains("--robot"),
+            "{e} should say the flag made it melfa"
+        );
         // `--sim` over a file that says melfa takes the simulator, which may run it.
         let mut melfa = raw;
         melfa.controller.kind = ControllerChoice::Melfa;
         melfa.controller.robot = Some(ROBOT.parse().unwrap());
-        let e = SiteConfig::from_raw(melfa.clone()).expect_err(text).to_string();
+        let e = SiteConfig::from_raw(melfa.clone())
+            .expect_err(text)
+            .to_string();
         assert!(e.contains(key), "{e}");
         let sim = Overrides {
             sim: true,
@@ -276,7 +281,10 @@ fn filter_flag_none_with_a_robot_is_refused_whichever_side_says_robot() {
     let e = SiteConfig::from_raw_with(RawSiteConfig::default(), &none)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("pipeline.filter") && e.contains("--filter"), "{e}");
+    assert!(
+        e.contains("pipeline.filter") && e.contains("--filter"),
+        "{e}"
+    );
     let file = format!("[controller]\nkind = \"melfa\"\nrobot = \"{ROBOT}\"\n");
     let filter_only = Overrides {
         filter: Some(FilterKind::None),

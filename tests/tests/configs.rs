@@ -67,7 +67,11 @@ fn unknown_keys_fail_naming_the_key() {
 /// Site files that the simulator may run and a real controller must not, with the key a
 /// refusal must name.
 const UNSAFE_FOR_A_ROBOT: [(&str, &str, &str); 3] = [
-    ("no-filter.toml", "[pipeline]\nfilter = \"none\"\n", "pipeline.filter"),
+    (
+        "no-filter.toml",
+        "[pipeline]\nfilter = \"none\"\n",
+        "pipeline.filter",
+    ),
     (
         "no-safety.toml",
         "[pipeline.safety]\nenabled = false\n",
@@ -159,7 +163,10 @@ fn robot_flag_over_an_unsafe_file_is_refused_and_nothing_reaches_the_controller(
                 &listen,
             ]);
             assert!(!ok, "{cmd} --robot with {name} exited 0:\n{out}");
-            assert!(out.contains(key), "{cmd} with {name}: {out} should name {key}");
+            assert!(
+                out.contains(key),
+                "{cmd} with {name}: {out} should name {key}"
+            );
             assert!(
                 out.contains("controller.kind = \"melfa\""),
                 "{cmd} with {name}: {out}"

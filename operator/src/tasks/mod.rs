@@ -22,6 +22,9 @@
 //!   step between the frozen pose and the first re-engaged sample never reaches the arm.
 //!   Before the first clutch-in the copy sits exactly at `start`.
 //! - **Human/tracker imperfections**: see [`human`].
+//! - **Re-clutch** ([`Reclutch`]): when the site ends an epoch the hand did not end (the agent
+//!   is told by an `epoch_not_at_origin` event), the synthetic hand lets go and grabs again, as
+//!   a person would, so the task goes on in a new epoch.
 //!
 //! ```
 //! use teleop_operator::tasks::{Task, TaskName, VrSource, layout};
@@ -375,6 +378,47 @@ impl VrSource for Task {
     }
 }
 
+/// The synthetic hand's answer to an epoch the site ended (DESIGN §6.1, e.g.
+/// `epoch_not_at_origin`): a human would let go of the clutch and grab it again, so the source's
+/// clutch is overridden to released for a few ticks after [`Reclutch::start`], then follows the
+/// source again. The next clutch-in is a new epoch from the pose of that moment (its first
+/// delta is zero), so a demo continues. Pure: counts ticks, no clock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reclutch {
+    release_ticks: u32,
+    left: u32,
+}
+
+impl Reclutch {
+    /// Lets go for `release_ticks` ticks (at least 1) after each [`Reclutch::start`].
+    pub fn new(release_ticks: u32) -> Self {
+        Self {
+            release_ticks: release_ticks.max(1),
+            left: 0,
+        }
+    }
+
+    /// The epoch was ended from outside: let go now.
+    pub fn start(&mut self) {
+        self.left = self.release_ticks;
+    }
+
+    /// Whether a re-clutch is under way (the clutch is being held released).
+    pub fn releasing(&self) -> bool {
+        self.left > 0
+    }
+
+    /// One tick: the clutch to apply, given the one the source wants.
+    pub fn clutch(&mut self, wanted: bool) -> bool {
+        if self.left > 0 {
+            self.left -= 1;
+            false
+        } else {
+            wanted
+        }
+    }
+}
+
 /// Places 1 glitch per ~18 s (at least 2) inside engaged stretches, ≥ 0.3 s away from clutch
 /// changes and from each other, each 1–3 frames at [`GLITCH_RATE_HZ`].
 fn place_glitches(segs: &[Segment], duration_s: f64, rng: &mut ChaCha8Rng) -> Vec<Glitch> {
@@ -448,6 +492,21 @@ mod tests {
         assert_eq!(a.pose, b.pose);
         let before = task.sample(t0 - 1e-3);
         assert!((before.pose.translation.vector - a.pose.translation.vector).norm() < 2e-3);
+    }
+
+    #[test]
+    fn reclutch_lets_go_for_its_ticks_then_follows_the_source() {
+        let mut r = Reclutch::new(3);
+        assert!(r.clutch(true), "follows the source until started");
+        r.start();
+        assert!(r.releasing());
+        let ticks: Vec<bool> = (0..5).map(|_| r.clutch(true)).collect();
+        assert_eq!(ticks, [false, false, false, true, true]);
+        assert!(!r.releasing());
+        // A source that lets go by itself meanwhile stays released.
+        r.start();
+        assert!(!r.clutch(false));
+        assert_eq!(Reclutch::new(0).release_ticks, 1);
     }
 
     #[test]
