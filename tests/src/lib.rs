@@ -340,3 +340,56 @@ pub async fn wait_state(
     }
     anyhow::bail!("never reached {want:?}; last status {last:?}")
 }
+
+/// Starts `bin run --sim --listen <free port> <extra…>` as a child process (stderr to `log`);
+/// returns it with its endpoint once the endpoint accepts connections. A site that exits before
+/// listening (its free port was taken meanwhile) is started again on another port, twice at
+/// most.
+pub fn spawn_site_process(
+    bin: &std::path::Path,
+    extra: &[&std::ffi::OsStr],
+    log: &std::path::Path,
+) -> anyhow::Result<(ChildGuard, String)> {
+    for _attempt in 0..3 {
+        let port = free_port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut site = ChildGuard(
+            std::process::Command::new(bin)
+                .args(["run", "--sim", "--listen", &endpoint])
+                .args(extra)
+                .env("RUST_LOG", "info,zenoh=warn")
+                .stdin(std::process::Stdio::null())
+                .stdout(std::process::Stdio::null())
+                .stderr(std::fs::File::create(log)?)
+                .spawn()?,
+        );
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+                return Ok((site, endpoint));
+            }
+            if site.0.try_wait()?.is_some() {
+                break;
+            }
+            anyhow::ensure!(
+                std::time::Instant::now() < deadline,
+                "site did not listen within 30 s:\n{}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    anyhow::bail!(
+        "the site did not start in three attempts:\n{}",
+        std::fs::read_to_string(log).unwrap_or_default()
+    )
+}
+
+/// Resident set size of process `pid`, KiB (`VmRSS` in /proc/PID/status; Linux).
+pub fn vm_rss_kib(pid: u32) -> anyhow::Result<u64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .ok_or_else(|| anyhow::anyhow!("no VmRSS for pid {pid}"))
+}
