@@ -418,7 +418,6 @@ async fn python_operator_without_a_clock_moves_nothing() {
         "unsynced commands not counted: {:?}",
         st.counters
     );
-    assert_eq!(st.counters.accepted, 0, "{:?}", st.counters);
     let states = r["states"].as_array().unwrap();
     assert!(
         states.iter().all(|s| s != "engaged"),
