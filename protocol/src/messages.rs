@@ -276,8 +276,8 @@ pub struct SiteStatus {
     #[serde(default)]
     pub force_monitoring: bool,
     /// Why the arm is being slowed or stopped at the edge of what it can do, if it is
-    /// (extension): `singularity`, `reach`, `joint_limit`, `workspace`, `branch`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// (extension): `singularity`, `reach`, `joint_limit`, `workspace`, `branch`; `null` when not.
+    #[serde(default)]
     pub limit: Option<String>,
 }
 
@@ -337,8 +337,8 @@ pub struct SiteEvent {
     /// State after the event.
     pub state: SiteState,
     /// The operator the event concerns, if one (extension; e.g. whose epoch was refused with
-    /// `epoch_not_at_origin`, so its agent can clutch out).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// `epoch_not_at_origin`, so its agent can clutch out); `null` when none.
+    #[serde(default)]
     pub op: Option<String>,
 }
 

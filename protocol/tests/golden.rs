@@ -88,12 +88,25 @@ fn site_status() {
             "latency_ms":{"last":1.0,"p50":0.8,"p99":2.5},"speed_scale":1.0,
             "controller":{"kind":"sim","cycle_ms":3.5,"connected":true},
             "counters":{"accepted":1,"stale":2,"invalid":3,"unauthorized":4,"duplicate":5,
-                        "watchdog_holds":6,"missed_replies":7,"faults":8},
-            "clock_synced":true}"#,
+                        "watchdog_holds":6,"missed_replies":7,"faults":8,
+                        "unsynced":9,"epoch_not_at_origin":10,"recorder_dropped":11},
+            "clock_synced":true,"force_monitoring":true,"limit":"reach"}"#,
     );
     assert_eq!(s.state, SiteState::Holding);
     assert_eq!(s.filter, FilterKind::Smooth);
     assert_eq!(s.counters.faults, 8);
+    assert_eq!(s.counters.unsynced, 9);
+    assert_eq!(s.limit.as_deref(), Some("reach"));
+    // A status from an older site (no extension fields) still decodes, extensions defaulted.
+    let old: SiteStatus = decode(
+        br#"{"t_ns":1,"state":"idle","filter":"smooth","lease":null,"fault":null,
+            "latency_ms":null,"speed_scale":1.0,
+            "controller":{"kind":"sim","cycle_ms":3.5,"connected":true},
+            "counters":{"accepted":0,"stale":0,"invalid":0,"unauthorized":0,"duplicate":0,
+                        "watchdog_holds":0,"missed_replies":0,"faults":0}}"#,
+    )
+    .unwrap();
+    assert!(!old.clock_synced && !old.force_monitoring && old.limit.is_none());
     let v: serde_json::Value = serde_json::from_slice(&encode(&s).unwrap()).unwrap();
     assert_eq!(
         keys_of(&v["counters"]),
@@ -105,7 +118,10 @@ fn site_status() {
             "duplicate",
             "watchdog_holds",
             "missed_replies",
-            "faults"
+            "faults",
+            "unsynced",
+            "epoch_not_at_origin",
+            "recorder_dropped"
         ])
     );
     for st in ["idle", "engaged", "holding", "stopped", "fault", "estop"] {
@@ -130,9 +146,13 @@ fn estop_and_lease_reply() {
 #[test]
 fn site_event_and_clock() {
     let e: SiteEvent = round_trip(
-        r#"{"t_ns":1,"kind":"watchdog","code":"command_timeout","message":"no command for 100 ms","state":"holding"}"#,
+        r#"{"t_ns":1,"kind":"watchdog","code":"command_timeout","message":"no command for 100 ms","state":"holding","op":null}"#,
     );
     assert_eq!(e.kind, EventKind::Watchdog);
+    let e: SiteEvent = round_trip(
+        r#"{"t_ns":2,"kind":"watchdog","code":"epoch_not_at_origin","message":"…","state":"idle","op":"alice"}"#,
+    );
+    assert_eq!(e.op.as_deref(), Some("alice"));
     let c: ClockReply = round_trip(r#"{"t_ns":123}"#);
     assert_eq!(c.t_ns, 123);
 }
