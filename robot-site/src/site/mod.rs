@@ -82,6 +82,11 @@ pub async fn start(
     cfg: &SiteConfig,
     mut metadata: BTreeMap<String, String>,
 ) -> Result<RunningSite, SiteError> {
+    // Callers that build or edit a `SiteConfig` in code (demo, tests, embedders) get the same
+    // effective-config check as the CLI (`SiteConfig::effective`): never a real controller with
+    // the filter or the safety layer off.
+    cfg.validate()
+        .map_err(|e| SiteError::Config(e.to_string()))?;
     let chain = Chain::rv5as()?;
     let (robot, sim, kind): (SocketAddr, Option<SimHandle>, ControllerKind) =
         match cfg.controller.kind {

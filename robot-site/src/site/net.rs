@@ -369,6 +369,13 @@ impl std::fmt::Debug for Net {
     }
 }
 
+/// The largest message the site's Zenoh session reassembles, bytes (Zenoh's own default is
+/// 1 GiB). Nothing the site receives is legitimately larger than a command (64 KiB, DESIGN §5);
+/// without this a peer could make Zenoh buffer a huge fragmented message before our size check
+/// sees it (issue 12 item 7). Larger messages are dropped by Zenoh. A site in router mode drops
+/// them for everyone it routes; a `config_file` sets its own value.
+pub const ZENOH_MAX_MESSAGE_BYTES: usize = 1 << 20;
+
 /// Builds a Zenoh configuration from our `[zenoh]` section.
 pub fn zenoh_config(z: &crate::config::ZenohConfig) -> Result<zenoh::Config, NetError> {
     let mut c = match &z.config_file {
@@ -391,6 +398,13 @@ pub fn zenoh_config(z: &crate::config::ZenohConfig) -> Result<zenoh::Config, Net
         "scouting/multicast/enabled",
         serde_json::json!(z.multicast),
     )?;
+    if z.config_file.is_none() {
+        set(
+            &mut c,
+            "transport/link/rx/max_message_size",
+            serde_json::json!(ZENOH_MAX_MESSAGE_BYTES),
+        )?;
+    }
     Ok(c)
 }
 
@@ -637,4 +651,18 @@ async fn serve_lease(i: Arc<Inner>, q_lease: Queryable, form: LeaseForm) {
 /// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to DESIGN §4).
 pub fn reset_key(k: &Keys) -> String {
     format!("{}/reset", k.site_all().trim_end_matches("/*"))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn the_session_reassembles_nothing_larger_than_a_mebibyte() {
+        let z = crate::config::SiteConfig::defaults().unwrap().zenoh;
+        let c = zenoh_config(&z).unwrap();
+        let v = c.get_json("transport/link/rx/max_message_size").unwrap();
+        assert_eq!(v, ZENOH_MAX_MESSAGE_BYTES.to_string());
+    }
 }
