@@ -9,6 +9,8 @@
 //!   tool point ([`Chain::jacobian`], [`Chain::fk_and_jacobian`]), conditioning measures
 //!   ([`manipulability`], [`condition_number`]), the damped-least-squares differential IK step
 //!   ([`Chain::dls_step`]) and the iterative position IK ([`Chain::ik`]).
+//! - The IK branch of a configuration ([`Chain::branch`]: shoulder front/back, elbow up/down,
+//!   wrist flip, as signed distances to the three singularities of a spherical-wrist arm).
 //!
 //! # What it must never do
 //! - No I/O of any kind: it parses only the text it is given (the embedded asset is compiled in).
@@ -170,6 +172,53 @@ pub(crate) struct SphericalWrist {
     pub d4_m: f64,
     /// Wrist centre → flange length (m).
     pub d6_m: f64,
+}
+
+/// Where a configuration sits relative to the three singularities of an in-line spherical-wrist
+/// arm (the RV-5AS): each field is a signed indicator whose sign is the IK branch and whose
+/// magnitude falls to zero at that singularity. Crossing zero = changing branch.
+///
+/// - `shoulder_m`: signed horizontal distance of the wrist centre from the J1 axis, in the arm
+///   plane (`x·cos q1 + y·sin q1`): front (+) or over the back (−); 0 = shoulder singularity.
+/// - `elbow`: `sin q3`: elbow up / down; 0 = arm stretched (the edge of the reach).
+/// - `wrist`: `sin q5`: wrist flip; 0 = J4 and J6 aligned (wrist singularity).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Branch {
+    /// Wrist centre in front of (+) or behind (−) the J1 axis, m.
+    pub shoulder_m: f64,
+    /// `sin q3`.
+    pub elbow: f64,
+    /// `sin q5`.
+    pub wrist: f64,
+}
+
+impl Branch {
+    /// True if some indicator changes sign (or leaves zero the other way) between `self` and
+    /// `next`: the two configurations lie on different IK branches.
+    pub fn differs(&self, next: &Branch) -> bool {
+        let flip = |a: f64, b: f64| (a > 0.0 && b < 0.0) || (a < 0.0 && b > 0.0);
+        flip(self.shoulder_m, next.shoulder_m)
+            || flip(self.elbow, next.elbow)
+            || flip(self.wrist, next.wrist)
+    }
+
+    /// The nearest singularity, normalised: `(shoulder_m / (a2 + d4), elbow, wrist)` in
+    /// magnitude; returns which one is nearest (0 shoulder, 1 elbow, 2 wrist) and its value.
+    pub fn nearest(&self, arm_length_m: f64) -> (usize, f64) {
+        let s = if arm_length_m > 0.0 {
+            (self.shoulder_m / arm_length_m).abs()
+        } else {
+            self.shoulder_m.abs()
+        };
+        let v = [s, self.elbow.abs(), self.wrist.abs()];
+        let mut k = 0;
+        for (i, &x) in v.iter().enumerate().skip(1) {
+            if x < v[k] {
+                k = i;
+            }
+        }
+        (k, v[k])
+    }
 }
 
 /// Upper bound on reach: every tool position lies within `reach_m` of `shoulder_m`.
@@ -515,6 +564,27 @@ impl Chain {
         self.tool = t;
         self.reach = self.compute_reach();
         Ok(())
+    }
+
+    /// The IK branch of `q` (see [`Branch`]); `None` unless the chain has the in-line
+    /// spherical-wrist geometry. Allocation-free.
+    pub fn branch(&self, q: &Joints) -> Option<Branch> {
+        self.wrist?;
+        let f = self.frames(q);
+        // The wrist centre is the J5 frame origin (J4, J5, J6 axes meet there).
+        let wc = f.points_w[4];
+        let (s1, c1) = q[0].sin_cos();
+        Some(Branch {
+            shoulder_m: wc.x * c1 + wc.y * s1,
+            elbow: q[2].sin(),
+            wrist: q[4].sin(),
+        })
+    }
+
+    /// Upper arm plus forearm length `a2 + d4` (m) for a spherical-wrist chain, else the reach.
+    pub fn arm_length_m(&self) -> f64 {
+        self.wrist
+            .map_or(self.reach.reach_m, |w| w.a2_m + w.d4_m)
     }
 
     /// Upper bound on the distance from the shoulder point to the tool point (m).

@@ -15,10 +15,13 @@
 //! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
 //!    desired tool pose → box → IK: `q_raw = q_sent + J⁺_λ·(x_des ⊖ FK(q_sent))` (damped least
 //!    squares, λ growing as `|det J|` falls; one step for `paper`/`smooth`, whose per-cycle moves
-//!    are sub-millimetre, up to four for `none`). Holding / e-stop / after a hold: the
-//!    jerk-limited joint [`Brake`], then rest.
-//! 5. Safety layer (joint clamps) relative to `q_sent`; if it changed anything the filter is
-//!    re-synced to what was really sent.
+//!    are sub-millimetre, up to four for `none`). With the safety layer on, the edge guard
+//!    ([`super::edge`]) then scales that step toward zero where it would leave the commanded
+//!    direction, approach a singularity, a joint limit or change IK branch, and says why
+//!    (`StepOutput::limit`). Holding / e-stop / after a hold: the jerk-limited joint [`Brake`],
+//!    then rest.
+//! 5. Safety layer (joint clamps) relative to `q_sent`; if it or the edge guard changed anything
+//!    the filter is re-synced to what was really sent.
 
 use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
 use teleop_protocol::Valid;
@@ -26,6 +29,7 @@ use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::pose::apply_delta;
 
 use super::config::{ConfigError, PipelineConfig};
+use super::edge;
 use super::filter::{FilterCtx, MotionFilter, NoneFilter, twist_between};
 use super::intake::{Intake, OpKey, Reject, s_to_ns};
 use super::latency::MIN_SCALE;
@@ -527,6 +531,7 @@ impl Pipeline {
         // 4. Desired joints.
         let mut clamps = Clamps::default();
         let mut saturated = false;
+        let mut limit = None;
         let q_raw = match self.state {
             SiteState::Engaged => {
                 let ctx = FilterCtx {
@@ -554,7 +559,31 @@ impl Pipeline {
                         clamps.workspace = true;
                     }
                 }
-                self.ik(&x_des, &fk_cmd, &jac, lambda)
+                let q_ik = self.ik(&x_des, &fk_cmd, &jac, lambda);
+                if self.cfg.safety.enabled {
+                    // The edge guard (part of the safety layer: off with it, as in `eval`'s
+                    // `none` / `paper` rows): slow and stop at the edge, never wander.
+                    let v = edge::guard(&edge::EdgeStep {
+                        chain: &self.chain,
+                        cfg: &self.cfg.safety,
+                        dt_s: dt,
+                        q_sent: &self.q_sent,
+                        d_prev: &self.d_prev,
+                        fk_sent: &fk_cmd,
+                        manipulability: w,
+                        x_des: &x_des,
+                        target: self.target.as_ref(),
+                        q_raw: &q_ik,
+                    });
+                    let at_box = clamps.workspace
+                        || self.cfg.safety.workspace.as_ref().zip(self.target.as_ref()).is_some_and(
+                            |(b, t)| edge::held_at_box(b, &fk_cmd.translation.vector, t),
+                        );
+                    limit = v.limit.or(at_box.then_some(EdgeLimit::Workspace));
+                    v.q
+                } else {
+                    q_ik
+                }
             }
             SiteState::Fault => self.q_sent,
             _ => {
@@ -586,9 +615,15 @@ impl Pipeline {
         };
         let commanded = self.chain.fk_tool(&q_cmd);
         let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
-        if self.state == SiteState::Engaged && (clamps.any() || q_cmd != q_raw) {
+        if self.state == SiteState::Engaged && (clamps.any() || q_cmd != q_raw || limit.is_some())
+        {
+            // Also after the edge guard scaled the step: the filter continues from what was
+            // really sent, so it cannot wind up against the edge and jump on the way back.
             let twist = jac * Vector6::from(d) / dt;
             self.filter.get().resync(&commanded, &twist);
+        }
+        if limit.is_some() {
+            self.counters.edge_limited += 1;
         }
         self.count(&clamps, saturated);
         self.d_prev2 = self.d_prev;
@@ -608,7 +643,7 @@ impl Pipeline {
             clamps,
             filter_saturated: saturated,
             manipulability: w,
-            limit: None,
+            limit,
         }
     }
 

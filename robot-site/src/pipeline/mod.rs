@@ -15,6 +15,8 @@
 //! - [`filter`], [`paper`], [`smooth`]: the [`MotionFilter`] trait and its three filters.
 //! - [`safety`]: joint speed / acceleration caps relative to the last command sent, joint-limit
 //!   margins, the workspace box and the singularity damping law.
+//! - [`edge`]: the edge guard after the IK (slow and stop at the edge of the workspace, never
+//!   wander or reverse; the reason in `StepOutput::limit`).
 //! - [`config`]: [`PipelineConfig`] and its validation.
 //! - `core`: [`Pipeline`], which ties them together.
 //!
@@ -27,6 +29,7 @@
 
 pub mod config;
 pub mod core;
+pub mod edge;
 pub mod filter;
 pub mod intake;
 pub mod latency;

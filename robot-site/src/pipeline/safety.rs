@@ -1,5 +1,7 @@
 //! Safety layer after any filter: workspace box, joint-limit margins with braking distance,
-//! per-cycle joint speed and acceleration caps, and the singularity damping law.
+//! per-cycle joint speed and acceleration caps, and the singularity damping law. The edge guard
+//! ([`super::edge`]) runs just before [`clamp_joints`] and brakes before the same margins with
+//! the same braking-room rule, for the whole step at once.
 //!
 //! Owns: the clamp arithmetic and its [`Clamps`] flags. Everything is relative to the **last
 //! command sent** and the **nominal cycle** `T`: a stalled or late cycle never becomes a bigger
@@ -43,20 +45,34 @@ impl Clamps {
     }
 }
 
-/// Clamps `p` into `b`, widened per axis to include `p_last` (a command that starts outside the
-/// box may move back in but never further out). Returns true if `p` changed.
+/// Pulls `p` back into `b`, widened per axis to include `p_last` (a command that starts outside
+/// the box may move back in but never further out), **along the line from `p_last` to `p`**:
+/// `p ← p_last + k·(p − p_last)` with the largest `k ∈ [0, 1]` that stays inside. So a motion
+/// into a face stops at the face instead of sliding along it (sliding would leave the
+/// commanded line: the edge rule of issue 12 item 9). Returns true if `p` changed.
 pub fn clamp_workspace(p: &mut Vector3<f64>, p_last: &Vector3<f64>, b: &WorkspaceBox) -> bool {
-    let mut changed = false;
+    let mut k: f64 = 1.0;
     for i in 0..3 {
         let lo = b.min_m[i].min(p_last[i]);
         let hi = b.max_m[i].max(p_last[i]);
-        let c = p[i].clamp(lo, hi);
-        if c != p[i] {
-            p[i] = c;
-            changed = true;
+        let d = p[i] - p_last[i];
+        if p[i] > hi && d > 0.0 {
+            k = k.min((hi - p_last[i]) / d);
+        } else if p[i] < lo && d < 0.0 {
+            k = k.min((lo - p_last[i]) / d);
         }
     }
-    changed
+    if k >= 1.0 || !k.is_finite() {
+        return false;
+    }
+    let k = k.max(0.0);
+    let mut q = p_last + (*p - p_last) * k;
+    // Rounding must not leave the (widened) box.
+    for i in 0..3 {
+        q[i] = q[i].clamp(b.min_m[i].min(p_last[i]), b.max_m[i].max(p_last[i]));
+    }
+    *p = q;
+    true
 }
 
 /// The damping law of the IK step: λ grows as `|det J|` falls below the threshold.
@@ -138,7 +154,7 @@ pub fn clamp_joints(
 /// (rad per cycle²) in whole cycles: braking from `v` covers `v + (v − A) + … ≈ v²/(2A) + v/2`,
 /// so `v ≤ −A/2 + √(A²/4 + 2·A·room)`, and never more than `room`; `0` at or past the limit.
 #[inline]
-fn brake_room(room: f64, a_cap: f64) -> f64 {
+pub(crate) fn brake_room(room: f64, a_cap: f64) -> f64 {
     if room <= 0.0 {
         0.0
     } else {
@@ -210,6 +226,24 @@ mod tests {
             );
         }
         assert!((q[4] - (l.upper_rad[4] - cfg.joint_margin_rad)).abs() < 1e-3);
+    }
+
+    #[test]
+    fn workspace_box_stops_on_the_line_instead_of_sliding() {
+        let b = WorkspaceBox {
+            min_m: [-1.0, -1.0, 0.0],
+            max_m: [1.0, 1.0, 1.0],
+        };
+        // Diagonally down into the floor from 0.1 m above it: stop where the line meets it.
+        let last = Vector3::new(0.5, 0.0, 0.1);
+        let mut p = Vector3::new(0.7, 0.0, -0.1);
+        assert!(clamp_workspace(&mut p, &last, &b));
+        assert!((p - Vector3::new(0.6, 0.0, 0.0)).norm() < 1e-12, "{p}");
+        // At the floor, pushing down and sideways: no motion at all.
+        let last = Vector3::new(0.5, 0.0, 0.0);
+        let mut p = Vector3::new(0.6, 0.1, -0.1);
+        assert!(clamp_workspace(&mut p, &last, &b));
+        assert!((p - last).norm() < 1e-12, "{p}");
     }
 
     #[test]

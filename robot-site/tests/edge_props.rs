@@ -1,0 +1,424 @@
+//! The workspace edge (issue 12 item 9): slow ramps toward targets the arm cannot reach, on the
+//! pure pipeline and the simulator core in lockstep on one injected clock (as `eval` drives
+//! them: 90 Hz commands judged 5 ms old, one real Mxt MOVE datagram per 3.5 ms cycle, the reply's
+//! FB_JOINT as the next feedback). Everything is measured on the **joint commands** through FK:
+//! travel along the commanded line, distance off it, motion back against it, translation during
+//! a pure rotation, branch changes, faults.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
+use nalgebra::Vector3;
+use proptest::prelude::*;
+use teleop_protocol::Validate;
+use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
+use teleop_robot_site::eval::{RunSpec, Variant, run_one};
+use teleop_robot_site::kinematics::{Chain, Joints, manipulability};
+use teleop_robot_site::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
+use teleop_robot_site::melfa::sim::{SimConfig, SimCore};
+use teleop_robot_site::pipeline::edge::W_SLOW;
+use teleop_robot_site::pipeline::supervisor::EdgeLimit;
+use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
+
+const HOME: Joints = [0.0, 0.0, 1.571, 0.0, 1.571, 0.0];
+/// One-way delay (and judged age) of every command, as in `eval`.
+const LATENCY_NS: u64 = 5_000_000;
+const VR_PERIOD_NS: u64 = 11_111_111;
+
+/// What one ramp did, measured on the joint commands.
+#[derive(Debug, Clone, Default)]
+struct Ramp {
+    /// Furthest travel along the commanded direction, m.
+    along_m: f64,
+    /// Largest distance of the tool point from the commanded line, m.
+    off_m: f64,
+    /// Largest motion back against the command (from the furthest point reached), m.
+    back_m: f64,
+    /// Largest translation from the start (reported for rotation-only commands), m.
+    translation_m: f64,
+    /// Largest rotation progress about the commanded axis, rad.
+    rot_along_rad: f64,
+    /// Simulator alarms plus pipeline faults.
+    faults: u64,
+    /// The IK branch changed (shoulder, elbow or wrist indicator changed sign).
+    branch_changed: bool,
+    /// Tool speed over the last 0.2 s of the run, m/s.
+    end_speed_m_s: f64,
+    /// `StepOutput::limit` at the end.
+    end_limit: Option<EdgeLimit>,
+    /// State at the end.
+    end_state: Option<SiteState>,
+    /// `edge_limited` counter at the end.
+    edge_limited: u64,
+}
+
+fn move_packet(q: &Joints, tx: &mut [u8; PACKET_LEN]) {
+    let j = [
+        q[0] as f32,
+        q[1] as f32,
+        q[2] as f32,
+        q[3] as f32,
+        q[4] as f32,
+        q[5] as f32,
+        0.0,
+        0.0,
+    ];
+    let p = Packet {
+        command: Command::Move,
+        send_type: DataType::Joint,
+        dat: Payload::from_joint(&j),
+        recv_type: DataType::FbJoint,
+        ..Packet::null()
+    };
+    packet::encode(&p, tx);
+}
+
+fn cmd(seq: u64, t_ns: u64, p: [f64; 3], r: [f64; 3]) -> teleop_protocol::Valid<DeltaCommand> {
+    DeltaCommand {
+        op: "edge".into(),
+        seq,
+        t_ns,
+        epoch: 1,
+        engaged: true,
+        delta: Delta { p, r },
+        gripper: None,
+    }
+    .validate()
+    .unwrap()
+}
+
+/// From `start`, ramps the delta linearly from zero to `(dp, dr)` over `ramp_s`, then holds it
+/// for `hold_s`. Safety on, `smooth` filter, default configuration.
+fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) -> Ramp {
+    let chain = Chain::rv5as().unwrap();
+    let sim_cfg = SimConfig {
+        initial_q_rad: *start,
+        ..SimConfig::default()
+    };
+    let cycle_ns = sim_cfg.cycle.as_nanos() as u64;
+    let mut sim = SimCore::new(sim_cfg).unwrap();
+    let cfg = PipelineConfig {
+        filter: FilterKind::Smooth,
+        cycle_s: cycle_ns as f64 * 1e-9,
+        ..PipelineConfig::default()
+    };
+    let mut pl = Pipeline::new(cfg, chain.clone()).unwrap();
+    let t0: u64 = 1_000_000_000;
+    sim.tick(t0);
+    let mut q_meas = sim.joints();
+    pl.seed(&q_meas);
+
+    let p0 = chain.fk_tool(&q_meas);
+    let dpv = Vector3::from(dp);
+    let u = if dpv.norm() > 1e-9 {
+        dpv / dpv.norm()
+    } else {
+        Vector3::zeros()
+    };
+    let drv = Vector3::from(dr);
+    let ur = if drv.norm() > 1e-9 {
+        drv / drv.norm()
+    } else {
+        Vector3::zeros()
+    };
+    let b0 = chain.branch(start).unwrap();
+
+    let mut m = Ramp::default();
+    let mut wrench = [0.0; 6];
+    let mut tx = [0u8; PACKET_LEN];
+    let mut seq = 0u64;
+    let mut next_vr = t0;
+    let mut in_flight: std::collections::VecDeque<(u64, _)> = Default::default();
+    let total_ns = ((ramp_s + hold_s) * 1e9) as u64;
+    let n = total_ns / cycle_ns;
+    let tail = (0.2e9 as u64 / cycle_ns).max(1);
+    let mut p_tail_start = p0.translation.vector;
+    let mut max_along = 0.0f64;
+    for k in 0..n {
+        let now = t0 + k * cycle_ns;
+        while next_vr <= now {
+            let s = (((next_vr - t0) as f64 * 1e-9) / ramp_s).clamp(0.0, 1.0);
+            seq += 1;
+            let c = cmd(
+                seq,
+                next_vr,
+                (dpv * s).into(),
+                (drv * s).into(),
+            );
+            in_flight.push_back((next_vr + LATENCY_NS, c));
+            next_vr += VR_PERIOD_NS;
+        }
+        while in_flight.front().is_some_and(|(due, _)| *due <= now) {
+            let (_, c) = in_flight.pop_front().unwrap();
+            let _ = pl.offer(&c, LATENCY_NS as i64, now);
+        }
+        let out = pl.step(now, &q_meas, &wrench, 1.0);
+        move_packet(&out.q_cmd, &mut tx);
+        match sim.handle(&tx, now).and_then(|r| packet::decode(&r).ok()) {
+            Some(reply) => {
+                if let Some(fb) = reply.monitor(DataType::FbJoint) {
+                    q_meas = fb.joint6_rad();
+                }
+                wrench = sim.wrench_tool();
+            }
+            None => {
+                m.faults += 1;
+                break;
+            }
+        }
+        let x = chain.fk_tool(&out.q_cmd);
+        let rel = x.translation.vector - p0.translation.vector;
+        m.translation_m = m.translation_m.max(rel.norm());
+        if dpv.norm() > 1e-9 {
+            let along = rel.dot(&u);
+            max_along = max_along.max(along);
+            m.along_m = max_along;
+            m.off_m = m.off_m.max((rel - u * along).norm());
+            m.back_m = m.back_m.max(max_along - along);
+        }
+        if drv.norm() > 1e-9 {
+            let rv = (x.rotation * p0.rotation.inverse()).scaled_axis();
+            m.rot_along_rad = m.rot_along_rad.max(rv.dot(&ur));
+        }
+        if let Some(b) = chain.branch(&out.q_cmd) {
+            m.branch_changed |= b0.differs(&b);
+            if std::env::var_os("EDGE_DEBUG").is_some() && (k % 25 == 0 || b0.differs(&b)) {
+                let rel = x.translation.vector - p0.translation.vector;
+                eprintln!(
+                    "k {k} q {:?} w {:.4} lim {:?} rel {:.1?} br {:.3?}",
+                    out.q_cmd.map(|v| (v * 1000.0).round() / 1000.0),
+                    out.manipulability,
+                    out.limit,
+                    (rel * 1e3).as_slice(),
+                    [b.shoulder_m, b.elbow, b.wrist]
+                );
+            }
+        }
+        if k + tail == n {
+            p_tail_start = x.translation.vector;
+        }
+        if k + 1 == n {
+            m.end_speed_m_s =
+                (x.translation.vector - p_tail_start).norm() / (tail as f64 * cycle_ns as f64 * 1e-9);
+            m.end_limit = out.limit;
+            m.end_state = Some(out.state);
+        }
+    }
+    m.faults += pl.counters().faults + sim.stats().alarms;
+    m.edge_limited = pl.counters().edge_limited;
+    m
+}
+
+fn home_z() -> f64 {
+    Chain::rv5as().unwrap().fk_tool(&HOME).translation.z
+}
+
+/// The deterministic edge ramps of issue 12 item 9. Returns `(name, result, commanded_m)`.
+fn edge_ramps() -> Vec<(&'static str, Ramp, f64)> {
+    let floor_m = PipelineConfig::default()
+        .safety
+        .workspace
+        .map(|b| b.min_m[2])
+        .unwrap();
+    let down = home_z() - floor_m + 0.2;
+    vec![
+        ("up +z 0.9 m", ramp(&HOME, [0.0, 0.0, 0.9], [0.0; 3], 6.0, 1.5), 0.9),
+        ("sideways +y 0.9 m", ramp(&HOME, [0.0, 0.9, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
+        ("back -x 0.9 m", ramp(&HOME, [-0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
+        ("forward +x 0.9 m", ramp(&HOME, [0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
+        ("down to the floor", ramp(&HOME, [0.0, 0.0, -down], [0.0; 3], 6.0, 1.5), down),
+        ("pitch +1.5 rad", ramp(&HOME, [0.0; 3], [0.0, 1.5, 0.0], 6.0, 1.5), 0.0),
+        ("pitch -1.5 rad", ramp(&HOME, [0.0; 3], [0.0, -1.5, 0.0], 6.0, 1.5), 0.0),
+    ]
+}
+
+#[test]
+fn pushing_past_the_edge_slows_and_stops_on_the_line() {
+    let mut failures = Vec::new();
+    for (name, r, commanded_m) in edge_ramps() {
+        println!(
+            "{name:<20} along {:>6.1} mm  off {:>5.2} mm  back {:>5.2} mm  translation {:>6.1} mm  \
+             rot {:>5.3} rad  faults {}  branch {}  end {:.4} m/s {:?} {:?}  edge_limited {}",
+            r.along_m * 1e3,
+            r.off_m * 1e3,
+            r.back_m * 1e3,
+            r.translation_m * 1e3,
+            r.rot_along_rad,
+            r.faults,
+            r.branch_changed,
+            r.end_speed_m_s,
+            r.end_limit,
+            r.end_state,
+            r.edge_limited,
+        );
+        let mut fail = |what: String| failures.push(format!("{name}: {what}"));
+        if r.faults != 0 {
+            fail(format!("{} faults", r.faults));
+        }
+        if r.branch_changed {
+            fail("IK branch changed".into());
+        }
+        if r.end_state != Some(SiteState::Engaged) {
+            fail(format!("ended {:?}", r.end_state));
+        }
+        if commanded_m > 0.0 {
+            if r.off_m > 0.010 {
+                fail(format!("{:.1} mm off the commanded line", r.off_m * 1e3));
+            }
+            if r.back_m > 0.005 {
+                fail(format!("{:.1} mm back against the command", r.back_m * 1e3));
+            }
+            // It went somewhere along the command, and stopped short of the unreachable target.
+            if r.along_m < 0.02 || r.along_m > commanded_m - 0.01 {
+                fail(format!("{:.1} mm along", r.along_m * 1e3));
+            }
+        } else {
+            if r.translation_m > 0.010 {
+                fail(format!(
+                    "a pure rotation translated the tool {:.1} mm",
+                    r.translation_m * 1e3
+                ));
+            }
+            if r.rot_along_rad < 0.05 || r.rot_along_rad > 1.45 {
+                fail(format!("{:.3} rad of rotation", r.rot_along_rad));
+            }
+        }
+        // Stopped at the edge, and says why.
+        if r.end_speed_m_s > 0.002 {
+            fail(format!("still moving at {:.4} m/s", r.end_speed_m_s));
+        }
+        if r.end_limit.is_none() || r.edge_limited == 0 {
+            fail("no edge limit reported".into());
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+#[test]
+fn the_floor_is_the_workspace_limit() {
+    let (_, r, _) = edge_ramps()
+        .into_iter()
+        .find(|(n, _, _)| *n == "down to the floor")
+        .unwrap();
+    let floor_m = PipelineConfig::default()
+        .safety
+        .workspace
+        .map(|b| b.min_m[2])
+        .unwrap();
+    // Along the command = down: the arm reached the floor (within the braking distance), no
+    // further, unless a joint limit came first.
+    let reached = home_z() - r.along_m;
+    assert!(reached >= floor_m - 0.002, "went {reached:.4} m below");
+    if r.end_limit == Some(EdgeLimit::Workspace) {
+        assert!(reached <= floor_m + 0.005, "stopped at {reached:.4} m");
+    }
+}
+
+// ---------------------------------------------------------------- property: random ramps
+
+/// Well-conditioned, reachable start configurations.
+fn start_pose() -> impl Strategy<Value = Joints> {
+    (
+        -1.5f64..1.5,
+        -0.6f64..0.9,
+        0.5f64..2.0,
+        -1.5f64..1.5,
+        0.5f64..1.8,
+        -1.5f64..1.5,
+    )
+        .prop_map(|(a, b, c, d, e, f)| [a, b, c, d, e, f])
+        .prop_filter("well conditioned", |q| {
+            let ch = Chain::rv5as().unwrap();
+            let w = manipulability(&ch.jacobian(q));
+            let z = ch.fk_tool(q).translation.z;
+            w > 1.5 * W_SLOW && z > 0.05
+        })
+}
+
+fn unit_vector() -> impl Strategy<Value = Vector3<f64>> {
+    (-1.0f64..1.0, -1.0f64..1.0, -1.0f64..1.0)
+        .prop_map(|(x, y, z)| Vector3::new(x, y, z))
+        .prop_filter("non-zero", |v| v.norm() > 0.2)
+        .prop_map(|v| v / v.norm())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: 200,
+        max_shrink_iters: 64,
+        failure_persistence: Some(Box::new(
+            proptest::test_runner::FileFailurePersistence::WithSource("proptest-regressions"),
+        )),
+        ..ProptestConfig::default()
+    })]
+
+    /// Hundreds of slow ramps from random reachable poses toward random targets (reachable and
+    /// not) with random rotations: never more than 10 mm off the commanded line, never more
+    /// than 5 mm back against it, never a fault, never a branch change.
+    #[test]
+    fn random_ramps_never_wander(
+        start in start_pose(),
+        dir in unit_vector(),
+        length_m in 0.05f64..0.9,
+        axis in unit_vector(),
+        angle_rad in 0.0f64..1.2,
+    ) {
+        let dp: [f64; 3] = (dir * length_m).into();
+        let dr: [f64; 3] = (axis * angle_rad).into();
+        let r = ramp(&start, dp, dr, 3.0, 0.5);
+        prop_assert_eq!(r.faults, 0, "{:?}", r);
+        prop_assert!(!r.branch_changed, "{:?}", r);
+        prop_assert!(r.off_m <= 0.010, "{:.2} mm off: {:?}", r.off_m * 1e3, r);
+        prop_assert!(r.back_m <= 0.005, "{:.2} mm back: {:?}", r.back_m * 1e3, r);
+    }
+}
+
+// ---------------------------------------------------------------- eval tasks
+
+/// The eval's synthetic tasks with `smooth` (safety on), one seed: no fault, and the guard does
+/// not get in the way of normal driving (tracking RMS bounded; see the numbers in the report).
+#[test]
+fn eval_tasks_do_not_fault_or_wander() {
+    let base = PipelineConfig::default();
+    let mut failures = Vec::new();
+    for &task in teleop_operator::tasks::TaskName::ALL.iter() {
+        let spec = RunSpec {
+            task,
+            seed: 0,
+            variant: Variant {
+                filter: FilterKind::Smooth,
+                safety: true,
+            },
+            max_s: None,
+            latency_ns: LATENCY_NS,
+        };
+        let (m, series) = run_one(&spec, &base).unwrap();
+        // Wander = the commanded tool far from the target while engaged.
+        let mut worst_m = 0.0f64;
+        let mut ci = 0;
+        for t in &series.target {
+            while ci < series.commanded.len() && series.commanded[ci].t_s < t.t_s - 1e-9 {
+                ci += 1;
+            }
+            if let Some(c) = series.commanded.get(ci)
+                && (c.t_s - t.t_s).abs() < 1e-9
+            {
+                let d = Vector3::from(c.p_m) - Vector3::from(t.p_m);
+                worst_m = worst_m.max(d.norm());
+            }
+        }
+        println!(
+            "{:<26} rms {:>6.2} mm  worst |cmd - target| {:>6.1} mm  faults {}",
+            task.as_str(),
+            m.rms_mm.unwrap_or(f64::NAN),
+            worst_m * 1e3,
+            m.faults
+        );
+        if m.faults != 0 {
+            failures.push(format!("{}: {} faults {:?}", task.as_str(), m.faults, m.fault_codes));
+        }
+        if worst_m > 0.08 {
+            failures.push(format!("{}: commanded {:.1} mm from the target", task.as_str(), worst_m * 1e3));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
