@@ -138,12 +138,7 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
         while next_vr <= now {
             let s = (((next_vr - t0) as f64 * 1e-9) / ramp_s).clamp(0.0, 1.0);
             seq += 1;
-            let c = cmd(
-                seq,
-                next_vr,
-                (dpv * s).into(),
-                (drv * s).into(),
-            );
+            let c = cmd(seq, next_vr, (dpv * s).into(), (drv * s).into());
             in_flight.push_back((next_vr + LATENCY_NS, c));
             next_vr += VR_PERIOD_NS;
         }
@@ -181,15 +176,18 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
         }
         if let Some(b) = chain.branch(&out.q_cmd) {
             m.branch_changed |= b0.differs(&b);
-            if std::env::var_os("EDGE_DEBUG").is_some() && (k % 25 == 0 || b0.differs(&b)) {
+            if std::env::var_os("EDGE_DEBUG").is_some()
+                && (k % 25 == 0 || b0.differs(&b) || std::env::var_os("EDGE_ALL").is_some())
+            {
                 let rel = x.translation.vector - p0.translation.vector;
                 eprintln!(
-                    "k {k} q {:?} w {:.4} lim {:?} rel {:.1?} br {:.3?}",
+                    "k {k} q {:?} w {:.4} lim {:?} rel {:.1?} br {:.3?} cl {:?}",
                     out.q_cmd.map(|v| (v * 1000.0).round() / 1000.0),
                     out.manipulability,
                     out.limit,
                     (rel * 1e3).as_slice(),
-                    [b.shoulder_m, b.elbow, b.wrist]
+                    [b.shoulder_m, b.elbow, b.wrist],
+                    out.clamps
                 );
             }
         }
@@ -197,8 +195,8 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
             p_tail_start = x.translation.vector;
         }
         if k + 1 == n {
-            m.end_speed_m_s =
-                (x.translation.vector - p_tail_start).norm() / (tail as f64 * cycle_ns as f64 * 1e-9);
+            m.end_speed_m_s = (x.translation.vector - p_tail_start).norm()
+                / (tail as f64 * cycle_ns as f64 * 1e-9);
             m.end_limit = out.limit;
             m.end_state = Some(out.state);
         }
@@ -221,13 +219,41 @@ fn edge_ramps() -> Vec<(&'static str, Ramp, f64)> {
         .unwrap();
     let down = home_z() - floor_m + 0.2;
     vec![
-        ("up +z 0.9 m", ramp(&HOME, [0.0, 0.0, 0.9], [0.0; 3], 6.0, 1.5), 0.9),
-        ("sideways +y 0.9 m", ramp(&HOME, [0.0, 0.9, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
-        ("back -x 0.9 m", ramp(&HOME, [-0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
-        ("forward +x 0.9 m", ramp(&HOME, [0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5), 0.9),
-        ("down to the floor", ramp(&HOME, [0.0, 0.0, -down], [0.0; 3], 6.0, 1.5), down),
-        ("pitch +1.5 rad", ramp(&HOME, [0.0; 3], [0.0, 1.5, 0.0], 6.0, 1.5), 0.0),
-        ("pitch -1.5 rad", ramp(&HOME, [0.0; 3], [0.0, -1.5, 0.0], 6.0, 1.5), 0.0),
+        (
+            "up +z 0.9 m",
+            ramp(&HOME, [0.0, 0.0, 0.9], [0.0; 3], 6.0, 1.5),
+            0.9,
+        ),
+        (
+            "sideways +y 0.9 m",
+            ramp(&HOME, [0.0, 0.9, 0.0], [0.0; 3], 6.0, 1.5),
+            0.9,
+        ),
+        (
+            "back -x 0.9 m",
+            ramp(&HOME, [-0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5),
+            0.9,
+        ),
+        (
+            "forward +x 0.9 m",
+            ramp(&HOME, [0.9, 0.0, 0.0], [0.0; 3], 6.0, 1.5),
+            0.9,
+        ),
+        (
+            "down to the floor",
+            ramp(&HOME, [0.0, 0.0, -down], [0.0; 3], 6.0, 1.5),
+            down,
+        ),
+        (
+            "pitch +1.5 rad",
+            ramp(&HOME, [0.0; 3], [0.0, 1.5, 0.0], 6.0, 1.5),
+            0.0,
+        ),
+        (
+            "pitch -1.5 rad",
+            ramp(&HOME, [0.0; 3], [0.0, -1.5, 0.0], 6.0, 1.5),
+            0.0,
+        ),
     ]
 }
 
@@ -414,11 +440,42 @@ fn eval_tasks_do_not_fault_or_wander() {
             m.faults
         );
         if m.faults != 0 {
-            failures.push(format!("{}: {} faults {:?}", task.as_str(), m.faults, m.fault_codes));
+            failures.push(format!(
+                "{}: {} faults {:?}",
+                task.as_str(),
+                m.faults,
+                m.fault_codes
+            ));
         }
         if worst_m > 0.08 {
-            failures.push(format!("{}: commanded {:.1} mm from the target", task.as_str(), worst_m * 1e3));
+            failures.push(format!(
+                "{}: commanded {:.1} mm from the target",
+                task.as_str(),
+                worst_m * 1e3
+            ));
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+#[test]
+fn tmp_case() {
+    let start = [
+        0.9746084033355684,
+        0.7350345345961421,
+        0.7302597628453685,
+        -0.2725260967348651,
+        0.8389867609255871,
+        0.7305647132262277,
+    ];
+    let dir = Vector3::new(-0.7410319274837508, 0.664078540564142, -0.09935479058362776);
+    let axis = Vector3::new(0.7314544363420512, -0.6695443633949849, 0.129169473953936);
+    let r = ramp(
+        &start,
+        (dir * 0.873679633119071).into(),
+        (axis * 0.17150985963971174).into(),
+        3.0,
+        0.5,
+    );
+    println!("{r:?}");
 }

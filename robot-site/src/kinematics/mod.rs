@@ -583,8 +583,7 @@ impl Chain {
 
     /// Upper arm plus forearm length `a2 + d4` (m) for a spherical-wrist chain, else the reach.
     pub fn arm_length_m(&self) -> f64 {
-        self.wrist
-            .map_or(self.reach.reach_m, |w| w.a2_m + w.d4_m)
+        self.wrist.map_or(self.reach.reach_m, |w| w.a2_m + w.d4_m)
     }
 
     /// Upper bound on the distance from the shoulder point to the tool point (m).

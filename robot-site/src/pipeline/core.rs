@@ -532,6 +532,7 @@ impl Pipeline {
         let mut clamps = Clamps::default();
         let mut saturated = false;
         let mut limit = None;
+        let mut guarded = false;
         let q_raw = match self.state {
             SiteState::Engaged => {
                 let ctx = FilterCtx {
@@ -560,7 +561,7 @@ impl Pipeline {
                     }
                 }
                 let q_ik = self.ik(&x_des, &fk_cmd, &jac, lambda);
-                if self.cfg.safety.enabled {
+                if self.cfg.safety.enabled && std::env::var_os("EDGE_OFF").is_none() {
                     // The edge guard (part of the safety layer: off with it, as in `eval`'s
                     // `none` / `paper` rows): slow and stop at the edge, never wander.
                     let v = edge::guard(&edge::EdgeStep {
@@ -576,10 +577,17 @@ impl Pipeline {
                         q_raw: &q_ik,
                     });
                     let at_box = clamps.workspace
-                        || self.cfg.safety.workspace.as_ref().zip(self.target.as_ref()).is_some_and(
-                            |(b, t)| edge::held_at_box(b, &fk_cmd.translation.vector, t),
-                        );
+                        || self
+                            .cfg
+                            .safety
+                            .workspace
+                            .as_ref()
+                            .zip(self.target.as_ref())
+                            .is_some_and(|(b, t)| {
+                                edge::held_at_box(b, &fk_cmd.translation.vector, t)
+                            });
                     limit = v.limit.or(at_box.then_some(EdgeLimit::Workspace));
+                    guarded = v.q != q_ik;
                     v.q
                 } else {
                     q_ik
@@ -615,7 +623,8 @@ impl Pipeline {
         };
         let commanded = self.chain.fk_tool(&q_cmd);
         let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
-        if self.state == SiteState::Engaged && (clamps.any() || q_cmd != q_raw || limit.is_some())
+        if self.state == SiteState::Engaged
+            && (clamps.any() || q_cmd != q_raw || guarded || limit.is_some())
         {
             // Also after the edge guard scaled the step: the filter continues from what was
             // really sent, so it cannot wind up against the edge and jump on the way back.

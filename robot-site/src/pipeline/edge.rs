@@ -42,14 +42,20 @@
 //!    progress along `e` (+ [`DEV_ABS_M`]); up to [`DEV_STOP`] × the progress the step is scaled
 //!    down linearly, beyond it the arm stops. A pure rotation command therefore cannot
 //!    translate the tool, and a damped step that slides along the edge is stopped.
-//! 5. **No reversing at the edge**: near an edge (a check above acted, `w < W_SLOW`, or a joint
-//!    within [`NEAR_LIMIT_RAD`] of its margin) the step may not move the tool back against the
-//!    direction from `FK(q_sent)` to the operator's target (translation or rotation). The filter
-//!    may ask for that: when the guard slows it, the smooth filter's servo-lag lead `L·v`
-//!    shrinks and its command falls back behind the pose sent.
+//! 5. **At the edge, the operator's direction**: near an edge (a check above acted,
+//!    `w < W_SLOW`, or a joint within [`NEAR_LIMIT_RAD`] of its margin) the step is also held to
+//!    the direction from `FK(q_sent)` to the operator's target `t` — the same deviation rule as
+//!    in 4, with `t ⊖ FK(q_sent)` for `e` — and may never move back against it. Both matter:
+//!    the filter may ask for a step back (when the guard slows it, the smooth filter's
+//!    servo-lag lead `L·v` shrinks and its command falls behind the pose sent), and an exact
+//!    step toward the filter's reference can still ratchet the arm along the edge (a step that
+//!    moves away from the edge passes 1–3, and it need not point at the target).
 //!
-//! Here `q₁ = q_sent + σ_room·d`. The factor sent is `σ_room · min(k_singular, k_direction)`; the
-//! reason is the check with the smallest factor. "Stop" (3–5) is the fastest synchronised stop
+//! Here `q₁ = q_sent + σ_room·d`. The factor sent is `σ_room · min(k_singular, k_direction)`,
+//! then limited to the largest factor along `d` that keeps every joint within its acceleration
+//! cap relative to `d_prev` (so the safety layer's per-joint acceleration clamp, which would
+//! bend the path, has nothing left to do; near an edge a small Cartesian change is a large
+//! joint one); the reason is the check with the smallest factor. "Stop" (3–5) is the fastest synchronised stop
 //! along the last increment sent, `d_prev·max(0, 1 − minᵢ A_i/|d_prev,i|)` — within every
 //! acceleration cap, so the safety layer's per-joint clamp never has to bend the path. The core
 //! re-syncs the filter to what was sent whenever the guard acted, so the filter never winds up
@@ -98,6 +104,8 @@ pub const Q3_STOP_RAD: f64 = 0.1;
 pub const Q5_STOP_RAD: f64 = 0.1;
 /// The wrist centre may not come closer to the J1 axis than this, m.
 pub const SHOULDER_STOP_M: f64 = 0.05;
+/// Fraction of the synchronised deceleration the braking before an edge is planned with.
+pub const BRAKE_PLAN_FRAC: f64 = 0.5;
 /// A joint this close to its limit margin counts as "at the edge" (no reversing), rad.
 pub const NEAR_LIMIT_RAD: f64 = 0.05;
 /// Asked translations below this have no direction (everything moved counts as deviation), m.
@@ -132,11 +140,12 @@ pub struct EdgeStep<'a> {
 /// The guard's decision.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EdgeVerdict {
-    /// Joints to pass on to the safety layer: `q_sent + scale·(q_raw − q_sent)`.
+    /// Joints to pass on to the safety layer: `q_sent + scale·(q_raw − q_sent)` (a stop:
+    /// the synchronised brake along the last increment).
     pub q: Joints,
-    /// The factor applied, `[0, 1]`.
+    /// The factor applied to the IK's step, `[0, 1]` (0 for a stop).
     pub scale: f64,
-    /// Why it is below 1 (`None` iff `scale == 1`).
+    /// Why the edge slowed or stopped the step (`None` if only the acceleration caps shaped it).
     pub limit: Option<EdgeLimit>,
 }
 
@@ -254,7 +263,10 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
             limit: Some(limit),
         }
     };
-    let a_sigma = sync_decel(&d, &a_cap);
+    // Plan the braking at a fraction of what the joints can do: the rest is headroom for the
+    // step's own changes from cycle to cycle (the filter keeps steering), so the safety layer's
+    // per-joint acceleration clamp does not have to act — and bend the path — while braking.
+    let a_sigma = BRAKE_PLAN_FRAC * sync_decel(&d, &a_cap);
     let l = s.chain.limits();
     let b0 = s.chain.branch(s.q_sent);
 
@@ -315,8 +327,14 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     // 4. Direction.
     let e = twist_between(s.x_des, s.fk_sent);
     let a = twist_between(&fk1, s.fk_sent);
-    let (ep, er) = (e.fixed_rows::<3>(0).into_owned(), e.fixed_rows::<3>(3).into_owned());
-    let (ap, ar) = (a.fixed_rows::<3>(0).into_owned(), a.fixed_rows::<3>(3).into_owned());
+    let (ep, er) = (
+        e.fixed_rows::<3>(0).into_owned(),
+        e.fixed_rows::<3>(3).into_owned(),
+    );
+    let (ap, ar) = (
+        a.fixed_rows::<3>(0).into_owned(),
+        a.fixed_rows::<3>(3).into_owned(),
+    );
     let (along_p, across_p) = split(&ap, &ep, EPS_P_M);
     let (along_r, across_r) = split(&ar, &er, EPS_R_RAD);
     let progress = along_p.max(0.0) + ROT_LENGTH_M * along_r.max(0.0);
@@ -324,7 +342,9 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         across_p + (-along_p).max(0.0) + ROT_LENGTH_M * (across_r + (-along_r).max(0.0));
     let ok = DEV_OK * progress + DEV_ABS_M;
     let hard = DEV_STOP * progress + 2.0 * DEV_ABS_M;
-    let dir_why = room.why.unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
+    let dir_why = room
+        .why
+        .unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
     if deviation >= hard {
         return stop(dir_why);
     }
@@ -333,7 +353,7 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     }
     edge |= rest.k < 1.0;
 
-    // 5. At the edge, never back against the operator's target direction.
+    // 5. At the edge, follow the operator's direction, never back against it.
     if (edge || near_joint_limit(s))
         && let Some(t) = s.target
     {
@@ -342,12 +362,24 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         let tr = to.fixed_rows::<3>(3).into_owned();
         let back_p = tp.norm() > EPS_P_M && ap.dot(&tp) < -DEV_ABS_M * tp.norm();
         let back_r = tr.norm() > EPS_R_RAD && ar.dot(&tr) < -DEV_ABS_M * tr.norm();
+        let why = rest
+            .why
+            .or(room.why)
+            .unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
         if back_p || back_r {
-            let why = rest
-                .why
-                .or(room.why)
-                .unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
             return stop(why);
+        }
+        let (along_p, across_p) = split(&ap, &tp, EPS_P_M);
+        let (along_r, across_r) = split(&ar, &tr, EPS_R_RAD);
+        let progress = along_p.max(0.0) + ROT_LENGTH_M * along_r.max(0.0);
+        let deviation = across_p + ROT_LENGTH_M * across_r;
+        let ok = DEV_OK * progress + DEV_ABS_M;
+        let hard = DEV_STOP * progress + 2.0 * DEV_ABS_M;
+        if deviation >= hard {
+            return stop(why);
+        }
+        if deviation > ok {
+            rest.offer((hard - deviation) / (hard - ok), why);
         }
     }
 
@@ -357,14 +389,49 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     } else {
         room.why
     };
-    if scale <= 0.0 {
-        return stop(limit.unwrap_or(EdgeLimit::Singularity));
+    // Keep the step within every joint's acceleration cap *along its direction* (the largest
+    // feasible factor up to `scale`), so the safety layer's per-joint clamp does not bend the
+    // path — near an edge a small Cartesian change is a large joint one. If no factor along `d`
+    // is feasible: at the edge the synchronised stop, elsewhere the safety layer decides.
+    let why = limit.unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
+    match feasible(&d, s.d_prev, &a_cap) {
+        Some((lo, hi)) => {
+            let k = scale.min(hi).max(lo).min(1.0);
+            EdgeVerdict {
+                q: std::array::from_fn(|i| s.q_sent[i] + k * d[i]),
+                scale: k,
+                limit: (scale < 1.0).then_some(why),
+            }
+        }
+        None if edge || scale < 1.0 || near_joint_limit(s) => stop(why),
+        None => EdgeVerdict {
+            q: std::array::from_fn(|i| s.q_sent[i] + d[i]),
+            scale: 1.0,
+            limit: None,
+        },
     }
-    EdgeVerdict {
-        q: std::array::from_fn(|i| s.q_sent[i] + scale * d[i]),
-        scale,
-        limit: if scale < 1.0 { limit } else { None },
+}
+
+/// The factors `σ ∈ [lo, hi] ⊂ [0, ∞)` for which `|σ·dᵢ − d_prev,i| ≤ A_i` on every joint, if any.
+fn feasible(d: &Joints, d_prev: &Joints, a_cap: &Joints) -> Option<(f64, f64)> {
+    let (mut lo, mut hi) = (0.0f64, f64::INFINITY);
+    for i in 0..6 {
+        let (a, b) = (d_prev[i] - a_cap[i], d_prev[i] + a_cap[i]);
+        if d[i].abs() <= 1e-15 {
+            if a > 0.0 || b < 0.0 {
+                return None;
+            }
+            continue;
+        }
+        let (x, y) = if d[i] > 0.0 {
+            (a / d[i], b / d[i])
+        } else {
+            (b / d[i], a / d[i])
+        };
+        lo = lo.max(x);
+        hi = hi.min(y);
     }
+    (lo <= hi).then_some((lo, hi))
 }
 
 #[cfg(test)]
@@ -417,8 +484,7 @@ mod tests {
         let fk = c.fk_tool(&HOME);
         let x = Isometry3::from_parts(
             fk.translation,
-            nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.002, 0.0))
-                * fk.rotation,
+            nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.002, 0.0)) * fk.rotation,
         );
         // Only J2 moves: the tool translates ~0.7 mm and rotates 2 mrad: mostly sideways.
         let mut q_raw = HOME;
