@@ -561,7 +561,7 @@ impl Pipeline {
                     }
                 }
                 let q_ik = self.ik(&x_des, &fk_cmd, &jac, lambda);
-                if self.cfg.safety.enabled && std::env::var_os("EDGE_OFF").is_none() {
+                if self.cfg.safety.enabled {
                     // The edge guard (part of the safety layer: off with it, as in `eval`'s
                     // `none` / `paper` rows): slow and stop at the edge, never wander.
                     let v = edge::guard(&edge::EdgeStep {

@@ -51,19 +51,6 @@ impl Clamps {
 /// into a face stops at the face instead of sliding along it (sliding would leave the
 /// commanded line: the edge rule of issue 12 item 9). Returns true if `p` changed.
 pub fn clamp_workspace(p: &mut Vector3<f64>, p_last: &Vector3<f64>, b: &WorkspaceBox) -> bool {
-    if std::env::var_os("EDGE_OFF").is_some() {
-        let mut changed = false;
-        for i in 0..3 {
-            let lo = b.min_m[i].min(p_last[i]);
-            let hi = b.max_m[i].max(p_last[i]);
-            let c = p[i].clamp(lo, hi);
-            if c != p[i] {
-                p[i] = c;
-                changed = true;
-            }
-        }
-        return changed;
-    }
     let mut k: f64 = 1.0;
     for i in 0..3 {
         let lo = b.min_m[i].min(p_last[i]);
