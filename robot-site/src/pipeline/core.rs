@@ -15,7 +15,8 @@
 //! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
 //!    desired tool pose → box → IK: `q_raw = q_sent + J⁺_λ·(x_des ⊖ FK(q_sent))` (damped least
 //!    squares, λ growing as `|det J|` falls; one step for `paper`/`smooth`, whose per-cycle moves
-//!    are sub-millimetre, up to four for `none`). With the safety layer on, the edge guard
+//!    are sub-millimetre, up to four for `none`; with safety on, `none` takes one step of at
+//!    most 5 mm along the line to its target). With the safety layer on, the edge guard
 //!    ([`super::edge`]) then scales that step toward zero where it would leave the commanded
 //!    direction, approach a singularity, a joint limit or change IK branch, and says why
 //!    (`StepOutput::limit`). Holding / e-stop / after a hold: the jerk-limited joint [`Brake`],
@@ -41,6 +42,10 @@ use crate::kinematics::{Chain, DampingLaw, Joints, dls_solve, manipulability};
 
 /// DLS iterations per cycle for the `none` filter (its target may be far away).
 const NONE_IK_ITERATIONS: usize = 4;
+/// With safety on, the `none` filter's Cartesian step per cycle is at most this (m) …
+const NONE_SAFE_STEP_M: f64 = 0.005;
+/// … and this (rad): the safety layer's joint speed cap binds before it does.
+const NONE_SAFE_STEP_RAD: f64 = 0.03;
 
 /// What [`Pipeline::offer`] accepted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -677,6 +682,20 @@ impl Pipeline {
             let dq = dls_solve(j, &twist_between(x_des, fk), l);
             std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
         };
+        if matches!(self.filter, Filter::None(_)) && self.cfg.safety.enabled {
+            // With the safety layer (and so the edge guard) on, `none` moves straight at its
+            // far target: one exact step along the line, at most a few mm, instead of
+            // iterating to the target through joint space (a curve the guard would stop as
+            // leaving the commanded direction).
+            let e = twist_between(x_des, fk_cmd);
+            let n_p = e.fixed_rows::<3>(0).norm() / NONE_SAFE_STEP_M;
+            let n_r = e.fixed_rows::<3>(3).norm() / NONE_SAFE_STEP_RAD;
+            let k = 1.0 / n_p.max(n_r).max(1.0);
+            let dq = dls_solve(jac, &(e * k), lambda);
+            return std::array::from_fn(|i| {
+                self.q_sent[i] + if dq[i].is_finite() { dq[i] } else { 0.0 }
+            });
+        }
         let mut q = step(&self.q_sent, fk_cmd, jac, lambda);
         if matches!(self.filter, Filter::None(_)) {
             for _ in 1..NONE_IK_ITERATIONS {

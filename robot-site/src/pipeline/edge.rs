@@ -51,7 +51,8 @@
 //!    step toward the filter's reference can still ratchet the arm along the edge (a step that
 //!    moves away from the edge passes 1–3, and it need not point at the target).
 //!
-//! Here `q₁ = q_sent + σ_room·d`. The factor sent is `σ_room · min(k_singular, k_direction)`,
+//! Here `q₁ = q_sent + min(σ_room, σ_acc)·d`, the step as it will be sent (`σ_acc` below). The
+//! factor sent is `σ_room · min(k_singular, k_direction)`,
 //! then limited to the largest factor along `d` that keeps every joint within its acceleration
 //! cap relative to `d_prev` (so the safety layer's per-joint acceleration clamp, which would
 //! bend the path, has nothing left to do; near an edge a small Cartesian change is a large
@@ -303,7 +304,11 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     if room.k <= 0.0 {
         return stop(room.why.unwrap_or(EdgeLimit::JointLimit));
     }
-    let q1: Joints = std::array::from_fn(|i| s.q_sent[i] + room.k * d[i]);
+    // Judge the step that will really be sent: the acceleration caps may shorten it a lot (a
+    // `none` filter's far target gives a huge, non-linear `d`).
+    let feas = feasible(&d, s.d_prev, &a_cap);
+    let k_probe = feas.map_or(room.k, |(_, hi)| room.k.min(hi));
+    let q1: Joints = std::array::from_fn(|i| s.q_sent[i] + k_probe * d[i]);
     let (fk1, j1) = s.chain.fk_and_jacobian(&q1);
     let mut edge = room.k < 1.0;
 
@@ -394,7 +399,7 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     // path — near an edge a small Cartesian change is a large joint one. If no factor along `d`
     // is feasible: at the edge the synchronised stop, elsewhere the safety layer decides.
     let why = limit.unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
-    match feasible(&d, s.d_prev, &a_cap) {
+    match feas {
         Some((lo, hi)) => {
             let k = scale.min(hi).max(lo).min(1.0);
             EdgeVerdict {
@@ -472,7 +477,11 @@ mod tests {
         x.translation.vector.x += 0.0005;
         let dq = c.dls_step(&HOME, &twist_between(&x, &fk), 0.0);
         let q_raw: Joints = std::array::from_fn(|i| HOME[i] + dq[i]);
-        let v = guard(&step(&c, &cfg, &HOME, &fk, &x, &q_raw));
+        // Cruising: the same step as the last one.
+        let v = guard(&EdgeStep {
+            d_prev: &dq,
+            ..step(&c, &cfg, &HOME, &fk, &x, &q_raw)
+        });
         assert_eq!(v.limit, None);
         assert_eq!(v.q, q_raw);
     }
