@@ -367,7 +367,7 @@ proptest! {
     #![proptest_config(ProptestConfig {
         cases: 400,
         max_shrink_iters: 64,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x0ED6_E12),
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x00ED_6E12),
         failure_persistence: Some(Box::new(
             proptest::test_runner::FileFailurePersistence::WithSource("proptest-regressions"),
         )),

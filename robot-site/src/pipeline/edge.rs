@@ -202,9 +202,9 @@ fn acc_caps(s: &EdgeStep<'_>) -> Joints {
 /// How fast the whole increment `d` can shrink per cycle, in units of `d`: `minᵢ A_i/|dᵢ|`.
 fn sync_decel(d: &Joints, a_cap: &Joints) -> f64 {
     let mut a = f64::INFINITY;
-    for i in 0..6 {
-        if d[i].abs() > 1e-15 {
-            a = a.min(a_cap[i] / d[i].abs());
+    for (di, ai) in d.iter().zip(a_cap) {
+        if di.abs() > 1e-15 {
+            a = a.min(ai / di.abs());
         }
     }
     a
@@ -273,13 +273,13 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
 
     // 1. Braking room before every edge.
     let mut room = Least { k: 1.0, why: None };
-    for i in 0..6 {
+    for (i, &di) in d.iter().enumerate() {
         let hi = l.upper_rad[i] - s.cfg.joint_margin_rad;
         let lo = l.lower_rad[i] + s.cfg.joint_margin_rad;
-        let k = if d[i] > 0.0 {
-            room_factor(hi - s.q_sent[i], d[i], a_sigma)
+        let k = if di > 0.0 {
+            room_factor(hi - s.q_sent[i], di, a_sigma)
         } else {
-            room_factor(s.q_sent[i] - lo, -d[i], a_sigma)
+            room_factor(s.q_sent[i] - lo, -di, a_sigma)
         };
         room.offer(k, EdgeLimit::JointLimit);
     }
@@ -420,18 +420,18 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
 /// The factors `σ ∈ [lo, hi] ⊂ [0, ∞)` for which `|σ·dᵢ − d_prev,i| ≤ A_i` on every joint, if any.
 fn feasible(d: &Joints, d_prev: &Joints, a_cap: &Joints) -> Option<(f64, f64)> {
     let (mut lo, mut hi) = (0.0f64, f64::INFINITY);
-    for i in 0..6 {
-        let (a, b) = (d_prev[i] - a_cap[i], d_prev[i] + a_cap[i]);
-        if d[i].abs() <= 1e-15 {
+    for ((&di, &pi), &ai) in d.iter().zip(d_prev).zip(a_cap) {
+        let (a, b) = (pi - ai, pi + ai);
+        if di.abs() <= 1e-15 {
             if a > 0.0 || b < 0.0 {
                 return None;
             }
             continue;
         }
-        let (x, y) = if d[i] > 0.0 {
-            (a / d[i], b / d[i])
+        let (x, y) = if di > 0.0 {
+            (a / di, b / di)
         } else {
-            (b / d[i], a / d[i])
+            (b / di, a / di)
         };
         lo = lo.max(x);
         hi = hi.min(y);
