@@ -50,6 +50,10 @@ struct Ramp {
     end_state: Option<SiteState>,
     /// `edge_limited` counter at the end.
     edge_limited: u64,
+    /// Largest tool motion between two consecutive joint commands, m.
+    max_step_m: f64,
+    /// Tool distance from the start pose at the end of the run, m.
+    end_from_start_m: f64,
 }
 
 fn move_packet(q: &Joints, tx: &mut [u8; PACKET_LEN]) {
@@ -90,6 +94,20 @@ fn cmd(seq: u64, t_ns: u64, p: [f64; 3], r: [f64; 3]) -> teleop_protocol::Valid<
 /// From `start`, ramps the delta linearly from zero to `(dp, dr)` over `ramp_s`, then holds it
 /// for `hold_s`. Safety on, `smooth` filter, default configuration.
 fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) -> Ramp {
+    let profile = |t_s: f64| (t_s / ramp_s).clamp(0.0, 1.0);
+    run(start, dp, dr, &profile, ramp_s + hold_s, ramp_s + hold_s)
+}
+
+/// The rig: the delta is `profile(t)·(dp, dr)` for `total_s`; the line metrics are taken while
+/// `t ≤ push_s` (the push), the step size and the end pose over the whole run.
+fn run(
+    start: &Joints,
+    dp: [f64; 3],
+    dr: [f64; 3],
+    profile: &dyn Fn(f64) -> f64,
+    total_s: f64,
+    push_s: f64,
+) -> Ramp {
     let chain = Chain::rv5as().unwrap();
     let sim_cfg = SimConfig {
         initial_q_rad: *start,
@@ -129,7 +147,9 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
     let mut seq = 0u64;
     let mut next_vr = t0;
     let mut in_flight: std::collections::VecDeque<(u64, _)> = Default::default();
-    let total_ns = ((ramp_s + hold_s) * 1e9) as u64;
+    let total_ns = (total_s * 1e9) as u64;
+    let push_ns = (push_s * 1e9) as u64;
+    let mut x_prev = p0;
     let n = total_ns / cycle_ns;
     let tail = (0.2e9 as u64 / cycle_ns).max(1);
     let mut p_tail_start = p0.translation.vector;
@@ -137,7 +157,7 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
     for k in 0..n {
         let now = t0 + k * cycle_ns;
         while next_vr <= now {
-            let s = (((next_vr - t0) as f64 * 1e-9) / ramp_s).clamp(0.0, 1.0);
+            let s = profile((next_vr - t0) as f64 * 1e-9);
             seq += 1;
             let c = cmd(seq, next_vr, (dpv * s).into(), (drv * s).into());
             in_flight.push_back((next_vr + LATENCY_NS, c));
@@ -163,21 +183,28 @@ fn ramp(start: &Joints, dp: [f64; 3], dr: [f64; 3], ramp_s: f64, hold_s: f64) ->
         }
         let x = chain.fk_tool(&out.q_cmd);
         let rel = x.translation.vector - p0.translation.vector;
-        m.translation_m = m.translation_m.max(rel.norm());
-        if dpv.norm() > 1e-9 {
-            let along = rel.dot(&u);
-            max_along = max_along.max(along);
-            m.along_m = max_along;
-            m.off_m = m.off_m.max((rel - u * along).norm());
-            // Back against the command: from the furthest point reached, but not beyond the
-            // commanded end point — returning to the target after passing it (the smooth
-            // filter's servo-lag lead `L·v` puts the command ahead of the reference when a
-            // reachable ramp ends) follows the command.
-            m.back_m = m.back_m.max(max_along.min(dpv.norm()) - along);
-        }
-        if drv.norm() > 1e-9 {
-            let rv = (x.rotation * p0.rotation.inverse()).scaled_axis();
-            m.rot_along_rad = m.rot_along_rad.max(rv.dot(&ur));
+        m.max_step_m = m
+            .max_step_m
+            .max((x.translation.vector - x_prev.translation.vector).norm());
+        x_prev = x;
+        m.end_from_start_m = rel.norm();
+        if now - t0 <= push_ns {
+            m.translation_m = m.translation_m.max(rel.norm());
+            if dpv.norm() > 1e-9 {
+                let along = rel.dot(&u);
+                max_along = max_along.max(along);
+                m.along_m = max_along;
+                m.off_m = m.off_m.max((rel - u * along).norm());
+                // Back against the command: from the furthest point reached, but not beyond the
+                // commanded end point — returning to the target after passing it (the smooth
+                // filter's servo-lag lead `L·v` puts the command ahead of the reference when a
+                // reachable ramp ends) follows the command.
+                m.back_m = m.back_m.max(max_along.min(dpv.norm()) - along);
+            }
+            if drv.norm() > 1e-9 {
+                let rv = (x.rotation * p0.rotation.inverse()).scaled_axis();
+                m.rot_along_rad = m.rot_along_rad.max(rv.dot(&ur));
+            }
         }
         if let Some(b) = chain.branch(&out.q_cmd) {
             m.branch_changed |= b0.differs(&b);
@@ -313,6 +340,64 @@ fn pushing_past_the_edge_slows_and_stops_on_the_line() {
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+#[test]
+fn the_reason_is_reported() {
+    let want = [
+        ("sideways +y 0.9 m", EdgeLimit::Reach),
+        ("forward +x 0.9 m", EdgeLimit::Reach),
+        ("down to the floor", EdgeLimit::Workspace),
+        ("diagonal into the floor", EdgeLimit::Workspace),
+        ("pitch +1.5 rad", EdgeLimit::JointLimit),
+        ("pitch -1.5 rad", EdgeLimit::Singularity),
+    ];
+    for (name, r, _) in edge_ramps() {
+        if let Some((_, w)) = want.iter().find(|(n, _)| *n == name) {
+            assert_eq!(r.end_limit, Some(*w), "{name}");
+        }
+    }
+}
+
+/// Pushed past the reach and held there, then brought back: the filter was re-synced to what
+/// was sent while the guard held it, so it has not wound up — the arm starts back when the
+/// target does, at a normal speed (no jump), and ends where it started.
+#[test]
+fn coming_back_from_the_edge_does_not_jump() {
+    let ramp_s = 6.0;
+    let profile = |t: f64| {
+        if t < ramp_s {
+            t / ramp_s
+        } else if t < ramp_s + 2.0 {
+            1.0
+        } else {
+            (1.0 - (t - ramp_s - 2.0) / ramp_s).max(0.0)
+        }
+    };
+    let r = run(
+        &HOME,
+        [0.9, 0.0, 0.0],
+        [0.0; 3],
+        &profile,
+        2.0 * ramp_s + 4.0,
+        ramp_s + 2.0,
+    );
+    println!("{r:?}");
+    assert_eq!(r.faults, 0);
+    assert!(!r.branch_changed);
+    assert!(r.off_m <= 0.010 && r.back_m <= 0.005, "{r:?}");
+    // `smooth` caps the tool at 0.25 m/s: ≤ 0.875 mm per 3.5 ms cycle (+ the lead's share).
+    assert!(
+        r.max_step_m <= 0.0011,
+        "{:.3} mm in one cycle",
+        r.max_step_m * 1e3
+    );
+    assert!(
+        r.end_from_start_m <= 0.002,
+        "{:.1} mm from the start",
+        r.end_from_start_m * 1e3
+    );
+    assert_eq!(r.end_state, Some(SiteState::Engaged));
 }
 
 #[test]
@@ -467,6 +552,23 @@ fn eval_tasks_do_not_fault_or_wander() {
             Some((_, before)) => failures.push(format!("{name}: rms {rms:.2} mm, before {before}")),
             None => failures.push(format!("{name}: no baseline")),
         }
+    }
+    // The `none` filter (safety off in eval, so no guard either) still faults: the simulator's
+    // fault model bites, and the guard did not change it.
+    let spec = RunSpec {
+        task: teleop_operator::tasks::TaskName::ALL[0],
+        seed: 0,
+        variant: Variant {
+            filter: FilterKind::None,
+            safety: false,
+        },
+        max_s: None,
+        latency_ns: LATENCY_NS,
+    };
+    let (m, _) = run_one(&spec, &base).unwrap();
+    println!("none (safety off): faults {}", m.faults);
+    if m.faults == 0 {
+        failures.push("none without safety no longer faults".into());
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }

@@ -504,6 +504,23 @@ mod tests {
     }
 
     #[test]
+    fn held_at_box_needs_the_arm_and_the_target_on_the_same_face() {
+        let b = WorkspaceBox {
+            min_m: [-1.0, -1.0, -0.1],
+            max_m: [1.0, 1.0, 1.3],
+        };
+        let on_floor = |z| Isometry3::translation(0.4, 0.0, z);
+        let arm = Vector3::new(0.4, 0.0, -0.0995);
+        assert!(held_at_box(&b, &arm, &on_floor(-0.1)));
+        assert!(!held_at_box(&b, &arm, &on_floor(-0.05)));
+        assert!(!held_at_box(
+            &b,
+            &Vector3::new(0.4, 0.0, 0.2),
+            &on_floor(-0.1)
+        ));
+    }
+
+    #[test]
     fn crossing_the_stretched_elbow_is_a_branch_change() {
         let c = Chain::rv5as().unwrap();
         let cfg = SafetyConfig::default();
