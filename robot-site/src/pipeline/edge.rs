@@ -3,9 +3,9 @@
 //!
 //! Owns: the decision, per engaged cycle, how much of the IK's joint step may be sent, and why
 //! not all of it ([`EdgeLimit`]). Pure: a function of this cycle's inputs only.
-//! Must never: allocate, log, read a clock, or make a step larger or change its joint-space
-//! direction (it only scales the increment `d = q_raw − q_sent` by one factor in `[0, 1]`, so the
-//! safety layer's speed and acceleration caps after it still hold).
+//! Must never: allocate, log, read a clock, or make a step larger or turn it in joint space: it
+//! scales the increment `d = q_raw − q_sent` by one factor in `[0, 1]`, or, to stop, brakes
+//! along the last increment sent; the safety layer's caps after it still hold.
 //!
 //! # Why
 //! A slow push toward a target the arm cannot reach made the damped-least-squares step do
@@ -19,9 +19,11 @@
 //! 1. **Braking room before every edge**, synchronised over the joints: the step may be at most
 //!    `σ·d` with `σ = brake_room(room/|Δc|, A_σ)` (the safety layer's rule for joint limits,
 //!    [`super::safety`] step 1) for each edge coordinate `c` the step moves toward, where `Δc` is
-//!    its change over one step `d` and `A_σ = minᵢ A_i/|dᵢ|` is how fast the *whole* step can
-//!    slow down within every joint's acceleration cap `A_i = f_a·q̈_max,i·T²`. So the arm always
-//!    can stop — along its path, all joints together — before the edge. The edges:
+//!    its change over one step `d` and `A_σ = f_b·minᵢ A_i/|dᵢ|`: how fast the *whole* step can
+//!    slow down within every joint's acceleration cap `A_i = f_a·q̈_max,i·T²`, planned at
+//!    `f_b =` [`BRAKE_PLAN_FRAC`] of it (the rest is headroom for the step's own changes while
+//!    the filter keeps steering). So the arm can always stop — along its path, all joints
+//!    together — before the edge. The edges:
 //!    each joint's limit margin ([`EdgeLimit::JointLimit`]); the stretched elbow `|q3| ≥`
 //!    [`Q3_STOP_RAD`] ([`EdgeLimit::Reach`]); the aligned wrist `|q5| ≥` [`Q5_STOP_RAD`] and the
 //!    wrist centre off the J1 axis by [`SHOULDER_STOP_M`] ([`EdgeLimit::Singularity`]).
@@ -51,16 +53,16 @@
 //!    step toward the filter's reference can still ratchet the arm along the edge (a step that
 //!    moves away from the edge passes 1–3, and it need not point at the target).
 //!
-//! Here `q₁ = q_sent + min(σ_room, σ_acc)·d`, the step as it will be sent (`σ_acc` below). The
-//! factor sent is `σ_room · min(k_singular, k_direction)`,
-//! then limited to the largest factor along `d` that keeps every joint within its acceleration
-//! cap relative to `d_prev` (so the safety layer's per-joint acceleration clamp, which would
-//! bend the path, has nothing left to do; near an edge a small Cartesian change is a large
-//! joint one); the reason is the check with the smallest factor. "Stop" (3–5) is the fastest synchronised stop
-//! along the last increment sent, `d_prev·max(0, 1 − minᵢ A_i/|d_prev,i|)` — within every
-//! acceleration cap, so the safety layer's per-joint clamp never has to bend the path. The core
-//! re-syncs the filter to what was sent whenever the guard acted, so the filter never winds up
-//! against the edge and resumes smoothly when the operator comes back.
+//! Here `q₁ = q_sent + min(σ_room, σ_acc)·d`: the step as it will be sent. The factor sent is
+//! `σ_room · min(k_singular, k_direction)`, then bounded by `σ_acc`, the largest factor along `d`
+//! that keeps every joint within its acceleration cap relative to `d_prev` — so the safety
+//! layer's per-joint acceleration clamp, which would bend the path (near an edge a small
+//! Cartesian change is a large joint one), has nothing left to do. The reason is the check with
+//! the smallest factor. "Stop" (3–5, or no feasible factor near an edge) is the fastest
+//! synchronised stop along the last increment sent, `d_prev·max(0, 1 − minᵢ A_i/|d_prev,i|)`,
+//! also within every cap. The core re-syncs the filter to what was sent whenever the guard
+//! acted, so the filter never winds up against the edge and resumes smoothly when the operator
+//! comes back.
 //!
 //! # Thresholds (constants: they describe this arm's kinematics, not a site's preference)
 //! - `W_STOP` = 0.01 = the safety layer's default damping threshold
