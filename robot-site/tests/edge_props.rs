@@ -344,17 +344,24 @@ fn pushing_past_the_edge_slows_and_stops_on_the_line() {
 
 #[test]
 fn the_reason_is_reported() {
-    let want = [
-        ("sideways +y 0.9 m", EdgeLimit::Reach),
-        ("forward +x 0.9 m", EdgeLimit::Reach),
-        ("down to the floor", EdgeLimit::Workspace),
-        ("diagonal into the floor", EdgeLimit::Workspace),
-        ("pitch +1.5 rad", EdgeLimit::JointLimit),
-        ("pitch -1.5 rad", EdgeLimit::Singularity),
+    // Past the reach the elbow stretches while the wrist holds the orientation near its J5
+    // limit: either edge may be the one that holds the arm in the last cycle.
+    let reach = [EdgeLimit::Reach, EdgeLimit::JointLimit];
+    let want: [(&str, &[EdgeLimit]); 6] = [
+        ("sideways +y 0.9 m", &reach),
+        ("forward +x 0.9 m", &reach),
+        ("down to the floor", &[EdgeLimit::Workspace]),
+        ("diagonal into the floor", &[EdgeLimit::Workspace]),
+        ("pitch +1.5 rad", &[EdgeLimit::JointLimit]),
+        ("pitch -1.5 rad", &[EdgeLimit::Singularity]),
     ];
     for (name, r, _) in edge_ramps() {
         if let Some((_, w)) = want.iter().find(|(n, _)| *n == name) {
-            assert_eq!(r.end_limit, Some(*w), "{name}");
+            assert!(
+                r.end_limit.is_some_and(|l| w.contains(&l)),
+                "{name}: {:?}",
+                r.end_limit
+            );
         }
     }
 }

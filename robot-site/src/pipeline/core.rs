@@ -577,6 +577,8 @@ impl Pipeline {
                         d_prev: &self.d_prev,
                         fk_sent: &fk_cmd,
                         manipulability: w,
+                        jacobian: &jac,
+                        damping: lambda,
                         x_des: &x_des,
                         target: self.target.as_ref(),
                         q_raw: &q_ik,

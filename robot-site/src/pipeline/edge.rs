@@ -47,7 +47,8 @@
 //! 5. **At the edge, the operator's direction**: near an edge (a check above acted,
 //!    `w < W_SLOW`, or a joint within [`NEAR_LIMIT_RAD`] of its margin) the step is also held to
 //!    the direction from `FK(q_sent)` to the operator's target `t` — the same deviation rule as
-//!    in 4, with `t ⊖ FK(q_sent)` for `e` — and may never move back against it. Both matter:
+//!    in 4, with `t ⊖ FK(q_sent)` for `e` — and may never move back against it (in rotation:
+//!    while the target orientation is more than [`TARGET_FAR_RAD`] away). Both matter:
 //!    the filter may ask for a step back (when the guard slows it, the smooth filter's
 //!    servo-lag lead `L·v` shrinks and its command falls behind the pose sent), and an exact
 //!    step toward the filter's reference can still ratchet the arm along the edge (a step that
@@ -81,13 +82,13 @@
 //!   factor of `|det J|` is at ~10 % of its home value — the same place as `W_STOP`, one
 //!   singularity at a time (the elbow costs < 0.2 % of the reach there).
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Matrix6, Vector3};
 
 use super::config::{SafetyConfig, WorkspaceBox};
 use super::filter::twist_between;
 use super::safety::brake_room;
 use super::supervisor::EdgeLimit;
-use crate::kinematics::{Chain, Joints, manipulability};
+use crate::kinematics::{Chain, Joints, dls_solve, manipulability};
 
 /// Manipulability `|det J|` at which motion toward a singularity stops (see module docs).
 pub const W_STOP: f64 = 0.01;
@@ -107,6 +108,10 @@ pub const Q3_STOP_RAD: f64 = 0.1;
 pub const Q5_STOP_RAD: f64 = 0.1;
 /// The wrist centre may not come closer to the J1 axis than this, m.
 pub const SHOULDER_STOP_M: f64 = 0.05;
+/// Check 5 holds the rotation to the target orientation only while it is this far, rad:
+/// closer, the smooth filter's rotation lead (0.043 s × the angular speed) may pass it and
+/// come back, and stopping that makes the guard chatter.
+pub const TARGET_FAR_RAD: f64 = 0.05;
 /// Fraction of the synchronised deceleration the braking before an edge is planned with.
 pub const BRAKE_PLAN_FRAC: f64 = 0.5;
 /// A joint this close to its limit margin counts as "at the edge" (no reversing), rad.
@@ -132,6 +137,10 @@ pub struct EdgeStep<'a> {
     pub fk_sent: &'a Isometry3<f64>,
     /// `|det J(q_sent)|`.
     pub manipulability: f64,
+    /// `J(q_sent)` (rows `v`, `ω`; base frame; tool point).
+    pub jacobian: &'a Matrix6<f64>,
+    /// DLS damping at `q_sent`.
+    pub damping: f64,
     /// The tool pose the filter asked for this cycle (after the workspace box).
     pub x_des: &'a Isometry3<f64>,
     /// The operator's target `anchor ∘ delta` (after the box), if any.
@@ -257,18 +266,18 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         };
     }
     let a_cap = acc_caps(s);
-    // The fastest synchronised stop along the last increment.
+    // The fastest synchronised stop, straight on in Cartesian space: the last Cartesian step
+    // (`FK(q_sent) ⊖ FK(q_sent − d_prev)`), shortened by the deceleration the joints allow,
+    // mapped back through `J(q_sent)`. (Braking along `d_prev` in joint space bends the tool's
+    // path where `J` changes fast — exactly near an edge.)
     let stop = |limit| {
         let k = (1.0 - sync_decel(s.d_prev, &a_cap)).max(0.0);
         EdgeVerdict {
-            q: std::array::from_fn(|i| s.q_sent[i] + k * s.d_prev[i]),
+            q: straight_on(s, k),
             scale: 0.0,
             limit: Some(limit),
         }
     };
-    // Plan the braking at a fraction of what the joints can do: the rest is headroom for the
-    // step's own changes from cycle to cycle (the filter keeps steering), so the safety layer's
-    // per-joint acceleration clamp does not have to act — and bend the path — while braking.
     let a_sigma = BRAKE_PLAN_FRAC * sync_decel(&d, &a_cap);
     let l = s.chain.limits();
     let b0 = s.chain.branch(s.q_sent);
@@ -368,7 +377,7 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         let tp = to.fixed_rows::<3>(0).into_owned();
         let tr = to.fixed_rows::<3>(3).into_owned();
         let back_p = tp.norm() > EPS_P_M && ap.dot(&tp) < -DEV_ABS_M * tp.norm();
-        let back_r = tr.norm() > EPS_R_RAD && ar.dot(&tr) < -DEV_ABS_M * tr.norm();
+        let back_r = tr.norm() > TARGET_FAR_RAD && ar.dot(&tr) < -DEV_ABS_M * tr.norm();
         let why = rest
             .why
             .or(room.why)
@@ -377,7 +386,11 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
             return stop(why);
         }
         let (along_p, across_p) = split(&ap, &tp, EPS_P_M);
-        let (along_r, across_r) = split(&ar, &tr, EPS_R_RAD);
+        let (along_r, across_r) = if tr.norm() > TARGET_FAR_RAD {
+            split(&ar, &tr, EPS_R_RAD)
+        } else {
+            (0.0, 0.0)
+        };
         let progress = along_p.max(0.0) + ROT_LENGTH_M * along_r.max(0.0);
         let deviation = across_p + ROT_LENGTH_M * across_r;
         let ok = DEV_OK * progress + DEV_ABS_M;
@@ -402,6 +415,17 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
     // is feasible: at the edge the synchronised stop, elsewhere the safety layer decides.
     let why = limit.unwrap_or_else(|| singular_reason(s.chain, s.q_sent));
     match feas {
+        Some((lo, _)) if lo > 1.0 => {
+            // The IK's step slows down faster than the joints can: the fastest synchronised
+            // deceleration straight on instead, rather than the safety layer's per-joint
+            // clamp, which bends the path.
+            let k = (1.0 - sync_decel(s.d_prev, &a_cap)).max(0.0);
+            EdgeVerdict {
+                q: straight_on(s, k),
+                scale: 1.0,
+                limit: (scale < 1.0).then_some(why),
+            }
+        }
         Some((lo, hi)) => {
             let k = scale.min(hi).max(lo).min(1.0);
             EdgeVerdict {
@@ -417,6 +441,18 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
             limit: None,
         },
     }
+}
+
+/// `q_sent + J⁺·(k · (FK(q_sent) ⊖ FK(q_sent − d_prev)))`: continue the last Cartesian step,
+/// scaled by `k`, from where the arm is.
+fn straight_on(s: &EdgeStep<'_>, k: f64) -> Joints {
+    if k <= 0.0 {
+        return *s.q_sent;
+    }
+    let q_before: Joints = std::array::from_fn(|i| s.q_sent[i] - s.d_prev[i]);
+    let last = twist_between(s.fk_sent, &s.chain.fk_tool(&q_before));
+    let dq = dls_solve(s.jacobian, &(last * k), s.damping);
+    std::array::from_fn(|i| s.q_sent[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
 }
 
 /// The factors `σ ∈ [lo, hi] ⊂ [0, ∞)` for which `|σ·dᵢ − d_prev,i| ≤ A_i` on every joint, if any.
@@ -464,6 +500,9 @@ mod tests {
             d_prev: &[0.0; 6],
             fk_sent,
             manipulability: manipulability(&chain.jacobian(q_sent)),
+            // Tests only: a leaked Jacobian keeps the helper's signature short.
+            jacobian: Box::leak(Box::new(chain.jacobian(q_sent))),
+            damping: 0.0,
             x_des,
             target: Some(x_des),
             q_raw,
