@@ -3,9 +3,10 @@
 //!
 //! Owns: the decision, per engaged cycle, how much of the IK's joint step may be sent, and why
 //! not all of it ([`EdgeLimit`]). Pure: a function of this cycle's inputs only.
-//! Must never: allocate, log, read a clock, or make a step larger or turn it in joint space: it
-//! scales the increment `d = q_raw − q_sent` by one factor in `[0, 1]`, or, to stop, brakes
-//! along the last increment sent; the safety layer's caps after it still hold.
+//! Must never: allocate, log, read a clock, or bend the tool's path: it scales the increment
+//! `d = q_raw − q_sent` by one factor in `[0, 1]`, or — to stop, or when the IK's step slows
+//! down faster than the joints can — continues the last Cartesian step, decelerated within the
+//! joint acceleration caps; the safety layer's caps after it still hold.
 //!
 //! # Why
 //! A slow push toward a target the arm cannot reach made the damped-least-squares step do
@@ -59,9 +60,11 @@
 //! that keeps every joint within its acceleration cap relative to `d_prev` — so the safety
 //! layer's per-joint acceleration clamp, which would bend the path (near an edge a small
 //! Cartesian change is a large joint one), has nothing left to do. The reason is the check with
-//! the smallest factor. "Stop" (3–5, or no feasible factor near an edge) is the fastest
-//! synchronised stop along the last increment sent, `d_prev·max(0, 1 − minᵢ A_i/|d_prev,i|)`,
-//! also within every cap. The core re-syncs the filter to what was sent whenever the guard
+//! the smallest factor. "Stop" (3–5, no feasible factor near an edge, or an IK step that slows
+//! faster than the joints can) is the fastest synchronised deceleration *straight on*: the last
+//! Cartesian step `FK(q_sent) ⊖ FK(q_sent − d_prev)` times `max(0, 1 − minᵢ A_i/|d_prev,i|)`,
+//! mapped through `J(q_sent)` (braking along `d_prev` in joint space bends the tool's path
+//! exactly where `J` changes fast: near an edge). The core re-syncs the filter to what was sent whenever the guard
 //! acted, so the filter never winds up against the edge and resumes smoothly when the operator
 //! comes back.
 //!
@@ -152,8 +155,8 @@ pub struct EdgeStep<'a> {
 /// The guard's decision.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EdgeVerdict {
-    /// Joints to pass on to the safety layer: `q_sent + scale·(q_raw − q_sent)` (a stop:
-    /// the synchronised brake along the last increment).
+    /// Joints to pass on to the safety layer: `q_sent + scale·(q_raw − q_sent)` (a stop: the
+    /// decelerated continuation of the last Cartesian step).
     pub q: Joints,
     /// The factor applied to the IK's step, `[0, 1]` (0 for a stop).
     pub scale: f64,
