@@ -232,10 +232,8 @@ impl ControlShared {
 
     /// Sets the holder's link one-way latency (ns), `None` = unknown.
     pub fn set_link_one_way(&self, ns: Option<u64>) {
-        self.link_one_way_ns.store(
-            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
-            Ordering::Release,
-        );
+        self.link_one_way_ns
+            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
     }
 
     /// The holder's link one-way latency (ns), `None` = unknown.
@@ -245,10 +243,8 @@ impl ControlShared {
 
     /// Sets the holder's command latency p95 (ns), `None` = unknown.
     pub fn set_latency_p95(&self, ns: Option<u64>) {
-        self.latency_p95_ns.store(
-            ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)),
-            Ordering::Release,
-        );
+        self.latency_p95_ns
+            .store(ns.map_or(u64::MAX, |v| v.min(u64::MAX - 1)), Ordering::Release);
     }
 
     /// The holder's command latency p95 (ns), `None` = unknown.
