@@ -18,10 +18,14 @@
 //! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
 //!    desired tool pose → box → IK: `q_raw = q_sent + J⁺_λ·(x_des ⊖ FK(q_sent))` (damped least
 //!    squares, λ growing as `|det J|` falls; one step for `paper`/`smooth`, whose per-cycle moves
-//!    are sub-millimetre, up to four for `none`). Holding / e-stop / after a hold: the
-//!    jerk-limited joint [`Brake`], then rest.
-//! 5. Safety layer (joint clamps) relative to `q_sent`; if it changed anything the filter is
-//!    re-synced to what was really sent.
+//!    are sub-millimetre, up to four for `none`; with safety on, `none` takes one step of at
+//!    most 5 mm along the line to its target). With the safety layer on, the edge guard
+//!    ([`super::edge`]) then scales that step toward zero where it would leave the commanded
+//!    direction, approach a singularity, a joint limit or change IK branch, and says why
+//!    (`StepOutput::limit`). Holding / e-stop / after a hold: the jerk-limited joint [`Brake`],
+//!    then rest.
+//! 5. Safety layer (joint clamps) relative to `q_sent`; if it or the edge guard changed anything
+//!    the filter is re-synced to what was really sent.
 
 use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
 use teleop_protocol::Valid;
@@ -29,6 +33,7 @@ use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::pose::apply_delta;
 
 use super::config::{ConfigError, PipelineConfig};
+use super::edge;
 use super::filter::{FilterCtx, MotionFilter, NoneFilter, twist_between};
 use super::intake::{CmdAge, Intake, OpKey, Reject, s_to_ns};
 use super::latency::MIN_SCALE;
@@ -40,6 +45,10 @@ use crate::kinematics::{Chain, DampingLaw, Joints, dls_solve, manipulability};
 
 /// DLS iterations per cycle for the `none` filter (its target may be far away).
 const NONE_IK_ITERATIONS: usize = 4;
+/// With safety on, the `none` filter's Cartesian step per cycle is at most this (m) …
+const NONE_SAFE_STEP_M: f64 = 0.005;
+/// … and this (rad): the safety layer's joint speed cap binds before it does.
+const NONE_SAFE_STEP_RAD: f64 = 0.03;
 
 /// What [`Pipeline::offer`] accepted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -627,6 +636,8 @@ impl Pipeline {
         // 4. Desired joints.
         let mut clamps = Clamps::default();
         let mut saturated = false;
+        let mut limit = None;
+        let mut guarded = false;
         let q_raw = match self.state {
             SiteState::Engaged => {
                 let ctx = FilterCtx {
@@ -654,7 +665,40 @@ impl Pipeline {
                         clamps.workspace = true;
                     }
                 }
-                self.ik(&x_des, &fk_cmd, &jac, lambda)
+                let q_ik = self.ik(&x_des, &fk_cmd, &jac, lambda);
+                if self.cfg.safety.enabled {
+                    // The edge guard (part of the safety layer: off with it, as in `eval`'s
+                    // `none` / `paper` rows): slow and stop at the edge, never wander.
+                    let v = edge::guard(&edge::EdgeStep {
+                        chain: &self.chain,
+                        cfg: &self.cfg.safety,
+                        dt_s: dt,
+                        q_sent: &self.q_sent,
+                        d_prev: &self.d_prev,
+                        fk_sent: &fk_cmd,
+                        manipulability: w,
+                        jacobian: &jac,
+                        damping: lambda,
+                        x_des: &x_des,
+                        target: self.target.as_ref(),
+                        q_raw: &q_ik,
+                    });
+                    let at_box = clamps.workspace
+                        || self
+                            .cfg
+                            .safety
+                            .workspace
+                            .as_ref()
+                            .zip(self.target.as_ref())
+                            .is_some_and(|(b, t)| {
+                                edge::held_at_box(b, &fk_cmd.translation.vector, t)
+                            });
+                    limit = v.limit.or(at_box.then_some(EdgeLimit::Workspace));
+                    guarded = v.q != q_ik;
+                    v.q
+                } else {
+                    q_ik
+                }
             }
             SiteState::Fault => self.q_sent,
             _ => {
@@ -686,9 +730,16 @@ impl Pipeline {
         };
         let commanded = self.chain.fk_tool(&q_cmd);
         let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
-        if self.state == SiteState::Engaged && (clamps.any() || q_cmd != q_raw) {
+        if self.state == SiteState::Engaged
+            && (clamps.any() || q_cmd != q_raw || guarded || limit.is_some())
+        {
+            // Also after the edge guard scaled the step: the filter continues from what was
+            // really sent, so it cannot wind up against the edge and jump on the way back.
             let twist = jac * Vector6::from(d) / dt;
             self.filter.get().resync(&commanded, &twist);
+        }
+        if limit.is_some() {
+            self.counters.edge_limited += 1;
         }
         self.count(&clamps, saturated);
         self.d_prev2 = self.d_prev;
@@ -708,7 +759,7 @@ impl Pipeline {
             clamps,
             filter_saturated: saturated,
             manipulability: w,
-            limit: None,
+            limit,
         }
     }
 
@@ -733,6 +784,20 @@ impl Pipeline {
             let dq = dls_solve(j, &twist_between(x_des, fk), l);
             std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
         };
+        if matches!(self.filter, Filter::None(_)) && self.cfg.safety.enabled {
+            // With the safety layer (and so the edge guard) on, `none` moves straight at its
+            // far target: one exact step along the line, at most a few mm, instead of
+            // iterating to the target through joint space (a curve the guard would stop as
+            // leaving the commanded direction).
+            let e = twist_between(x_des, fk_cmd);
+            let n_p = e.fixed_rows::<3>(0).norm() / NONE_SAFE_STEP_M;
+            let n_r = e.fixed_rows::<3>(3).norm() / NONE_SAFE_STEP_RAD;
+            let k = 1.0 / n_p.max(n_r).max(1.0);
+            let dq = dls_solve(jac, &(e * k), lambda);
+            return std::array::from_fn(|i| {
+                self.q_sent[i] + if dq[i].is_finite() { dq[i] } else { 0.0 }
+            });
+        }
         let mut q = step(&self.q_sent, fk_cmd, jac, lambda);
         if matches!(self.filter, Filter::None(_)) {
             for _ in 1..NONE_IK_ITERATIONS {
