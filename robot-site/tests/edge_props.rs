@@ -16,6 +16,7 @@ use teleop_robot_site::kinematics::{Chain, Joints, manipulability};
 use teleop_robot_site::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
 use teleop_robot_site::melfa::sim::{SimConfig, SimCore};
 use teleop_robot_site::pipeline::edge::W_SLOW;
+use teleop_robot_site::pipeline::intake::CmdAge;
 use teleop_robot_site::pipeline::supervisor::EdgeLimit;
 use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
 
@@ -165,7 +166,11 @@ fn run(
         }
         while in_flight.front().is_some_and(|(due, _)| *due <= now) {
             let (_, c) = in_flight.pop_front().unwrap();
-            let _ = pl.offer(&c, LATENCY_NS as i64, now);
+            let age = CmdAge::Judged {
+                age_ns: LATENCY_NS as i64,
+                link_ns: LATENCY_NS as i64,
+            };
+            let _ = pl.offer(&c, age, now);
         }
         let out = pl.step(now, &q_meas, &wrench, 1.0);
         move_packet(&out.q_cmd, &mut tx);
