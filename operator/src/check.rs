@@ -574,10 +574,15 @@ fn latency_line(keys: &Keys, rtts: &[Duration], s: &CheckSettings, r: &mut Repor
             );
         }
         Some(scale) => {
-            let stale = if one_way_s > DEFAULT_MAX_AGE_S {
+            // The site's stale gate is relative to the link (DESIGN §6.2): a steady latency
+            // drops nothing; a command later than the median one-way latency by more than
+            // max_age is dropped. Half the RTT spread above the median estimates that lateness.
+            let late_s = (sorted[sorted.len() - 1].as_secs_f64() - med.as_secs_f64()) / 2.0;
+            let stale = if late_s > DEFAULT_MAX_AGE_S {
                 format!(
-                    "; at the site's default intake.max_age_s ({:.0} ms) every command would \
-                     be dropped as stale",
+                    "; commands up to {:.0} ms later than the median would pass the site's \
+                     default intake.max_age_s ({:.0} ms) and be dropped as stale",
+                    late_s * 1e3,
                     DEFAULT_MAX_AGE_S * 1e3
                 )
             } else {
@@ -893,7 +898,7 @@ NTP (chrony, systemd-timesyncd) on both PCs so logs and recordings line up";
             format!(
                 "the site (clock sync at {sync_hz} Hz with the holder) did not query {key} during \
                  the {:.0} ms the lease was held; without clock sync it cannot judge command age \
-                 and drives at speed scale {MIN_SCALE}",
+                 and our commands move nothing (DESIGN §6.2)",
                 ms(held)
             ),
             Some(&format!(

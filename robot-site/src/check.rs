@@ -516,9 +516,8 @@ fn clock_line(
             Outcome::Fail,
             format!(
                 "{op}: no reply from {key} in {} tries: without clock sync the site cannot \
-                 judge command age and drives at speed scale {}",
+                 judge command age and the operator's commands move nothing (DESIGN §6.2)",
                 o.clock_exchanges,
-                latency::MIN_SCALE
             ),
             Some(&format!(
                 "let the site's queries reach the operator PC: router ACLs must pass queries on \
@@ -548,14 +547,19 @@ fn clock_line(
         best.rtt_ns as f64 * 0.5e-6
     );
     const LATENCY_FIX: &str = "shorten the path (same LAN, a router nearer the cell, QUIC on \
-lossy links); on a WAN, raise intake.max_age_s above the one-way latency";
-    if one_way_s > max_age_s {
+lossy links); on a jittery WAN, raise intake.max_age_s above the lateness";
+    // The stale gate is relative to the link (DESIGN §6.2): a steady latency drops nothing; a
+    // command later than the median one-way latency by more than max_age is dropped. Half the
+    // RTT spread above the median estimates how late commands come.
+    let late_s = (rtts_ns[n - 1] - median_ns) as f64 * 0.5e-9;
+    if late_s > max_age_s {
         return Line::new(
             WHAT,
-            Outcome::Fail,
+            Outcome::Warn,
             format!(
-                "{measured}: above intake.max_age_s = {:.0} ms, every command would be dropped \
-                 as stale",
+                "{measured}: commands up to {:.0} ms later than the median would pass \
+                 intake.max_age_s = {:.0} ms and be dropped as stale",
+                late_s * 1e3,
                 max_age_s * 1e3
             ),
             Some(LATENCY_FIX),
