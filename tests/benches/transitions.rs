@@ -204,27 +204,28 @@ fn analyse(cycles: &[Cycle], t_put_ns: u64) -> Option<Braking> {
         dist(cycles[i_put].commanded, cycles[i_put - 20].commanded) / (span_ns as f64 / 1e9);
     let ms = |c: &Cycle| (c.t_ns as f64 - t_put_ns as f64) / 1e6;
     let after = &cycles[i_put + 1..];
-    let reduced = (0..after.len()).find(|&k| {
-        let prev = if k == 0 {
-            &cycles[i_put]
-        } else {
-            &after[k - 1]
-        };
-        dist(after[k].commanded, prev.commanded) < 0.95 * mean
-    })?;
-    let reduced = ms(&after[reduced]);
     let rest = (0..after.len().saturating_sub(STOP_REST_CYCLES as usize)).find(|&k| {
         after[k..k + STOP_REST_CYCLES as usize]
             .iter()
             .all(|c| c.qd_cmd_max < STOP_REST_SPEED_RAD_S)
     })?;
+    // The brake: the run of non-increasing steps that ends at rest. Walk back from rest to the
+    // run's first cycle (a step larger than the one before it); the first reduced step is the
+    // one after it, never before the put.
+    let step = |i: usize| dist(cycles[i].commanded, cycles[i - 1].commanded);
+    let i_rest = i_put + 1 + rest;
+    let mut j = i_rest;
+    while j > i_put - 19 && step(j - 1) + 1e-9 >= step(j) {
+        j -= 1;
+    }
+    let reduced = ms(&cycles[(j + 1).max(i_put + 1)]);
     let t_end = t_put_ns + 600_000_000;
     let i_end = cycles.iter().rposition(|c| c.t_ns <= t_end)?;
     Some(Braking {
         speed_m_s,
         jitter: min / mean,
         reduced_ms: reduced,
-        rest_ms: ms(&after[rest]),
+        rest_ms: ms(&cycles[i_rest]),
         commanded_mm: dist(cycles[i_put].commanded, cycles[i_end].commanded) * 1e3,
         measured_mm: dist(cycles[i_put].measured, cycles[i_end].measured) * 1e3,
     })
@@ -294,17 +295,29 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
 
-    // Baseline: P → S and P → site session, same publisher QoS, same run.
+    // Baseline: P → site session (the e-stop's hop), and P → site session → S, where a
+    // subscriber on the site's session re-puts every sample at once (the e-stop's whole way
+    // there and back, with no processing). Peers do not route between peers, so P → S direct
+    // is not a path here: both reach each other only through the site.
     let ping = format!("teleop/{CELL}/bench/ping");
+    let pong = format!("teleop/{CELL}/bench/pong");
     let ping_pub = p
         .declare_publisher(ping.clone())
         .priority(Priority::RealTime)
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pong_pub = std::sync::Arc::new(
+        site.session()
+            .declare_publisher(pong.clone())
+            .priority(Priority::RealTime)
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?,
+    );
     let (btx, brx) = mpsc::channel::<Instant>();
     let _base_s = s
-        .declare_subscriber(ping.clone())
+        .declare_subscriber(pong.clone())
         .callback(move |_| {
             let _ = btx.send(Instant::now());
         })
@@ -314,13 +327,14 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
     let _base_site = site
         .session()
         .declare_subscriber(ping.clone())
-        .callback(move |_| {
+        .callback(move |x| {
             let _ = ctx.send(Instant::now());
+            let _ = pong_pub.put(x.payload().clone()).wait();
         })
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     tokio::time::sleep(Duration::from_millis(1000)).await;
-    let (mut base_ps, mut base_psite) = (Vec::new(), Vec::new());
+    let (mut base_relay, mut base_psite) = (Vec::new(), Vec::new());
     for k in 0..550 {
         while brx.try_recv().is_ok() {}
         while crx.try_recv().is_ok() {}
@@ -334,17 +348,18 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
             .put(body)
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let a = brx.recv_timeout(Duration::from_millis(500))?;
         let b = crx.recv_timeout(Duration::from_millis(500))?;
+        let a = brx.recv_timeout(Duration::from_millis(500))?;
         if k >= 50 {
-            base_ps.push((a - t0).as_secs_f64() * 1e3);
+            base_relay.push((a - t0).as_secs_f64() * 1e3);
             base_psite.push((b - t0).as_secs_f64() * 1e3);
         }
         tokio::time::sleep(Duration::from_micros(6_000 + (k * 7919 % 8_000) as u64)).await;
     }
 
     let renewer = op.spawn_renewer();
-    let (mut to_status, mut t_puts) = (Vec::new(), Vec::new());
+    let (mut to_status, mut to_control, mut t_puts, mut notes) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps {
         if site.status().state == SiteState::Estop {
             let r = p
@@ -375,11 +390,34 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
             .put(body)
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        stream(&mut op, epoch, sign, MOVE_S, AFTER_S).await?;
+        // The stream goes on in a task; this thread polls the control loop's state (the
+        // latest cycle's snapshot, via `status()`) every 200 us.
+        let post = tokio::spawn(async move {
+            stream(&mut op, epoch, sign, MOVE_S, AFTER_S)
+                .await
+                .map(|()| op)
+        });
+        let seen = loop {
+            if site.status().state == SiteState::Estop {
+                break Instant::now();
+            }
+            anyhow::ensure!(t0.elapsed() < Duration::from_secs(2), "never e-stopped");
+            std::thread::sleep(Duration::from_micros(200));
+        };
+        to_control.push((seen - t0).as_secs_f64() * 1e3);
+        op = post.await??;
         let t1 = rx.recv_timeout(Duration::from_secs(3))?;
         to_status.push((t1 - t0).as_secs_f64() * 1e3);
         t_puts.push(t_put_wall);
         tokio::time::sleep(Duration::from_secs_f64(SETTLE_S)).await;
+        let st = site.status();
+        notes.push(format!(
+            "state {:?}, fault {:?}, faults {}, missed replies {}",
+            st.state,
+            st.fault.map(|f| f.code),
+            st.counters.faults,
+            st.counters.missed_replies
+        ));
     }
     renewer.abort();
     let end = site.status();
@@ -390,7 +428,26 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
     site.shutdown().await?;
 
     let cycles = read_cycles(&rec);
-    let b: Vec<Braking> = t_puts.iter().filter_map(|&t| analyse(&cycles, t)).collect();
+    let per_rep: Vec<Option<Braking>> = t_puts.iter().map(|&t| analyse(&cycles, t)).collect();
+    for (k, (r, note)) in per_rep.iter().zip(&notes).enumerate() {
+        match r {
+            Some(x) => println!(
+                "  rep {k:>2}: {:.3} m/s, (a) {:.2} ms, control {:.2} ms, (b) {:.2} ms, (c) {:.2} ms, braking {:.2} / {:.2} mm; {note}",
+                x.speed_m_s,
+                to_status[k],
+                to_control[k],
+                x.reduced_ms,
+                x.rest_ms,
+                x.commanded_mm,
+                x.measured_mm
+            ),
+            None => println!(
+                "  rep {k:>2}: (a) {:.2} ms, not analysed (no reduced step or no rest in the recording); {note}",
+                to_status[k]
+            ),
+        }
+    }
+    let b: Vec<Braking> = per_rep.into_iter().flatten().collect();
     println!(
         "e-stop: {reps} reps, {} analysed from {} recorded cycles; site state at end {:?}, faults {}, simulator alarm {alarm:?}",
         b.len(),
@@ -399,27 +456,33 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
         end.counters.faults,
     );
     let col = |f: fn(&Braking) -> f64| b.iter().map(f).collect::<Vec<_>>();
-    let bp50 = pct(&base_ps).1;
+    let bp50 = pct(&base_relay).1;
     println!(
         "{:<58} {:>4} {:>4} {:>10} {:>10} {:>10} {:>9}",
         "measure", "unit", "n", "p50", "p99", "max", "x base p50"
     );
     row(
-        "bare zenoh put P -> subscriber on S (base)",
+        "bare zenoh put P -> subscriber on site session (1 hop)",
         "ms",
-        &base_ps,
+        &base_psite,
         Some(bp50),
     );
     row(
-        "bare zenoh put P -> subscriber on site session",
+        "bare zenoh P -> site session -> S, relayed (base)",
         "ms",
-        &base_psite,
+        &base_relay,
         Some(bp50),
     );
     row(
         "(a) e-stop put -> first status `estop` on S",
         "ms",
         &to_status,
+        Some(bp50),
+    );
+    row(
+        "e-stop put -> control loop in `estop` (status() polled)",
+        "ms",
+        &to_control,
         Some(bp50),
     );
     row(
@@ -453,9 +516,9 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
         None,
     );
     row(
-        "pre-put step jitter (min / mean of 20 steps)",
-        "",
-        &col(|x| x.jitter),
+        "largest dip of a pre-put step below its mean (20 steps)",
+        "%",
+        &col(|x| (1.0 - x.jitter) * 100.0),
         None,
     );
     let (_, a50, a99, _) = pct(&to_status);
