@@ -16,19 +16,24 @@
 //! latched site) → 0.4 s settle. Figures, all from the e-stop `put`:
 //! - **(a) status**: the first `SiteStatus` with `state: "estop"` in S's subscriber callback
 //!   (Instant, same process clock as the put).
-//! - **(b) first reduced step**: the first recorded control cycle (`/site/commanded`, one
-//!   sample per cycle, site wall clock) whose commanded tool step is below 95 % of the mean
-//!   step of the 20 cycles before the put. The put's time is taken on a `WallClock` built the
-//!   same way as the site's (monotonic + one wall offset), so both are on one clock. The
-//!   pre-put step jitter (min ÷ mean) is printed to show the 95 % threshold is above noise.
+//! - **control loop in `estop`**: `RunningSite::status()` (the latest cycle's snapshot)
+//!   polled every 200 µs from the bench thread after the put, while a task streams on.
+//! - **(b) first reduced step**: from the recording (`/site/commanded`, one sample per control
+//!   cycle, stamped on the site's wall clock): walking back from rest along the run of
+//!   non-increasing commanded tool steps, the cycle after the run's first one (never before the
+//!   put). The put's time is taken on a `WallClock` built the same way as the site's
+//!   (monotonic + one wall offset) right after it starts, so both are on one clock; (b) agrees
+//!   with the polled row to within the 200 µs poll in most repetitions.
 //! - **(c) at rest**: the first of `STOP_REST_CYCLES` consecutive cycles with every commanded
 //!   joint speed (`/site/joint_command` velocity) below `STOP_REST_SPEED_RAD_S`.
 //! - **braking distance**: tool position at the last cycle before the put → 0.6 s after it,
 //!   commanded and measured (FK of the simulator's encoders), mm.
 //!
-//! Baseline (same run, same two sessions, same P publisher QoS): P `put`s a small payload on a
-//! bench key; arrival in a subscriber on S (P → S: the e-stop's path there and back is
-//! P → site → S) and on the site's own session (P → site: the e-stop's first hop).
+//! Baseline (same run, same sessions, same publisher QoS), 500 samples after 50 warm-up:
+//! P `put`s a small payload on a bench key; a subscriber on the site's own session stamps it
+//! (P → site: the e-stop's hop) and re-puts it at once from its callback to a subscriber on S
+//! (P → site → S: the e-stop's and its status's way, with no processing: the base). Peers do
+//! not route between peers, so P → S direct is not a path in this topology.
 //!
 //! Controlled stop: `STOPS` fresh sites, each driven at 0.1 m/s for 0.6 s by a scripted
 //! operator that keeps streaming; then `shutdown()`. Reported: time from the call to its return
@@ -103,7 +108,7 @@ fn wait_until(site: &RunningSite, what: &str, f: impl Fn(&SiteStatus) -> bool) {
 }
 
 /// Streams `x = sign · v · t` engaged at 100 Hz (absolute deadlines) for `secs`, continuing
-/// from `t0_s` into the ramp; calls `at` once when `at_s` into the stream has passed.
+/// from `t0_s` into the ramp.
 async fn stream(
     op: &mut ScriptedOperator,
     epoch: u64,
@@ -185,7 +190,7 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// What the recording says about one e-stop at wall time `t_put_ns`.
 struct Braking {
     speed_m_s: f64,
-    jitter: f64,
+    step_jitter: f64,
     reduced_ms: f64,
     rest_ms: f64,
     commanded_mm: f64,
@@ -223,7 +228,7 @@ fn analyse(cycles: &[Cycle], t_put_ns: u64) -> Option<Braking> {
     let i_end = cycles.iter().rposition(|c| c.t_ns <= t_end)?;
     Some(Braking {
         speed_m_s,
-        jitter: min / mean,
+        step_jitter: min / mean,
         reduced_ms: reduced,
         rest_ms: ms(&cycles[i_rest]),
         commanded_mm: dist(cycles[i_put].commanded, cycles[i_end].commanded) * 1e3,
@@ -518,7 +523,7 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
     row(
         "largest dip of a pre-put step below its mean (20 steps)",
         "%",
-        &col(|x| (1.0 - x.jitter) * 100.0),
+        &col(|x| (1.0 - x.step_jitter) * 100.0),
         None,
     );
     let (_, a50, a99, _) = pct(&to_status);
