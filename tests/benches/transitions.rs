@@ -28,6 +28,9 @@
 //!   joint speed (`/site/joint_command` velocity) below `STOP_REST_SPEED_RAD_S`.
 //! - **braking distance**: tool position at the last cycle before the put → 0.6 s after it,
 //!   commanded and measured (FK of the simulator's encoders), mm.
+//! A repetition counts only if the site was `engaged` just before the put and the commanded
+//! tool moved at >= 0.05 m/s over the 20 cycles before it; every repetition is printed with
+//! its state before the put and the site's fault/missed-reply counters after it.
 //!
 //! Baseline (same run, same sessions, same publisher QoS), 500 samples after 50 warm-up:
 //! P `put`s a small payload on a bench key; a subscriber on the site's own session stamps it
@@ -363,8 +366,8 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
     }
 
     let renewer = op.spawn_renewer();
-    let (mut to_status, mut to_control, mut t_puts, mut notes) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut to_status, mut to_control, mut t_puts, mut notes, mut engaged) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps {
         if site.status().state == SiteState::Estop {
             let r = p
@@ -389,6 +392,7 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
             reason: "transitions bench".into(),
             t_ns: teleop_protocol::time::unix_now_ns(),
         })?;
+        let before_put = site.status().state;
         let t_put_wall = wall.wall_ns(mono_now_ns());
         let t0 = Instant::now();
         estop_pub
@@ -416,8 +420,9 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
         t_puts.push(t_put_wall);
         tokio::time::sleep(Duration::from_secs_f64(SETTLE_S)).await;
         let st = site.status();
+        engaged.push(before_put == SiteState::Engaged);
         notes.push(format!(
-            "state {:?}, fault {:?}, faults {}, missed replies {}",
+            "before the put {before_put:?}; after: state {:?}, fault {:?}, faults {}, missed replies {}",
             st.state,
             st.fault.map(|f| f.code),
             st.counters.faults,
@@ -452,9 +457,28 @@ async fn estops(reps: usize) -> anyhow::Result<()> {
             ),
         }
     }
-    let b: Vec<Braking> = per_rep.into_iter().flatten().collect();
+    // A repetition counts only if the arm was moving when the e-stop went out (engaged, at
+    // >= 0.05 m/s): under load a debug build can fault on missed replies before the put.
+    let keep: Vec<bool> = per_rep
+        .iter()
+        .zip(&engaged)
+        .map(|(r, &e)| e && r.as_ref().is_some_and(|x| x.speed_m_s >= 0.05))
+        .collect();
+    let kept = |v: &[f64]| -> Vec<f64> {
+        v.iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(x, _)| *x)
+            .collect()
+    };
+    let (to_status, to_control) = (kept(&to_status), kept(&to_control));
+    let b: Vec<Braking> = per_rep
+        .into_iter()
+        .zip(&keep)
+        .filter_map(|(r, k)| r.filter(|_| *k))
+        .collect();
     println!(
-        "e-stop: {reps} reps, {} analysed from {} recorded cycles; site state at end {:?}, faults {}, simulator alarm {alarm:?}",
+        "e-stop: {reps} reps, {} counted (moving at the put, analysed) from {} recorded cycles; site state at end {:?}, faults {}, simulator alarm {alarm:?}",
         b.len(),
         cycles.len(),
         end.state,
