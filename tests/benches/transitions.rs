@@ -28,6 +28,7 @@
 //!   joint speed (`/site/joint_command` velocity) below `STOP_REST_SPEED_RAD_S`.
 //! - **braking distance**: tool position at the last cycle before the put → 0.6 s after it,
 //!   commanded and measured (FK of the simulator's encoders), mm.
+//!
 //! A repetition counts only if the site was `engaged` just before the put and the commanded
 //! tool moved at >= 0.05 m/s over the 20 cycles before it; every repetition is printed with
 //! its state before the put and the site's fault/missed-reply counters after it.
