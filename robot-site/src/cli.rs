@@ -1,5 +1,5 @@
-//! Helpers the binary calls: the shutdown signal and the standalone simulator loop. Kept in the
-//! library so the binary stays a thin parser.
+//! Helpers the binary calls: the shutdown signal, the standalone simulator loop and the one-line
+//! error report. Kept in the library so the binary stays a thin parser.
 
 use std::net::{IpAddr, SocketAddr};
 use std::time::Duration;
@@ -27,6 +27,29 @@ pub async fn shutdown_signal() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
+}
+
+/// An error and its sources on one line, `outer: cause: root`, each text once.
+///
+/// The library's errors follow the thiserror habit `#[error("controller: {0}")] X(#[from] E)`:
+/// the message already ends with its source's text, so printing the chain (`{:#}`) would say
+/// everything twice (a failed handshake printed its whole fix list twice). A source whose text
+/// its parent's message already contains is therefore not printed again; its own source still
+/// is, so nothing of the chain is lost.
+pub fn error_chain(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = err.to_string();
+    let mut parent = out.clone();
+    let mut next = err.source();
+    while let Some(e) = next {
+        let text = e.to_string();
+        if !parent.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        parent = text;
+        next = e.source();
+    }
+    out
 }
 
 /// Errors of the standalone simulator.
@@ -71,4 +94,46 @@ pub fn run_sim(
     rt.block_on(shutdown_signal());
     h.shutdown();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    enum Outer {
+        #[error("controller: {0}")]
+        Embeds(#[from] Middle),
+        #[error("could not start")]
+        Hides(#[source] Middle),
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    enum Middle {
+        #[error("no reply; check the program")]
+        NoReply,
+        #[error("socket")]
+        Socket(#[source] std::io::Error),
+    }
+
+    #[test]
+    fn each_text_once_and_no_source_lost() {
+        let e = Outer::Embeds(Middle::NoReply);
+        assert_eq!(
+            format!("{:#}", anyhow::Error::new(Outer::Embeds(Middle::NoReply))),
+            "controller: no reply; check the program: no reply; check the program",
+            "the duplication this function exists for"
+        );
+        assert_eq!(error_chain(&e), "controller: no reply; check the program");
+        // A parent that does not repeat its source: the source is printed.
+        let e = Outer::Hides(Middle::NoReply);
+        assert_eq!(error_chain(&e), "could not start: no reply; check the program");
+        // A repeated level is skipped, the level below it is still printed.
+        let io = std::io::Error::other("refused");
+        let e = Outer::Embeds(Middle::Socket(io));
+        assert_eq!(error_chain(&e), "controller: socket: refused");
+        // Through anyhow, as the binary prints it.
+        let a = anyhow::Error::new(Outer::Embeds(Middle::NoReply));
+        assert_eq!(error_chain(a.as_ref()), "controller: no reply; check the program");
+    }
 }

@@ -41,6 +41,14 @@ pub enum ConfigError {
         /// What is wrong.
         problem: String,
     },
+    /// The configuration could not be written out (`print-config`; not expected to happen).
+    #[error("config: cannot print {section}: {message}")]
+    Print {
+        /// The section.
+        section: &'static str,
+        /// The serializer's message.
+        message: String,
+    },
     /// The pipeline section is invalid.
     #[error("config: pipeline: {0}")]
     Pipeline(#[from] crate::pipeline::config::ConfigError),
@@ -224,7 +232,7 @@ pub struct RawSiteConfig {
 }
 
 /// Validated configuration.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SiteConfig {
     /// Robot cell id.
     pub cell: CellId,
@@ -490,19 +498,45 @@ impl SiteConfig {
         Duration::from_secs_f64(self.controller.cycle_ms * 1e-3)
     }
 
-    /// The effective configuration as JSON (served on `teleop/{cell}/site/config`).
+    /// The effective configuration as JSON (served on `teleop/{cell}/site/config`, recorded as
+    /// the `config` metadata, printed by `print-config`): exactly the file's tables and keys
+    /// (`pipeline` a structured table like the others, `null` for an unset optional key), so the
+    /// same values written as TOML load back to this configuration ([`SiteConfig::to_toml`]).
     pub fn to_json(&self) -> serde_json::Value {
         serde_json::json!({
             "cell": self.cell.as_str(),
             "zenoh": self.zenoh,
             "controller": self.controller,
-            "pipeline": format!("{:?}", self.pipeline),
-            "filter": self.pipeline.filter.as_str(),
-            "safety": self.pipeline.safety.enabled,
+            "pipeline": self.pipeline,
             "publish": self.publish,
             "lease": self.lease,
             "record": self.record,
-            "version": env!("CARGO_PKG_VERSION"),
+        })
+    }
+
+    /// The effective configuration as a file: every key with the value it resolved to (unset
+    /// optional keys left out). Loading it gives back this configuration (`print-config --toml`).
+    pub fn to_raw(&self) -> Result<RawSiteConfig, ConfigError> {
+        let pipeline = toml::Value::try_from(&self.pipeline).map_err(|e| ConfigError::Print {
+            section: "[pipeline]",
+            message: e.to_string(),
+        })?;
+        Ok(RawSiteConfig {
+            cell: Some(self.cell.as_str().to_owned()),
+            zenoh: self.zenoh.clone(),
+            controller: self.controller.clone(),
+            pipeline: Some(pipeline),
+            publish: self.publish.clone(),
+            lease: self.lease.clone(),
+            record: self.record.clone(),
+        })
+    }
+
+    /// [`SiteConfig::to_raw`] as TOML text.
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string(&self.to_raw()?).map_err(|e| ConfigError::Print {
+            section: "the file",
+            message: e.to_string(),
         })
     }
 }
@@ -565,5 +599,25 @@ mod tests {
         assert!(SiteConfig::parse("[controller]\ncycle_ms = 0.1", "t").is_err());
         assert!(SiteConfig::parse("cell = \"a/b\"", "t").is_err());
         assert!(SiteConfig::parse("[lease]\nttl_ms = 5", "t").is_err());
+    }
+
+    #[test]
+    fn printed_config_loads_back_to_the_same_configuration() {
+        let text = "cell = \"c3\"\nrecord = \"r.mcap\"\n[controller]\ncycle_ms = 7.11\n\
+                    [pipeline]\nfilter = \"paper\"\n[pipeline.paper]\ns_p_m_s = 0.2\n\
+                    [pipeline.safety.workspace]\nmin_m = [-0.5, -0.5, 0.0]\nmax_m = [0.5, 0.5, 0.9]\n";
+        let cfg = SiteConfig::parse(text, "t.toml").unwrap();
+        let printed = cfg.to_toml().unwrap();
+        assert_eq!(SiteConfig::parse(&printed, "printed").unwrap(), cfg, "{printed}");
+        // The pipeline is a table of keys, not a debug string, in both forms.
+        assert!(printed.contains("[pipeline.smooth]"), "{printed}");
+        assert!(!printed.contains("PipelineConfig"), "{printed}");
+        let json = cfg.to_json();
+        assert_eq!(json["pipeline"]["filter"], "paper");
+        assert_eq!(json["pipeline"]["paper"]["s_p_m_s"], 0.2);
+        assert_eq!(json["pipeline"]["safety"]["workspace"]["max_m"][2], 0.9);
+        // `cycle_s` follows `controller.cycle_ms`; it is not printed as a key of its own.
+        assert!(json["pipeline"].get("cycle_s").is_none());
+        assert!(!printed.contains("cycle_s"), "{printed}");
     }
 }

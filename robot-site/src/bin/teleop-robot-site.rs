@@ -117,8 +117,13 @@ enum Cmd {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
-    /// Print the effective configuration as TOML-equivalent JSON and exit.
-    PrintConfig,
+    /// Print the effective configuration (the file's tables and keys, every flag applied) as
+    /// JSON, or with --toml as a config file that loads back to the same configuration.
+    PrintConfig {
+        /// Print TOML (a complete `--config` file) instead of JSON.
+        #[arg(long)]
+        toml: bool,
+    },
     /// Preflight checklist.
     Check,
 }
@@ -151,7 +156,7 @@ fn main() -> ExitCode {
     match real_main(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", cli::error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }
@@ -168,9 +173,17 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             rt.block_on(teleop_robot_site::site::run(cfg, cli::shutdown_signal()))?;
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::PrintConfig => {
+        Cmd::PrintConfig { toml } => {
             let cfg = load(&cli.run)?;
-            println!("{}", serde_json::to_string_pretty(&cfg.to_json())?);
+            if toml {
+                println!(
+                    "# teleop-robot-site {}: effective configuration (print-config --toml)",
+                    env!("CARGO_PKG_VERSION")
+                );
+                print!("{}", cfg.to_toml()?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&cfg.to_json())?);
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Sim {
@@ -241,7 +254,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = match load(&cli.run) {
                 Ok(c) => c,
                 Err(e) => {
-                    println!("FAIL  config: {e:#}");
+                    println!("FAIL  config: {}", cli::error_chain(e.as_ref()));
                     println!("      fix: correct the named key (print-config shows the defaults)");
                     return Ok(ExitCode::FAILURE);
                 }

@@ -2,13 +2,14 @@
 //!
 //! Owns: every tunable of the pipeline, its default and its admissible range. The structs derive
 //! `serde::Deserialize` with `deny_unknown_fields` and `default`, so the site's TOML loader can map
-//! a `[pipeline]` table straight into them (a misspelt key is an error naming the key).
+//! a `[pipeline]` table straight into them (a misspelt key is an error naming the key), and
+//! `serde::Serialize`, so `print-config` prints them as the same table.
 //! Must never: read files or the environment, or be consulted per cycle for anything but plain
 //! field reads (validation runs once, in [`crate::pipeline::Pipeline::new`]).
 //!
 //! Units are in the names: `_s` seconds, `_m` metres, `_rad` radians, `_hz` hertz, `_n` newtons.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use teleop_protocol::messages::FilterKind;
 use thiserror::Error;
 
@@ -67,11 +68,13 @@ fn in_range(field: &'static str, value: f64, min: f64, max: f64) -> Result<(), C
 }
 
 /// Whole-pipeline configuration.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     /// Nominal controller cycle (s); every per-cycle limit uses this, never elapsed time.
-    /// 3.5 ms for the CR800-D.
+    /// 3.5 ms for the CR800-D. The site sets it from `controller.cycle_ms`, so it is not printed
+    /// (`print-config` shows `controller.cycle_ms`).
+    #[serde(skip_serializing)]
     pub cycle_s: f64,
     /// Selected motion filter.
     pub filter: FilterKind,
@@ -114,7 +117,7 @@ impl PipelineConfig {
 }
 
 /// Intake gates (DESIGN §6.2).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntakeConfig {
     /// A command whose age on the site clock exceeds the link's one-way latency by more than
@@ -160,7 +163,7 @@ impl IntakeConfig {
 }
 
 /// Watchdogs and the braking profile of `holding` / `estop`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WatchdogConfig {
     /// No accepted command for this long while engaged → `holding` (trips at exactly this age).
@@ -195,7 +198,7 @@ impl WatchdogConfig {
 
 /// Algorithm 1 of Rosen & Jha. The paper publishes no numeric values; these defaults are ours
 /// (see [`crate::pipeline::paper`] for the interpretation of each symbol).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PaperConfig {
     /// `s_p`: commanded translation speed when above the noise threshold, m/s.
@@ -233,7 +236,7 @@ impl PaperConfig {
 }
 
 /// The smooth filter (see [`crate::pipeline::smooth`] for the stages and the reasoning).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SmoothConfig {
     /// One Euro `mincutoff` for position, Hz.
@@ -386,7 +389,7 @@ impl SmoothConfig {
 }
 
 /// Axis-aligned workspace box in the base frame, m.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WorkspaceBox {
     /// Lower corner `[x, y, z]`, m.
@@ -396,7 +399,7 @@ pub struct WorkspaceBox {
 }
 
 /// Safety layer (DESIGN §6.3), after any filter.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
     /// Off only for evaluation ("what does the filter alone do").
