@@ -1,6 +1,7 @@
 //! Property tests of the site configuration (the bounded, in-CI twin of the `config_parse` fuzz
 //! target in fuzz/): arbitrary and mutated TOML never panics the loader; a valid file survives
-//! being printed and read back; an unknown key in any table is refused with its name.
+//! being printed and read back, and so does what `print-config` prints (TOML and JSON); an
+//! unknown key in any table is refused with its name.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -53,6 +54,27 @@ fn parse_and_reprint(text: &str) -> bool {
         ),
     }
     first.is_ok()
+}
+
+/// `print-config`'s two forms read back: the TOML (`--toml`) as a config file, the JSON into
+/// [`RawSiteConfig`] (whose unknown-key refusal still applies). Both must give `cfg` again;
+/// returns the TOML's, after checking the JSON's equals it.
+fn loads_back(cfg: &SiteConfig) -> SiteConfig {
+    let text = cfg.to_toml().unwrap();
+    let from_toml = SiteConfig::parse(&text, "printed.toml").unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let raw: RawSiteConfig = serde_json::from_value(cfg.to_json()).unwrap();
+    let from_json = SiteConfig::from_raw(raw).unwrap();
+    assert_eq!(from_json, from_toml, "{text}");
+    from_toml
+}
+
+#[test]
+fn examples_print_and_load_back() {
+    for text in EXAMPLES {
+        let cfg = SiteConfig::parse(text, "example.toml").unwrap();
+        assert_eq!(loads_back(&cfg), cfg);
+        assert!(!cfg.to_json().to_string().contains("PipelineConfig"));
+    }
 }
 
 #[test]
@@ -176,8 +198,14 @@ proptest! {
             raw["publish"]["feedback_hz"].as_float()
         );
         prop_assert_eq!(json["lease"]["ttl_ms"].as_i64(), raw["lease"]["ttl_ms"].as_integer());
-        prop_assert_eq!(json["filter"].as_str(), raw["pipeline"]["filter"].as_str());
+        prop_assert_eq!(json["pipeline"]["filter"].as_str(), raw["pipeline"]["filter"].as_str());
+        prop_assert_eq!(
+            json["pipeline"]["intake"]["max_age_s"].as_f64(),
+            raw["pipeline"]["intake"]["max_age_s"].as_float()
+        );
         prop_assert_eq!(json["zenoh"]["mode"].as_str(), raw["zenoh"]["mode"].as_str());
+        // And it loads back: the TOML as a file, the JSON into the file's tables.
+        prop_assert_eq!(&loads_back(&cfg), &cfg);
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! Every example configuration in configs/ loads and validates; unknown keys are named; and
 //! the `teleop-robot-site` binary, given `--robot` over a file a real controller must never run
 //! (no filter, no safety layer), refuses on every entry path naming the key and sends the
-//! controller nothing (issue 12 item 3).
+//! controller nothing (issue 12 item 3). `print-config` prints what loads back to the same
+//! configuration, and a failed handshake is reported once (issue 13).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -215,4 +216,93 @@ fn robot_flag_over_a_safe_file_goes_on_to_the_handshake() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// `print-config` prints what loads back: its TOML as a `--config` file, and its JSON read into
+/// the file's tables (unknown keys still refused), each give the effective configuration the
+/// same file and flags give (issue 13: the pipeline was a Rust debug string).
+#[test]
+fn print_config_loads_back_to_the_effective_configuration() {
+    use teleop_robot_site::config::{Overrides, RawSiteConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("in.toml");
+    std::fs::write(
+        &file,
+        "[controller]\ncycle_ms = 7.11\n[pipeline.smooth]\nv_max_m_s = 0.2\n\
+         [pipeline.safety.workspace]\nmin_m = [-0.6, -0.6, 0.0]\nmax_m = [0.6, 0.6, 1.0]\n",
+    )
+    .unwrap();
+    let flags = [
+        "--config",
+        file.to_str().unwrap(),
+        "--cell",
+        "c4",
+        "--filter",
+        "paper",
+        "--record",
+        "run.mcap",
+        "--listen",
+        "tcp/127.0.0.1:7555",
+    ];
+    let expected = SiteConfig::effective(
+        Some(&file),
+        &Overrides {
+            cell: Some("c4".into()),
+            filter: Some(teleop_protocol::messages::FilterKind::Paper),
+            record: Some("run.mcap".into()),
+            listen: vec!["tcp/127.0.0.1:7555".into()],
+            ..Overrides::default()
+        },
+    )
+    .unwrap();
+
+    let bin = workspace_binary("teleop-robot-site").unwrap();
+    let print = |extra: &[&str]| {
+        let out = Command::new(&bin)
+            .arg("print-config")
+            .args(extra)
+            .args(flags)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+
+    let toml_text = print(&["--toml"]);
+    let printed = dir.path().join("printed.toml");
+    std::fs::write(&printed, &toml_text).unwrap();
+    let back = SiteConfig::load(&printed).unwrap_or_else(|e| panic!("{e}\n{toml_text}"));
+    assert_eq!(back, expected, "{toml_text}");
+    assert!(!toml_text.contains("PipelineConfig"), "{toml_text}");
+
+    let json_text = print(&[]);
+    let json: serde_json::Value = serde_json::from_str(&json_text).unwrap();
+    assert_eq!(json["pipeline"]["smooth"]["v_max_m_s"], 0.2, "{json_text}");
+    let raw: RawSiteConfig =
+        serde_json::from_value(json).unwrap_or_else(|e| panic!("{e}\n{json_text}"));
+    assert_eq!(SiteConfig::from_raw(raw).unwrap(), expected, "{json_text}");
+}
+
+/// A controller that never answers: `run --robot` fails the NULL handshake and says so once,
+/// its fix list included (issue 13: the error and its source carried the same text, and the
+/// whole list was printed twice). `check --robot` prints its fix once too.
+#[test]
+fn a_failed_handshake_is_reported_once() {
+    let robot = FakeRobot::bind();
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let (ok, out) = run_site(&["run", "--robot", &robot.addr(), "--listen", &listen]);
+    assert!(!ok, "{out}");
+    assert!(robot.drain() > 0, "the handshake was never tried:\n{out}");
+    for text in ["no reply from the MELFA controller", "TELEOP.prg", "AUTOMATIC"] {
+        assert_eq!(out.matches(text).count(), 1, "{text:?} in:\n{out}");
+    }
+    let (ok, out) = run_site(&["check", "--robot", &robot.addr(), "--listen", &listen]);
+    assert!(!ok, "{out}");
+    assert!(out.contains("FAIL  controller"), "{out}");
+    assert_eq!(out.matches("TELEOP.prg").count(), 1, "{out}");
 }

@@ -175,14 +175,17 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Cmd::PrintConfig { toml } => {
             let cfg = load(&cli.run)?;
+            // `write!`, not `print!`: a closed pipe (`| head`) is an error, not a panic.
+            let mut out = std::io::stdout().lock();
             if toml {
-                println!(
+                writeln!(
+                    out,
                     "# teleop-robot-site {}: effective configuration (print-config --toml)",
                     env!("CARGO_PKG_VERSION")
-                );
-                print!("{}", cfg.to_toml()?);
+                )?;
+                write!(out, "{}", cfg.to_toml()?)?;
             } else {
-                println!("{}", serde_json::to_string_pretty(&cfg.to_json())?);
+                writeln!(out, "{}", serde_json::to_string_pretty(&cfg.to_json())?)?;
             }
             Ok(ExitCode::SUCCESS)
         }
