@@ -16,6 +16,10 @@
 //! - LDLJ / SPARC of the executed speed: 100 Hz resampling, zero-phase 4th-order Butterworth at
 //!   [`PREFILTER_HZ`], central-difference speed, segmented where speed < 5 % of the peak;
 //!   the median over movements is reported.
+//! - A run that faulted or was e-stopped: every figure is computed on the part before the first
+//!   `fault` / `estop` event ([`first_stop`]; what follows a fault — braking, a reset, a
+//!   re-approach — is not teleoperation); `faults` / `fault_codes` still count the whole run,
+//!   `first_fault_*` say when and why, and [`write_table`] prints a banner above the table.
 
 use std::collections::BTreeMap;
 use std::io::{self, Write};
@@ -178,6 +182,56 @@ pub struct TaskMetrics {
     pub peak_speed_exe_m_s: Option<f64>,
     /// Number of engaged segments.
     pub segments: usize,
+    /// Time of the first `fault` or `estop` event, s since the recording's start; when set,
+    /// every figure above except `faults` / `fault_codes` covers only the run before it.
+    #[serde(default)]
+    pub first_fault_s: Option<f64>,
+    /// Its code, e.g. `controller_alarm`, `estop_received`.
+    #[serde(default)]
+    pub first_fault_code: Option<String>,
+    /// Its kind: `fault` or `estop`.
+    #[serde(default)]
+    pub first_fault_kind: Option<String>,
+}
+
+/// Event kinds after which a run's figures mean nothing (the arm brakes, then is reset).
+pub const STOP_EVENT_KINDS: [&str; 2] = ["fault", "estop"];
+
+/// The first `fault` or `estop` event of the run, if any.
+pub fn first_stop(series: &Series) -> Option<&EventSample> {
+    series
+        .events
+        .iter()
+        .filter(|e| STOP_EVENT_KINDS.contains(&e.kind.as_str()))
+        .min_by_key(|e| e.t_ns_rel)
+}
+
+/// The run up to `cut_s` (inclusive): every sample and event at or before it; a success flag
+/// after it is dropped, and the status fault count with it (it spans the whole recording).
+pub fn truncated(series: &Series, cut_s: f64) -> Series {
+    let poses = |v: &[PoseSample]| -> Vec<PoseSample> {
+        v.iter().filter(|s| s.t_s <= cut_s).copied().collect()
+    };
+    let joints = |v: &[JointSample]| -> Vec<JointSample> {
+        v.iter().filter(|s| s.t_s <= cut_s).copied().collect()
+    };
+    Series {
+        info: series.info.clone(),
+        t0_ns: series.t0_ns,
+        target: poses(&series.target),
+        commanded: poses(&series.commanded),
+        measured: poses(&series.measured),
+        joint_command: joints(&series.joint_command),
+        joint_states: joints(&series.joint_states),
+        events: series
+            .events
+            .iter()
+            .filter(|e| e.t_ns_rel as f64 * 1e-9 <= cut_s)
+            .cloned()
+            .collect(),
+        status_fault_count: None,
+        success_t_s: series.success_t_s.filter(|t| *t <= cut_s),
+    }
 }
 
 /// Engaged segments: index ranges into `target` split where consecutive samples are more than
@@ -301,8 +355,46 @@ fn completion_time(series: &Series) -> (Option<f64>, &'static str) {
 }
 
 /// Computes one run's metrics. `limits` are the joint speed limits (rad/s) used for
-/// `peak_joint_speed_frac`; non-positive limits are ignored. Definitions: module docs.
+/// `peak_joint_speed_frac`; non-positive limits are ignored. Definitions: module docs; a run
+/// with a `fault` / `estop` event is measured up to the first one ([`first_stop`]), its faults
+/// over the whole run.
 pub fn compute(series: &Series, limits: &[f64; 6]) -> TaskMetrics {
+    let Some(stop) = first_stop(series) else {
+        return compute_whole(series, limits);
+    };
+    let cut_s = stop.t_ns_rel as f64 * 1e-9;
+    let mut m = compute_whole(&truncated(series, cut_s), limits);
+    let whole = fault_counts(series);
+    m.faults = whole.0;
+    m.fault_codes = whole.1;
+    if m.time_basis == "last_target" {
+        // No success before the fault: the time is how long it ran, not a completion time.
+        m.time_basis = "fault".into();
+    }
+    m.first_fault_s = Some(cut_s);
+    m.first_fault_code = Some(stop.code.clone());
+    m.first_fault_kind = Some(stop.kind.clone());
+    m
+}
+
+/// `faults` and `fault_codes` (see [`Definitions`]).
+fn fault_counts(series: &Series) -> (u64, Vec<String>) {
+    let mut fault_codes: Vec<String> = Vec::new();
+    let mut fault_events = 0u64;
+    for e in series.events.iter().filter(|e| e.kind == "fault") {
+        fault_events += 1;
+        if !fault_codes.contains(&e.code) {
+            fault_codes.push(e.code.clone());
+        }
+    }
+    (
+        fault_events.max(series.status_fault_count.unwrap_or(0)),
+        fault_codes,
+    )
+}
+
+/// [`compute`] on the series as given, whatever its events.
+fn compute_whole(series: &Series, limits: &[f64; 6]) -> TaskMetrics {
     let info = &series.info;
     let (tt, pt, qt) = (
         times(&series.target),
@@ -337,15 +429,7 @@ pub fn compute(series: &Series, limits: &[f64; 6]) -> TaskMetrics {
 
     let (time_s, basis) = completion_time(series);
 
-    let mut fault_codes: Vec<String> = Vec::new();
-    let mut fault_events = 0u64;
-    for e in series.events.iter().filter(|e| e.kind == "fault") {
-        fault_events += 1;
-        if !fault_codes.contains(&e.code) {
-            fault_codes.push(e.code.clone());
-        }
-    }
-    let faults = fault_events.max(series.status_fault_count.unwrap_or(0));
+    let (faults, fault_codes) = fault_counts(series);
 
     let peak_joint_speed_frac = series
         .joint_states
@@ -384,6 +468,9 @@ pub fn compute(series: &Series, limits: &[f64; 6]) -> TaskMetrics {
         peak_speed_cmd_m_s: cmd.peak_speed,
         peak_speed_exe_m_s: exe.peak_speed,
         segments: windows.len(),
+        first_fault_s: None,
+        first_fault_code: None,
+        first_fault_kind: None,
     }
 }
 
@@ -457,6 +544,13 @@ impl Default for Definitions {
             (
                 "peak_joint_speed_frac",
                 "max over /site/joint_states samples and joints of |velocity_i| / limit_i".to_string(),
+            ),
+            (
+                "first_fault_s",
+                "time of the first /site/events entry of kind fault or estop (s since the recording's start); \
+                 when set, every figure but faults/fault_codes is computed on the recording up to it, \
+                 and time_basis = fault unless a success event came first"
+                    .to_string(),
             ),
         ];
         Self {
@@ -617,6 +711,41 @@ pub fn paper_task_name(task: &str) -> &str {
     }
 }
 
+/// The table's label of a run: the paper's task name and `#seed`.
+fn run_label(r: &TaskMetrics) -> String {
+    let mut task = paper_task_name(&r.task).to_string();
+    if let Some(s) = r.seed {
+        task.push_str(&format!(" #{s}"));
+    }
+    task
+}
+
+/// One banner line per run that faulted or was e-stopped, saying when and why, and that its
+/// figures cover only the part before; nothing for a clean run.
+pub fn write_fault_banners(runs: &[TaskMetrics], out: &mut impl Write) -> io::Result<()> {
+    for r in runs {
+        let Some(t) = r.first_fault_s else {
+            continue;
+        };
+        let what = match r.first_fault_kind.as_deref() {
+            Some("estop") => "E-STOPPED",
+            _ => "FAULTED",
+        };
+        let more = match r.faults {
+            0 | 1 => String::new(),
+            n => format!("; {n} faults in the whole run"),
+        };
+        writeln!(
+            out,
+            "{what}: {} ({}) at t = {t:.1} s ({}): figures cover the {t:.1} s before it{more}",
+            run_label(r),
+            r.filter,
+            r.first_fault_code.as_deref().unwrap_or("unknown"),
+        )?;
+    }
+    Ok(())
+}
+
 /// A jerk value: fixed 6 decimals like the paper's table when ≥ 1e-4, else 3 significant
 /// digits in scientific notation (so small values never print as 0.000000).
 fn jerk_cell(v: Option<f64>) -> String {
@@ -635,8 +764,10 @@ fn cell(v: Option<f64>, prec: usize) -> String {
 }
 
 /// Prints the paper-format table (Task | Time (s) | RMS (mm) | Comm. Jerk | Exe. Jerk) plus our
-/// columns, then a legend stating the definitions.
+/// columns, then a legend stating the definitions. A run that faulted gets a banner line above
+/// the table ([`write_fault_banners`]) and a `!` after its task name.
 pub fn write_table(runs: &[TaskMetrics], out: &mut impl Write) -> io::Result<()> {
+    write_fault_banners(runs, out)?;
     let header = [
         "Task",
         "Filter",
@@ -655,9 +786,9 @@ pub fn write_table(runs: &[TaskMetrics], out: &mut impl Write) -> io::Result<()>
     let rows: Vec<Vec<String>> = runs
         .iter()
         .map(|r| {
-            let mut task = paper_task_name(&r.task).to_string();
-            if let Some(s) = r.seed {
-                task.push_str(&format!(" #{s}"));
+            let mut task = run_label(r);
+            if r.first_fault_s.is_some() {
+                task.push_str(" !");
             }
             let filter = match r.safety {
                 Some(false) => format!("{} (no safety)", r.filter),
@@ -717,7 +848,12 @@ pub fn write_table(runs: &[TaskMetrics], out: &mut impl Write) -> io::Result<()>
         "Commanded = /site/target, executed = /site/measured. Jerk = mean ||Δ³p|| (m) at f_ref = {F_REF_HZ} Hz \
          (the paper's 'average jerk norm', reconstructed). RMS* = lag-compensated RMS at the best lag. \
          LDLJ/SPARC: executed speed, {PREFILTER_HZ} Hz zero-phase pre-filter, median over movements. \
-         Peak q' = peak joint speed / limit."
+         Peak q' = peak joint speed / limit.{}",
+        if runs.iter().any(|r| r.first_fault_s.is_some()) {
+            " ! = faulted or e-stopped: its figures cover the run up to the first fault (banner above)."
+        } else {
+            ""
+        }
     )
 }
 
@@ -805,7 +941,9 @@ mod tests {
 
     #[test]
     fn compute_on_synthetic_run() {
-        let s = synthetic_series();
+        // The figures of the whole run: without its faults (a fault truncates, tested below).
+        let mut s = synthetic_series();
+        s.events.retain(|e| e.kind != "fault");
         assert_eq!(engaged_segments(&s.target).len(), 2);
         let m = compute(&s, &RV5AS_MAX_JOINT_VEL_RAD_S);
         assert_eq!(m.task, "peg-in-hole");
@@ -818,8 +956,8 @@ mod tests {
         assert!(m.rms_mm.unwrap_or(0.0) > 3.0);
         let rot = m.rms_rot_deg.unwrap_or(f64::NAN);
         assert!((rot - 2.0).abs() < 1e-3, "rot {rot}");
-        assert_eq!(m.faults, 2);
-        assert_eq!(m.fault_codes, vec!["speed_exceeded".to_string()]);
+        assert_eq!(m.faults, 0);
+        assert!(m.first_fault_s.is_none() && m.first_fault_code.is_none());
         let frac = m.peak_joint_speed_frac.unwrap_or(f64::NAN);
         assert!((frac - 0.5).abs() < 1e-4, "frac {frac}");
         // Starts when the target leaves the 1 mm deadband, ends at the last target sample.
@@ -829,6 +967,124 @@ mod tests {
         assert!(m.jerk_cmd.is_some() && m.jerk_exe.is_some());
         assert!(m.ldlj_exe.is_some() && m.sparc_exe.is_some());
         assert_eq!(m.f_ref_hz, F_REF_HZ);
+    }
+
+    /// The synthetic run without its faults, with one `kind` event `code` at `t_s` after which
+    /// the arm is 100 mm off (what a fault and its recovery do to the figures).
+    fn stopped_at(t_s: f64, kind: &str, code: &str) -> Series {
+        let mut s = synthetic_series();
+        s.events.retain(|e| e.kind != "fault");
+        s.events.push(EventSample {
+            t_ns_rel: (t_s * 1e9).round() as u64,
+            kind: kind.into(),
+            code: code.into(),
+        });
+        for m in s.measured.iter_mut().filter(|m| m.t_s > t_s) {
+            m.p_m[0] += 0.1;
+        }
+        s
+    }
+
+    #[test]
+    fn a_fault_truncates_the_figures_to_the_part_before_it() {
+        let s = stopped_at(5.0, "fault", "controller_alarm");
+        let m = compute(&s, &RV5AS_MAX_JOINT_VEL_RAD_S);
+        assert_eq!(m.first_fault_s, Some(5.0));
+        assert_eq!(m.first_fault_code.as_deref(), Some("controller_alarm"));
+        assert_eq!(m.first_fault_kind.as_deref(), Some("fault"));
+        assert_eq!((m.faults, m.fault_codes.clone()), (1, vec!["controller_alarm".into()]));
+        // The figures are those of the run cut at the fault, bit for bit …
+        let before = compute_whole(&truncated(&s, 5.0), &RV5AS_MAX_JOINT_VEL_RAD_S);
+        assert_eq!(m.rms_mm, before.rms_mm);
+        assert_eq!(m.lag_ms, before.lag_ms);
+        assert_eq!(m.jerk_exe, before.jerk_exe);
+        // … untouched by the 100 mm after it, which the whole run's figures are not.
+        let whole = compute_whole(&s, &RV5AS_MAX_JOINT_VEL_RAD_S);
+        let (cut_rms, whole_rms) = (m.rms_mm.unwrap_or(f64::NAN), whole.rms_mm.unwrap_or(0.0));
+        assert!(cut_rms < 10.0 && whole_rms > 40.0, "{cut_rms} {whole_rms}");
+        let lc = m.rms_lagcomp_mm.unwrap_or(f64::NAN);
+        assert!((lc - 2.0).abs() < 0.05, "lag-compensated {lc}");
+        // Not a completion time: how long it ran before the fault.
+        let t = m.time_s.unwrap_or(f64::NAN);
+        assert!(t > 4.9 && t <= 5.0, "time {t}");
+        assert_eq!(m.time_basis, "fault");
+        // The first of several counts; all of them are counted.
+        let mut s2 = synthetic_series();
+        s2.events.push(EventSample {
+            t_ns_rel: 500_000_000,
+            kind: "estop".into(),
+            code: "estop_received".into(),
+        });
+        let m2 = compute(&s2, &RV5AS_MAX_JOINT_VEL_RAD_S);
+        assert_eq!(m2.first_fault_s, Some(0.5));
+        assert_eq!(m2.first_fault_kind.as_deref(), Some("estop"));
+        assert_eq!(m2.faults, 2);
+        // A watchdog hold is not a stop.
+        let mut s3 = synthetic_series();
+        s3.events.retain(|e| e.kind == "watchdog");
+        assert!(compute(&s3, &RV5AS_MAX_JOINT_VEL_RAD_S).first_fault_s.is_none());
+    }
+
+    #[test]
+    fn a_success_before_the_fault_still_counts() {
+        let mut s = stopped_at(5.0, "estop", "estop_received");
+        s.success_t_s = Some(4.0);
+        let m = compute(&s, &RV5AS_MAX_JOINT_VEL_RAD_S);
+        assert_eq!(m.time_basis, "success_event");
+        s.success_t_s = Some(6.0);
+        let m = compute(&s, &RV5AS_MAX_JOINT_VEL_RAD_S);
+        assert_eq!(m.time_basis, "fault");
+    }
+
+    #[test]
+    fn a_faulted_run_is_announced_above_the_table() {
+        let clean = {
+            let mut s = synthetic_series();
+            s.events.clear();
+            compute(&s, &RV5AS_MAX_JOINT_VEL_RAD_S)
+        };
+        let faulted = compute(&synthetic_series(), &RV5AS_MAX_JOINT_VEL_RAD_S);
+        let stopped = compute(
+            &stopped_at(17.25, "estop", "estop_received"),
+            &RV5AS_MAX_JOINT_VEL_RAD_S,
+        );
+        let mut t = Vec::new();
+        write_table(&[clean.clone(), faulted, stopped], &mut t).unwrap();
+        let t = String::from_utf8(t).unwrap();
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(
+            lines[0],
+            "FAULTED: Peg-in-hole #3 (smooth) at t = 1.0 s (speed_exceeded): figures cover the \
+             1.0 s before it; 2 faults in the whole run",
+            "{t}"
+        );
+        assert_eq!(
+            lines[1],
+            "E-STOPPED: Peg-in-hole #3 (smooth) at t = 17.2 s (estop_received): figures cover \
+             the 17.2 s before it",
+            "{t}"
+        );
+        assert!(lines[2].starts_with("| Task"), "{t}");
+        assert_eq!(t.matches("Peg-in-hole #3 !").count(), 2, "{t}");
+        assert!(t.contains("! = faulted"), "{t}");
+        // A clean table has no banner and no legend for it.
+        let mut t = Vec::new();
+        write_table(&[clean], &mut t).unwrap();
+        let t = String::from_utf8(t).unwrap();
+        assert!(t.starts_with("| Task"), "{t}");
+        assert!(!t.contains('!'), "{t}");
+    }
+
+    #[test]
+    fn json_without_the_fault_fields_still_reads() {
+        let m = compute(&synthetic_series(), &RV5AS_MAX_JOINT_VEL_RAD_S);
+        let mut v = serde_json::to_value(&m).unwrap();
+        assert_eq!(v["first_fault_s"], 1.0);
+        for k in ["first_fault_s", "first_fault_code", "first_fault_kind"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        let back: TaskMetrics = serde_json::from_value(v).unwrap();
+        assert!(back.first_fault_s.is_none());
     }
 
     #[test]
