@@ -127,13 +127,19 @@ mod tests {
         assert_eq!(error_chain(&e), "controller: no reply; check the program");
         // A parent that does not repeat its source: the source is printed.
         let e = Outer::Hides(Middle::NoReply);
-        assert_eq!(error_chain(&e), "could not start: no reply; check the program");
+        assert_eq!(
+            error_chain(&e),
+            "could not start: no reply; check the program"
+        );
         // A repeated level is skipped, the level below it is still printed.
         let io = std::io::Error::other("refused");
         let e = Outer::Embeds(Middle::Socket(io));
         assert_eq!(error_chain(&e), "controller: socket: refused");
         // Through anyhow, as the binary prints it.
         let a = anyhow::Error::new(Outer::Embeds(Middle::NoReply));
-        assert_eq!(error_chain(a.as_ref()), "controller: no reply; check the program");
+        assert_eq!(
+            error_chain(a.as_ref()),
+            "controller: no reply; check the program"
+        );
     }
 }

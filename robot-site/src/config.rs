@@ -608,7 +608,11 @@ mod tests {
                     [pipeline.safety.workspace]\nmin_m = [-0.5, -0.5, 0.0]\nmax_m = [0.5, 0.5, 0.9]\n";
         let cfg = SiteConfig::parse(text, "t.toml").unwrap();
         let printed = cfg.to_toml().unwrap();
-        assert_eq!(SiteConfig::parse(&printed, "printed").unwrap(), cfg, "{printed}");
+        assert_eq!(
+            SiteConfig::parse(&printed, "printed").unwrap(),
+            cfg,
+            "{printed}"
+        );
         // The pipeline is a table of keys, not a debug string, in both forms.
         assert!(printed.contains("[pipeline.smooth]"), "{printed}");
         assert!(!printed.contains("PipelineConfig"), "{printed}");

@@ -61,7 +61,8 @@ fn parse_and_reprint(text: &str) -> bool {
 /// returns the TOML's, after checking the JSON's equals it.
 fn loads_back(cfg: &SiteConfig) -> SiteConfig {
     let text = cfg.to_toml().unwrap();
-    let from_toml = SiteConfig::parse(&text, "printed.toml").unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let from_toml =
+        SiteConfig::parse(&text, "printed.toml").unwrap_or_else(|e| panic!("{e}\n{text}"));
     let raw: RawSiteConfig = serde_json::from_value(cfg.to_json()).unwrap();
     let from_json = SiteConfig::from_raw(raw).unwrap();
     assert_eq!(from_json, from_toml, "{text}");

@@ -298,7 +298,11 @@ fn a_failed_handshake_is_reported_once() {
     let (ok, out) = run_site(&["run", "--robot", &robot.addr(), "--listen", &listen]);
     assert!(!ok, "{out}");
     assert!(robot.drain() > 0, "the handshake was never tried:\n{out}");
-    for text in ["no reply from the MELFA controller", "TELEOP.prg", "AUTOMATIC"] {
+    for text in [
+        "no reply from the MELFA controller",
+        "TELEOP.prg",
+        "AUTOMATIC",
+    ] {
         assert_eq!(out.matches(text).count(), 1, "{text:?} in:\n{out}");
     }
     let (ok, out) = run_site(&["check", "--robot", &robot.addr(), "--listen", &listen]);

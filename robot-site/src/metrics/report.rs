@@ -992,7 +992,10 @@ mod tests {
         assert_eq!(m.first_fault_s, Some(5.0));
         assert_eq!(m.first_fault_code.as_deref(), Some("controller_alarm"));
         assert_eq!(m.first_fault_kind.as_deref(), Some("fault"));
-        assert_eq!((m.faults, m.fault_codes.clone()), (1, vec!["controller_alarm".into()]));
+        assert_eq!(
+            (m.faults, m.fault_codes.clone()),
+            (1, vec!["controller_alarm".into()])
+        );
         // The figures are those of the run cut at the fault, bit for bit …
         let before = compute_whole(&truncated(&s, 5.0), &RV5AS_MAX_JOINT_VEL_RAD_S);
         assert_eq!(m.rms_mm, before.rms_mm);
@@ -1022,7 +1025,11 @@ mod tests {
         // A watchdog hold is not a stop.
         let mut s3 = synthetic_series();
         s3.events.retain(|e| e.kind == "watchdog");
-        assert!(compute(&s3, &RV5AS_MAX_JOINT_VEL_RAD_S).first_fault_s.is_none());
+        assert!(
+            compute(&s3, &RV5AS_MAX_JOINT_VEL_RAD_S)
+                .first_fault_s
+                .is_none()
+        );
     }
 
     #[test]
