@@ -4,7 +4,9 @@
 
 use teleop_operator::tasks::TaskName;
 use teleop_protocol::messages::FilterKind;
-use teleop_robot_site::eval::{RunSpec, Variant, parse_variants, run_eval, run_one};
+use teleop_robot_site::eval::{
+    RunSpec, Variant, parse_variants, run_eval, run_eval_threads, run_one,
+};
 use teleop_robot_site::pipeline::PipelineConfig;
 
 fn spec(filter: FilterKind, safety: bool, seed: u64) -> RunSpec {
@@ -28,6 +30,44 @@ fn eval_is_deterministic_per_seed() {
     );
     let (c, _) = run_one(&spec(FilterKind::Smooth, true, 4), &base).unwrap();
     assert_ne!(a.rms_mm, c.rms_mm, "another seed is another operator");
+}
+
+#[test]
+fn eval_output_is_the_same_on_one_thread_and_on_two() {
+    let variants = parse_variants("paper,smooth").unwrap();
+    let tasks = [TaskName::PegInHole, TaskName::Handover];
+    let eval = |threads| {
+        let (mut out, mut progress) = (Vec::new(), Vec::new());
+        let runs = run_eval_threads(
+            &tasks,
+            2,
+            &variants,
+            Some(2.0),
+            true,
+            threads,
+            &mut out,
+            &mut progress,
+        )
+        .unwrap();
+        (runs, out, progress)
+    };
+    let (one, one_json, one_progress) = eval(1);
+    let (two, two_json, two_progress) = eval(2);
+    assert_eq!(one.len(), 8, "2 filters x 2 tasks x 2 seeds");
+    // Collected in (filter, task, seed) order, whichever worker finished first.
+    let order: Vec<(String, String, Option<u64>)> = two
+        .iter()
+        .map(|m| (m.filter.clone(), m.task.clone(), m.seed))
+        .collect();
+    assert_eq!(order[1], ("paper".into(), TaskName::PegInHole.as_str().into(), Some(1)));
+    assert_eq!(order[2], ("paper".into(), TaskName::Handover.as_str().into(), Some(0)));
+    assert_eq!(order[7], ("smooth".into(), TaskName::Handover.as_str().into(), Some(1)));
+    assert_eq!(
+        String::from_utf8(one_json).unwrap(),
+        String::from_utf8(two_json).unwrap(),
+        "the JSON (every metric, bit for bit) does not depend on the thread count"
+    );
+    assert_eq!(one_progress, two_progress);
 }
 
 #[test]

@@ -105,6 +105,9 @@ enum Cmd {
         /// Stop each run after this many seconds.
         #[arg(long)]
         max_s: Option<f64>,
+        /// Worker threads for the runs: 0 = one per core, 1 = sequential. Output is the same.
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
     },
     /// The paper's table (and more) from a recording.
     Metrics {
@@ -193,17 +196,19 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             filters,
             json,
             max_s,
+            threads,
         } => {
             let tasks = teleop_robot_site::eval::parse_tasks(&tasks)?;
             let variants = teleop_robot_site::eval::parse_variants(&filters)?;
             let mut out = std::io::stdout().lock();
             let mut progress = std::io::stderr().lock();
-            teleop_robot_site::eval::run_eval(
+            teleop_robot_site::eval::run_eval_threads(
                 &tasks,
                 seeds,
                 &variants,
                 max_s,
                 json,
+                threads,
                 &mut out,
                 &mut progress,
             )?;

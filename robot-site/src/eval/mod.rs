@@ -9,6 +9,11 @@
 //! A simulator alarm is a fault: it is counted, then cleared (as an operator would on the
 //! pendant) and the run continues; the operator must clutch in again.
 //!
+//! `run_eval` spreads the independent runs over a rayon pool (`--threads`): each run builds its
+//! own pipeline, simulator and seeded operator from its `RunSpec` alone and shares nothing
+//! mutable, and results are collected in (variant, task, seed) order, so the output is
+//! bit-identical whatever the thread count.
+//!
 //! Must never read a clock or touch the network.
 
 use std::collections::VecDeque;
@@ -52,6 +57,9 @@ pub enum EvalError {
     /// Output.
     #[error("output: {0}")]
     Io(#[from] std::io::Error),
+    /// The worker pool could not be started.
+    #[error("eval worker pool: {0}")]
+    Pool(#[from] rayon::ThreadPoolBuildError),
 }
 
 /// A filter with the safety layer on or off.
@@ -298,8 +306,8 @@ fn pose_sample(t_s: f64, iso: &nalgebra::Isometry3<f64>) -> PoseSample {
     }
 }
 
-/// Runs every (task, seed, variant) and writes one table per variant, or the JSON object of
-/// DESIGN §9 when `json`. Progress goes to `progress` (stderr in the CLI).
+/// Runs every (task, seed, variant) on every core and writes one table per variant, or the JSON
+/// object of DESIGN §9 when `json`. Progress goes to `progress` (stderr in the CLI).
 pub fn run_eval(
     tasks: &[TaskName],
     seeds: u64,
@@ -309,31 +317,65 @@ pub fn run_eval(
     out: &mut impl Write,
     progress: &mut impl Write,
 ) -> Result<Vec<TaskMetrics>, EvalError> {
+    run_eval_threads(tasks, seeds, variants, max_s, json, 0, out, progress)
+}
+
+/// [`run_eval`] on `threads` workers: 0 = one per core, 1 = sequential on the calling thread.
+/// Runs are independent and collected in (variant, task, seed) order, so the returned metrics and
+/// everything written are the same for any `threads`; progress lines are written, in that order,
+/// once all runs are done.
+#[allow(clippy::too_many_arguments)]
+pub fn run_eval_threads(
+    tasks: &[TaskName],
+    seeds: u64,
+    variants: &[Variant],
+    max_s: Option<f64>,
+    json: bool,
+    threads: usize,
+    out: &mut impl Write,
+    progress: &mut impl Write,
+) -> Result<Vec<TaskMetrics>, EvalError> {
+    use rayon::prelude::*;
+
     let base = PipelineConfig::default();
-    let mut runs = Vec::new();
+    let mut specs = Vec::new();
     for v in variants {
         for &task in tasks {
             for seed in 0..seeds {
-                let spec = RunSpec {
+                specs.push(RunSpec {
                     task,
                     seed,
                     variant: *v,
                     max_s,
                     latency_ns: 5_000_000,
-                };
-                let (mut m, _) = run_one(&spec, &base)?;
-                m.filter = v.label();
-                writeln!(
-                    progress,
-                    "eval {:<14} {:<26} seed {seed}: rms {:>7.2} mm, faults {}",
-                    v.label(),
-                    task.as_str(),
-                    m.rms_mm.unwrap_or(f64::NAN),
-                    m.faults
-                )?;
-                runs.push(m);
+                });
             }
         }
+    }
+    let one = |spec: &RunSpec| -> Result<TaskMetrics, EvalError> {
+        let (mut m, _) = run_one(spec, &base)?;
+        m.filter = spec.variant.label();
+        Ok(m)
+    };
+    let runs: Vec<TaskMetrics> = if threads == 1 {
+        specs.iter().map(one).collect::<Result<_, _>>()?
+    } else {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("eval-{i}"))
+            .build()?;
+        pool.install(|| specs.par_iter().map(one).collect::<Result<_, _>>())?
+    };
+    for (spec, m) in specs.iter().zip(&runs) {
+        writeln!(
+            progress,
+            "eval {:<14} {:<26} seed {}: rms {:>7.2} mm, faults {}",
+            m.filter,
+            spec.task.as_str(),
+            spec.seed,
+            m.rms_mm.unwrap_or(f64::NAN),
+            m.faults
+        )?;
     }
     if json {
         crate::metrics::report::write_json(&runs, out)?;
