@@ -59,9 +59,18 @@ fn eval_output_is_the_same_on_one_thread_and_on_two() {
         .iter()
         .map(|m| (m.filter.clone(), m.task.clone(), m.seed))
         .collect();
-    assert_eq!(order[1], ("paper".into(), TaskName::PegInHole.as_str().into(), Some(1)));
-    assert_eq!(order[2], ("paper".into(), TaskName::Handover.as_str().into(), Some(0)));
-    assert_eq!(order[7], ("smooth".into(), TaskName::Handover.as_str().into(), Some(1)));
+    assert_eq!(
+        order[1],
+        ("paper".into(), TaskName::PegInHole.as_str().into(), Some(1))
+    );
+    assert_eq!(
+        order[2],
+        ("paper".into(), TaskName::Handover.as_str().into(), Some(0))
+    );
+    assert_eq!(
+        order[7],
+        ("smooth".into(), TaskName::Handover.as_str().into(), Some(1))
+    );
     assert_eq!(
         String::from_utf8(one_json).unwrap(),
         String::from_utf8(two_json).unwrap(),
