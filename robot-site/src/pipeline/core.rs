@@ -374,6 +374,16 @@ impl Pipeline {
         if age == CmdAge::Unsynced {
             return Err(Reject::Unsynced);
         }
+        if same_op && cmd.engaged && cmd.epoch == self.epoch && !self.begun && !self.epoch_ended {
+            // The first judged command of an epoch registered while unsynced: the hand may have
+            // moved on meanwhile, and engaging would drive that whole delta at once with no new
+            // input. The origin rule applies to the delta the epoch begins with (DESIGN §6.1).
+            if let Err(e) = self.intake.check_origin(cmd.epoch, &cmd.delta) {
+                self.epoch_ended = true;
+                self.anchor_due = false;
+                return Err(e);
+            }
+        }
         self.counters.accepted += 1;
         self.last_accept_ns = now_ns;
         self.pending = Some(Pending {
@@ -817,8 +827,16 @@ impl Pipeline {
         jac: &Matrix6<f64>,
         now_ns: u64,
     ) -> (Option<PipelineEvent>, Option<(Isometry3<f64>, u64)>) {
+        if self.active_op != Some(c.op) {
+            return (None, None);
+        }
+        // A released clutch ends the engaged epoch whatever epoch number it carries (a client
+        // may number its clutch changes): never keep driving on an operator's released clutch.
+        if self.state == SiteState::Engaged && !c.engaged && c.epoch >= self.epoch {
+            return (self.enter_hold(HoldReason::ClutchOut, now_ns), None);
+        }
         // Only the registered epoch's commands act (older ones were accepted before it).
-        if self.active_op != Some(c.op) || c.epoch != self.epoch {
+        if c.epoch != self.epoch {
             return (None, None);
         }
         let event;

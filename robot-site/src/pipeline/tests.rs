@@ -465,8 +465,8 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
     let at_clutch_in: Joints = [0.002, 0.0, 1.571, 0.0, 1.571, 0.0];
     let mut meas = at_clutch_in;
     for seq in 1..=60u64 {
-        // Any age, any delta growth: the clock offset is unknown.
-        let x = 0.0005 * seq as f64; // up to 30 mm
+        // Any age: the clock offset is unknown. The hand moves on (within the origin bound).
+        let x = 0.00025 * seq as f64; // up to 15 mm
         assert_eq!(
             p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), CmdAge::Unsynced, t),
             Err(Reject::Unsynced)
@@ -483,15 +483,16 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
     let anchor = *p.anchor().unwrap();
     assert!((pos(&anchor) - pos(&chain().fk_tool(&at_clutch_in))).norm() < 1e-12);
     // The clock syncs: the same epoch's judged commands engage it from that anchor. Its delta is
-    // 30 mm by now (not its first command: no origin refusal).
+    // 15 mm by now (within the origin bound, checked again at the first judged command), then
+    // the operator goes on to 30 mm.
     let mut prev = *p.q_sent();
     let mut prev2 = prev;
     let mut seq = 60;
     for k in 0..600u64 {
         if k % 3 == 0 {
             seq += 1;
-            p.offer(&cmd(seq, 1, true, [0.03, 0.0, 0.0]), J0, t)
-                .unwrap();
+            let x = if k == 0 { 0.015 } else { 0.03 };
+            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
         }
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         if k == 0 {
@@ -514,6 +515,84 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
     let want = pos(&anchor) + Vector3::new(0.03, 0.0, 0.0);
     let got = pos(&chain().fk_tool(&prev));
     assert!((got - want).norm() < 1e-3, "{}", (got - want).norm());
+}
+
+#[test]
+fn a_delta_built_up_while_unsynced_is_not_driven_when_the_clock_syncs() {
+    // The epoch registers at the origin while unsynced; the operator, seeing nothing move,
+    // pushes on to 60 mm. Engaging on the first judged command would drive those 60 mm at once
+    // with no new input: it is refused by the origin rule and the epoch ends.
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut t = 0;
+    for seq in 1..=60u64 {
+        let x = 0.001 * seq as f64;
+        assert_eq!(
+            p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), CmdAge::Unsynced, t),
+            Err(Reject::Unsynced)
+        );
+        p.step(t, &HOME, &NO_WRENCH, 1.0);
+        t += DT_NS;
+    }
+    let r = p.offer(&cmd(61, 1, true, [0.06, 0.0, 0.0]), J0, t);
+    let Err(reject) = r else {
+        panic!("the first judged command 60 mm from the origin was accepted: {r:?}");
+    };
+    assert!(matches!(reject, Reject::EpochNotAtOrigin { epoch: 1, .. }));
+    assert!(p.announcement(&reject, t).is_some());
+    assert_eq!(p.counters().epoch_not_at_origin, 1);
+    let mut meas = HOME;
+    for k in 0..300u64 {
+        if k % 3 == 0 {
+            let r = p.offer(&cmd(62 + k, 1, true, [0.06, 0.0, 0.0]), J0, t);
+            assert!(matches!(r, Err(Reject::EpochEnded { epoch: 1 })), "{r:?}");
+        }
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        assert_ne!(out.state, SiteState::Engaged);
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    assert!(joint_dist(p.q_sent(), &HOME) < 1e-9, "the arm moved");
+    // A new epoch from the origin drives (control).
+    let mut seq = 1000;
+    for k in 0..600u64 {
+        if k % 3 == 0 {
+            seq += 1;
+            let x = (0.0002 * k as f64).min(0.03);
+            p.offer(&cmd(seq, 2, true, [x, 0.0, 0.0]), J0, t).unwrap();
+        }
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    assert!(
+        (pos(&chain().fk_tool(p.q_sent())) - pos(&chain().fk_tool(&HOME))).norm() > 0.02,
+        "a new epoch from the origin must move"
+    );
+}
+
+#[test]
+fn a_clutch_out_with_a_newer_epoch_number_holds() {
+    // A client that numbers its clutch changes sends its release as epoch 2 while epoch 1 is
+    // engaged: the site must hold, not keep driving to the last target.
+    let mut p = pipeline(FilterKind::Smooth);
+    let mut t = 0;
+    let mut meas = HOME;
+    for seq in 1..=60u64 {
+        let x = 0.0005 * seq as f64;
+        p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
+        let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        lag(&mut meas, &out.q_cmd);
+        t += DT_NS;
+    }
+    assert_eq!(p.state(), SiteState::Engaged);
+    p.offer(&cmd(61, 2, false, [0.03, 0.0, 0.0]), J0, t)
+        .unwrap();
+    let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+    assert_eq!(
+        out.event.map(|e| e.code),
+        Some(EventCode::Hold(HoldReason::ClutchOut))
+    );
+    assert_eq!(out.state, SiteState::Holding);
 }
 
 #[test]
