@@ -817,9 +817,9 @@ impl Rt {
             1
         };
         for _ in 0..bound {
-            if self.shaper.last_step_rad().iter().all(|d| *d == 0.0)
-                || self.shared.stop.load(Ordering::Acquire)
-            {
+            // Not cut short by a stop request: the coast is bounded, and a stop mid-ramp would
+            // leave the last MOVE at speed.
+            if self.shaper.last_step_rad().iter().all(|d| *d == 0.0) {
                 return;
             }
             rt::sleep_until_ns(self.next_deadline_ns);
@@ -853,10 +853,17 @@ impl Rt {
     fn run_loop(&mut self) {
         loop {
             if self.shared.stop.load(Ordering::Acquire) {
-                if LinkState::from_code(self.shared.state.load(Ordering::Acquire))
-                    == LinkState::Streaming
-                {
-                    self.send_end();
+                // Never END at speed (reference/melfa.md §4): the site's controlled stop has
+                // normally brought the command to rest; if it could not (it gave up, or the
+                // control thread is gone), coast to rest first. After a link loss the coast has
+                // already run (`link_lost`); END then too, for a controller that still hears us.
+                match LinkState::from_code(self.shared.state.load(Ordering::Acquire)) {
+                    LinkState::Streaming => {
+                        self.coast_to_rest();
+                        self.send_end();
+                    }
+                    LinkState::Lost => self.send_end(),
+                    LinkState::Stopped => {}
                 }
                 return;
             }

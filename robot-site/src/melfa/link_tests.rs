@@ -408,15 +408,10 @@ fn the_gripper_state_survives_connecting() {
 /// J1 at up to 1 rad/s, that misses `gap` consecutive cycles mid-motion and then resumes on
 /// schedule (its set-point has moved on). Returns the simulator's alarm, if any, and the
 /// driver's counters.
-/// The alarm (if any), the driver's counters, and the simulator cycles that received no packet
-/// while the program ran (its TCount): a phase slip between the driver's PC timer and the
-/// simulator's own cycle clock, in which the simulator reuses one command and then sees two
-/// steps at once (issue 13) — at 1 rad/s that alone exceeds the acceleration alarm, whatever
-/// the shaper does.
 fn producer_with_a_gap(
     drv_cfg: impl FnOnce(&mut DriverConfig),
     gap: std::ops::Range<u64>,
-) -> (Option<super::Alarm>, super::stats::CounterSnapshot, u16) {
+) -> (Option<super::Alarm>, super::stats::CounterSnapshot) {
     let (sim, drv) = start_pair(
         |_| {},
         |d| {
@@ -427,7 +422,6 @@ fn producer_with_a_gap(
     let dt_s = drv.config().cycle.as_secs_f64();
     let q0 = drv.initial_q_rad();
     let sent0 = drv.counters().sent;
-    let silent0 = sim.with_core(|c| c.t_count());
     let traj = |k: u64| {
         // 5 rad/s² up to 1 rad/s: within the pipeline's limits.
         let t = k as f64 * dt_s;
@@ -464,8 +458,7 @@ fn producer_with_a_gap(
     }
     // Let the filter and the servo settle whatever the last cycles did.
     std::thread::sleep(Duration::from_millis(50));
-    let silent = sim.with_core(|c| c.t_count()).wrapping_sub(silent0);
-    let out = (sim.alarm(), drv.counters(), silent);
+    let out = (sim.alarm(), drv.counters());
     drop(drv);
     out
 }
@@ -477,13 +470,15 @@ fn a_producer_missing_cycles_mid_motion_does_not_trip_the_acceleration_alarm() {
     //
     // What is under test is the shaper, not the OS: a run in which the driver thread itself was
     // starved (a send interval above the stall threshold — the simulator then sees no packet
-    // for a cycle, which no PC-side logic can fix), or in which the simulator's own cycle clock
-    // slipped against the driver's timer (a simulator cycle without a packet: the free-running
-    // PC timer that issue 13's reply pacing removes), does not count, and is repeated.
+    // for a cycle, which no PC-side logic can fix), or in which the simulator was (a missed
+    // reply: its thread ran late, so its own cycle clock slipped against the driver's timer and
+    // it saw one cycle without a new command and then two at once — at 1 rad/s that alone is
+    // 73–84 rad/s² after the Mxt filter, seen on a loaded machine; issue 13's reply pacing is
+    // the real fix), does not count, and is repeated.
     let mut clean = 0;
     for _attempt in 0..10 {
-        let (alarm, c, sim_silent_cycles) = producer_with_a_gap(|_| {}, 150..160);
-        if c.long_intervals > 0 || c.overruns > 0 || sim_silent_cycles > 0 {
+        let (alarm, c) = producer_with_a_gap(|_| {}, 150..160);
+        if c.long_intervals > 0 || c.overruns > 0 || c.missed > 0 {
             continue;
         }
         assert_eq!(alarm, None, "{c:?}");
@@ -501,7 +496,7 @@ fn a_producer_missing_cycles_mid_motion_does_not_trip_the_acceleration_alarm() {
     );
 
     // The same producer without shaping (raw pass-through) faults the arm: the test can fail.
-    let (alarm, c, _) = producer_with_a_gap(|d| d.clamp_steps = false, 150..160);
+    let (alarm, c) = producer_with_a_gap(|d| d.clamp_steps = false, 150..160);
     assert!(
         alarm.is_some(),
         "unshaped, the gap must trip the simulator: {c:?}"

@@ -213,9 +213,15 @@ impl RunningSite {
             ..
         } = self;
         control.begin_stop();
+        // The Zenoh side stays up while the arm brakes (bounded, 2 s), so an e-stop during the
+        // controlled stop is still heard (DESIGN §6.1: e-stop wins); the wait runs off the async
+        // threads so the Zenoh tasks keep running on any runtime.
+        let driver = tokio::task::spawn_blocking(move || control.stop())
+            .await
+            .ok()
+            .flatten();
         net.close().await;
-        // Blocks while the arm brakes (bounded, 2 s); nothing else is left to run meanwhile.
-        if let Some(d) = control.stop() {
+        if let Some(d) = driver {
             d.shutdown()?;
         }
         let written = match recorder {
