@@ -605,6 +605,102 @@ pub fn rms_error_at_lag(
     }
 }
 
+/// [`rms_error_at_lag`] for many lags over the same inputs, with the same result bit for bit: the
+/// commanded side (`p_cmd(t_k)` for the grid times inside the commanded range) does not depend on
+/// τ, so it is interpolated once; per τ only the executed side is, over the grid times whose
+/// `t_k + τ` is inside the executed range (a contiguous run when the grid is sorted, found by
+/// binary search). The lag search evaluates ~500 lags per run, which made it 40 % of the eval's
+/// CPU when each lag re-interpolated both sides (BENCHMARKS.md, eval throughput).
+struct LagProbe<'a> {
+    /// Grid times inside the commanded range, in grid order.
+    t_s: Vec<f64>,
+    /// `p_cmd(t_k)` at those times.
+    p_cmd_m: Vec<[f64; 3]>,
+    /// Whether `t_s` is non-decreasing (then the valid run per τ is found by binary search).
+    sorted: bool,
+    t_exe_s: &'a [f64],
+    p_exe_m: &'a [[f64; 3]],
+}
+
+impl<'a> LagProbe<'a> {
+    fn new(
+        t_cmd_s: &[f64],
+        p_cmd_m: &[[f64; 3]],
+        t_exe_s: &'a [f64],
+        p_exe_m: &'a [[f64; 3]],
+        grid_s: &[f64],
+    ) -> Self {
+        let nc = t_cmd_s.len().min(p_cmd_m.len());
+        let ne = t_exe_s.len().min(p_exe_m.len());
+        let (mut t_s, mut p) = (Vec::new(), Vec::new());
+        if nc >= 2 && ne >= 2 {
+            let (tc, pc) = (&t_cmd_s[..nc], &p_cmd_m[..nc]);
+            let mut hc = 0;
+            for &t in grid_s {
+                if t < tc[0] || t > tc[nc - 1] {
+                    continue;
+                }
+                let (i, w) = locate(tc, t, &mut hc);
+                t_s.push(t);
+                p.push(lerp3(&pc[i], &pc[i + 1], w));
+            }
+        }
+        let sorted = t_s.windows(2).all(|w| w[0] <= w[1]);
+        LagProbe {
+            t_s,
+            p_cmd_m: p,
+            sorted,
+            t_exe_s: &t_exe_s[..ne],
+            p_exe_m: &p_exe_m[..ne],
+        }
+    }
+
+    /// `rms_error_at_lag(…, lag_s)` of the inputs given to [`LagProbe::new`].
+    fn rms_at(&self, lag_s: f64) -> Option<(f64, usize)> {
+        let (te, pe) = (self.t_exe_s, self.p_exe_m);
+        let ne = te.len();
+        if ne < 2 || self.t_s.is_empty() {
+            return None;
+        }
+        let (first, last) = (te[0], te[ne - 1]);
+        let inside = |t: f64| {
+            let q = t + lag_s;
+            !(q < first || q > last)
+        };
+        // fl(t + τ) is non-decreasing in t, so on a sorted grid the times with t + τ inside
+        // [first, last] are one run.
+        let (lo, hi) = if self.sorted {
+            (
+                self.t_s.partition_point(|&t| t + lag_s < first),
+                self.t_s.partition_point(|&t| !(t + lag_s > last)),
+            )
+        } else {
+            (0, self.t_s.len())
+        };
+        let mut he = 0;
+        let mut sum = 0.0;
+        let mut count = 0usize;
+        for (&t, a) in self.t_s[lo..hi.max(lo)]
+            .iter()
+            .zip(&self.p_cmd_m[lo..hi.max(lo)])
+        {
+            if !self.sorted && !inside(t) {
+                continue;
+            }
+            let (j, v) = locate(te, t + lag_s, &mut he);
+            let b = lerp3(&pe[j], &pe[j + 1], v);
+            let d = sub3(a, &b);
+            sum += d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            count += 1;
+        }
+        if count == 0 {
+            None
+        } else {
+            Some(((sum / count as f64).sqrt(), count))
+        }
+    }
+}
+
 /// Lag search (filtering.md §4.2): `τ* = argmin_{τ ∈ [0, max_lag_s]} RMS(τ)` with
 /// [`rms_error_at_lag`]. Exhaustive scan at `step_s` (≤ 1 ms gives the required resolution),
 /// then a parabolic refinement of `RMS²` through the best step and its neighbours (kept only if
@@ -622,7 +718,8 @@ pub fn lag_search(
     if !(step_s > 0.0 && max_lag_s >= 0.0 && max_lag_s.is_finite()) {
         return None;
     }
-    let eval = |tau: f64| rms_error_at_lag(t_cmd_s, p_cmd_m, t_exe_s, p_exe_m, grid_s, tau);
+    let probe = LagProbe::new(t_cmd_s, p_cmd_m, t_exe_s, p_exe_m, grid_s);
+    let eval = |tau: f64| probe.rms_at(tau);
     let (_, n0) = eval(0.0)?;
     let min_count = n0.div_ceil(2).max(1);
     let steps = (max_lag_s / step_s + 1e-9).floor() as usize;
@@ -816,6 +913,54 @@ mod tests {
         let qb = [[h.sin(), 0.0, 0.0, h.cos()]; 4];
         let deg = rms_orientation_deg(&qa, &qb).unwrap_or(f64::NAN);
         assert!((deg - 10.0).abs() < 1e-9, "deg {deg}");
+    }
+
+    #[test]
+    fn lag_probe_equals_rms_error_at_lag_bit_for_bit() {
+        // Two engaged segments with a gap (as eval_grid makes them), executed samples on an
+        // irregular clock that starts late and ends early, lags past both ends; and the same
+        // grid shuffled (the unsorted path).
+        let path = |t: f64| {
+            [
+                0.3 + 0.1 * (0.9 * t).sin(),
+                0.02 * t,
+                0.25 - 0.04 * (1.7 * t).cos(),
+            ]
+        };
+        let tc: Vec<f64> = (0..700).map(|k| k as f64 * 0.011).collect();
+        let pc: Vec<[f64; 3]> = tc.iter().map(|&t| path(t)).collect();
+        let te: Vec<f64> = (0..2000)
+            .map(|k| 0.05 + k as f64 * 0.0035 + 0.0004 * ((k * 7919) % 5) as f64)
+            .collect();
+        let pe: Vec<[f64; 3]> = te.iter().map(|&t| path(t - 0.06)).collect();
+        let mut grid = uniform_grid(-0.1, 2.5, 500.0);
+        grid.extend(uniform_grid(3.2, 8.0, 500.0));
+        let mut shuffled = grid.clone();
+        shuffled.reverse();
+        shuffled.swap(3, 900);
+        for g in [&grid, &shuffled] {
+            let probe = LagProbe::new(&tc, &pc, &te, &pe, g);
+            for i in 0..=800 {
+                let tau = i as f64 * 0.001 - 0.1;
+                let want = rms_error_at_lag(&tc, &pc, &te, &pe, g, tau);
+                let got = probe.rms_at(tau);
+                assert_eq!(
+                    want.map(|(r, n)| (r.to_bits(), n)),
+                    got.map(|(r, n)| (r.to_bits(), n)),
+                    "tau {tau}"
+                );
+            }
+        }
+        // Degenerate inputs agree too.
+        assert_eq!(
+            LagProbe::new(&tc[..1], &pc[..1], &te, &pe, &grid).rms_at(0.0),
+            None
+        );
+        assert_eq!(
+            LagProbe::new(&tc, &pc, &te[..1], &pe[..1], &grid).rms_at(0.0),
+            None
+        );
+        assert_eq!(LagProbe::new(&tc, &pc, &te, &pe, &[]).rms_at(0.0), None);
     }
 
     #[test]
