@@ -187,6 +187,37 @@ async fn site_live_view_and_its_recording_through_the_official_clients() {
     );
     let live_stats = site.live().unwrap().stats();
     assert_eq!((live_stats.accepted, live_stats.bad_requests), (1, 0));
+
+    // Viewers come and go: more connections than MAX_VIEWERS, each subscribed to everything,
+    // half closed cleanly and half dropped mid-stream (a laptop lid, a killed tab). Every slot is
+    // given back, and a viewer that reconnects afterwards gets the channels, the data and the
+    // latched description again, as the first one did.
+    wait_viewers(&site, 0).await;
+    let churn = teleop_viz::server::MAX_VIEWERS + 4;
+    for i in 0..churn {
+        let mut ws = stalled_viewer(addr).await;
+        let mut got = 0;
+        while got < 3 {
+            match ws.next().await {
+                Some(Ok(Message::Binary(_))) => got += 1,
+                Some(Ok(_)) => {}
+                other => panic!("viewer {i}: stream ended early: {other:?}"),
+            }
+        }
+        if i % 2 == 0 {
+            ws.close(None).await.unwrap();
+        }
+        drop(ws);
+    }
+    wait_viewers(&site, 0).await;
+    let (ok, again) = node("foxglove_view.cjs", viewer_args(addr, &FOUR, 5, 0)).await;
+    assert!(ok, "{again}");
+    check_channels(&again, SITE_LIVE);
+    check_samples(&again);
+    assert_eq!(again["counts"]["/robot_description"], 1, "{again}");
+    let after = site.live().unwrap().stats();
+    assert_eq!(after.accepted, 2 + churn as u64, "{after:?}");
+    assert_eq!((after.refused, after.bad_requests), (0, 0), "{after:?}");
     site.shutdown().await.unwrap();
 
     let (ok, m) = node("mcap_check.cjs", vec![rec.display().to_string()]).await;
@@ -231,6 +262,22 @@ async fn site_live_view_and_its_recording_through_the_official_clients() {
             .iter()
             .any(|n| n == "teleop")
     );
+}
+
+/// Waits (up to 10 s) until the site's Foxglove server counts `n` viewers connected.
+async fn wait_viewers(site: &teleop_robot_site::site::RunningSite, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let now = site.live().unwrap().stats().viewers;
+        if now == n {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{now} viewers connected, want {n}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }
 
 /// A viewer that connects, subscribes to every channel and then never reads.
