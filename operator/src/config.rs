@@ -85,6 +85,8 @@ pub struct RawConfig {
     pub lease: RawLease,
     /// `[foxglove]`: the live Foxglove view (`bind`), off unless set.
     pub foxglove: teleop_viz::FoxgloveConfig,
+    /// `[web]`: the browser page (`bind`, `--web`), off unless set.
+    pub web: crate::web::WebConfig,
 }
 
 /// `[operator]`.
@@ -225,6 +227,12 @@ pub struct RawTopics {
     pub wrench: String,
     pub ee_pose: String,
     pub status: String,
+    /// The site's target `anchor ∘ delta` (PoseStamped; the page's target ghost).
+    pub site_target: String,
+    /// The filtered pose the site last sent (PoseStamped; the commanded ghost).
+    pub commanded_pose: String,
+    /// Where the arm will be when the current command takes effect (PoseStamped).
+    pub predicted_pose: String,
 }
 
 impl Default for RawTopics {
@@ -240,6 +248,9 @@ impl Default for RawTopics {
             wrench: "/wrench".into(),
             ee_pose: "/teleop/ee_pose".into(),
             status: "/teleop/status".into(),
+            site_target: "/teleop/site_target".into(),
+            commanded_pose: "/teleop/commanded_pose".into(),
+            predicted_pose: "/teleop/predicted_pose".into(),
         }
     }
 }
@@ -334,6 +345,8 @@ pub struct Config {
     pub link: LinkSettings,
     /// The live Foxglove view's address, if enabled (`[foxglove] bind`, `--foxglove`).
     pub foxglove: Option<std::net::SocketAddr>,
+    /// The browser page, if enabled (`[web]`, `--web`).
+    pub web: Option<crate::web::WebSettings>,
     /// What was validated (for `print-config`).
     pub raw: RawConfig,
 }
@@ -471,6 +484,18 @@ impl Config {
             (topic("topics.wrench", &t.wrench)?, OutboundKind::Wrench),
             (topic("topics.ee_pose", &t.ee_pose)?, OutboundKind::EePose),
             (topic("topics.status", &t.status)?, OutboundKind::Status),
+            (
+                topic("topics.site_target", &t.site_target)?,
+                OutboundKind::SiteTarget,
+            ),
+            (
+                topic("topics.commanded_pose", &t.commanded_pose)?,
+                OutboundKind::CommandedPose,
+            ),
+            (
+                topic("topics.predicted_pose", &t.predicted_pose)?,
+                OutboundKind::PredictedPose,
+            ),
         ];
         let mut names: Vec<&str> = inbound
             .iter()
@@ -540,11 +565,22 @@ impl Config {
             rates,
             style,
         };
+        let web = raw
+            .web
+            .settings()
+            .map_err(|(key, message)| invalid(key, message))?;
+        if web.is_some() && rosbridge.is_none() {
+            return Err(invalid(
+                "web.bind",
+                "the page is a rosbridge client: it needs [rosbridge] enabled = true",
+            ));
+        }
         Ok(Self {
             operator,
             cell,
             zenoh,
             rosbridge,
+            web,
             input,
             rate_hz,
             link,

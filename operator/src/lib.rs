@@ -5,13 +5,17 @@
 //! - [`link`]: the Zenoh side: liveliness, lease, clock queryable, e-stop, feedback forwarding.
 //! - [`tasks`]: synthetic operator for the paper's 8 tasks (seeded, human-like).
 //! - [`replay`]: recording and replay of raw VR input.
+//! - [`predict`]: the predictive ghost (`/teleop/predicted_pose`), a pure model of the site.
+//! - [`web`]: the browser page (`--web`): static assets and rosbridge on one origin.
 
 pub mod check;
 pub mod config;
 pub mod foxglove;
 pub mod input;
 pub mod link;
+pub mod predict;
 pub mod replay;
 pub mod rosbridge;
 pub mod run;
 pub mod tasks;
+pub mod web;

@@ -40,6 +40,7 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::{Sample, SampleKind};
 
+use crate::predict::{Predictor, PredictorSettings, SiteSample};
 use crate::rosbridge::{Bridge, HeaderStyle, OutboundKind, msgs};
 
 /// Zenoh session mode.
@@ -255,6 +256,8 @@ struct Shared {
     bridge: Option<Bridge>,
     status_topic: Option<String>,
     status_period: Duration,
+    /// The predictive ghost: every command sent and the newest end-effector sample.
+    ghost: Mutex<Predictor>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -279,6 +282,49 @@ impl Shared {
                 ev.message
             ),
         });
+    }
+
+    /// The one-way latency the site reports (`latency_ms.p50` of its status), ns; 0 before
+    /// the first report.
+    fn one_way_ns(&self) -> u64 {
+        lock(&self.last_status)
+            .as_ref()
+            .and_then(|s| s.pointer("/latency_ms/p50"))
+            .and_then(Value::as_f64)
+            .filter(|ms| ms.is_finite() && *ms >= 0.0 && *ms < 10_000.0)
+            .map_or(0, |ms| (ms * 1e6) as u64)
+    }
+
+    /// A site end-effector sample: the ghosts for the page (target, commanded, predicted).
+    fn on_ee_pose(&self, e: &EePose, bridge: &Bridge, topics: &GhostTopics, seq: u64) {
+        let style = topics.style;
+        let now = unix_now_ns();
+        let l_ns = self.one_way_ns();
+        let iso = teleop_protocol::pose::pose_to_iso;
+        let prediction = {
+            let mut g = lock(&self.ghost);
+            g.on_sample(SiteSample {
+                at_ns: now.saturating_sub(l_ns),
+                measured: iso(&e.measured),
+                commanded: e.commanded.as_ref().map(iso),
+                target: e.target.as_ref().map(iso),
+            });
+            match &topics.predicted {
+                Some(t) if bridge.has_subscribers(t) => g.predict(now, l_ns),
+                _ => None,
+            }
+        };
+        if let (Some(t), Some(p)) = (&topics.predicted, prediction) {
+            let pose = teleop_protocol::pose::iso_to_pose(&p.pose);
+            bridge.publish(t, msgs::pose_stamped_msg(style, p.for_ns, seq, &e.frame, &pose));
+        }
+        for (topic, pose) in [(&topics.target, &e.target), (&topics.commanded, &e.commanded)] {
+            if let (Some(t), Some(pose)) = (topic, pose)
+                && bridge.has_subscribers(t)
+            {
+                bridge.publish(t, msgs::pose_stamped_msg(style, e.t_ns, seq, &e.frame, pose));
+            }
+        }
     }
 
     fn state(&self) -> LinkState {
@@ -436,6 +482,7 @@ impl Link {
             bridge: bridge.clone(),
             status_topic,
             status_period: RateGate::new(settings.rates.status_hz).period,
+            ghost: Mutex::new(Predictor::new(PredictorSettings::default())),
         });
 
         let cmd_pub = session
@@ -592,6 +639,7 @@ impl Link {
         if let Some(s) = cmd.stamps.as_mut() {
             s.pub_ns = teleop_protocol::time::unix_now_ns().max(s.rx_ns);
         }
+        lock(&self.shared.ghost).on_sent(unix_now_ns(), cmd.engaged, cmd.delta.p, cmd.delta.r);
         let body = encode(&cmd).map_err(|e| LinkError::Encode {
             what: "DeltaCommand",
             cause: e.to_string(),
@@ -877,21 +925,39 @@ async fn forwarders(
             .await?,
         );
     }
-    if let Some(topic) = topics.outbound_topic(OutboundKind::EePose) {
-        let (b, topic, gate) = (
+    {
+        let topic = topics.outbound_topic(OutboundKind::EePose).map(str::to_owned);
+        let ghosts = GhostTopics {
+            style,
+            target: topics
+                .outbound_topic(OutboundKind::SiteTarget)
+                .map(str::to_owned),
+            commanded: topics
+                .outbound_topic(OutboundKind::CommandedPose)
+                .map(str::to_owned),
+            predicted: topics
+                .outbound_topic(OutboundKind::PredictedPose)
+                .map(str::to_owned),
+        };
+        let (b, sh, gate) = (
             bridge.clone(),
-            topic.to_owned(),
+            shared.clone(),
             RateGate::new(rates.ee_pose_hz),
         );
         let seq = std::sync::atomic::AtomicU64::new(0);
         subs.push(
             subscribe(session, keys.ee_pose(), "ee_pose", move |bytes| {
-                if !b.has_subscribers(&topic) || !gate.pass() {
+                if !gate.pass() {
                     return Ok(());
                 }
                 let e = decode_valid::<EePose>(bytes)?;
                 let n = seq.fetch_add(1, Ordering::Relaxed);
-                b.publish(&topic, msgs::ee_pose_msg(style, &e, n));
+                if let Some(topic) = &topic
+                    && b.has_subscribers(topic)
+                {
+                    b.publish(topic, msgs::ee_pose_msg(style, &e, n));
+                }
+                sh.on_ee_pose(&e, &b, &ghosts, n);
                 Ok(())
             })
             .await?,
@@ -911,6 +977,14 @@ async fn forwarders(
         .await?,
     );
     Ok(subs)
+}
+
+/// The ghost topics a site end-effector sample feeds.
+struct GhostTopics {
+    style: HeaderStyle,
+    target: Option<String>,
+    commanded: Option<String>,
+    predicted: Option<String>,
 }
 
 /// A callback subscriber that counts and logs (rate-limited) the samples `f` refuses.

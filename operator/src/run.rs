@@ -51,6 +51,9 @@ pub enum RunError {
     /// The live Foxglove view could not start.
     #[error(transparent)]
     Live(#[from] crate::foxglove::OperatorLiveError),
+    /// The browser page could not start (`--web`).
+    #[error(transparent)]
+    Web(#[from] crate::web::WebError),
     /// The main loop panicked or was cancelled.
     #[error("operator main loop ended abnormally: {0}")]
     Join(String),
@@ -63,6 +66,7 @@ pub struct OperatorHandle {
     stop: watch::Sender<bool>,
     main: JoinHandle<()>,
     live: Option<crate::foxglove::OperatorLive>,
+    web: Option<crate::web::WebServer>,
 }
 
 impl std::fmt::Debug for OperatorHandle {
@@ -78,6 +82,11 @@ impl OperatorHandle {
     /// The rosbridge server's bound address, if enabled.
     pub fn rosbridge_addr(&self) -> Option<SocketAddr> {
         self.bridge.as_ref().map(BridgeServer::local_addr)
+    }
+
+    /// The browser page's bound address, if enabled (`--web`).
+    pub fn web_addr(&self) -> Option<SocketAddr> {
+        self.web.as_ref().map(crate::web::WebServer::local_addr)
     }
 
     /// The live Foxglove view, if enabled (`--foxglove`).
@@ -116,6 +125,7 @@ impl OperatorHandle {
             b.shutdown();
         }
         drop(self.live);
+        drop(self.web);
         joined.map_err(|e| RunError::Join(e.to_string()))
     }
 }
@@ -136,6 +146,7 @@ pub async fn start(
     };
     let (tx, rx) = mpsc::channel(1024);
     let mut bridge = None;
+    let mut web = None;
     let link = if let Some(settings) = &config.rosbridge {
         // The fetcher needs the link's session and keys; build it from the session directly
         // so the server can start before the link's subscriptions (which feed the server).
@@ -143,6 +154,9 @@ pub async fn start(
         let server = BridgeServer::start(settings.clone(), Arc::new(fetch), tx).await?;
         let b = server.bridge();
         bridge = Some(server);
+        if let Some(w) = &config.web {
+            web = Some(crate::web::WebServer::start(w, b.clone()).await?);
+        }
         Link::start(
             session,
             &config.cell,
@@ -153,6 +167,9 @@ pub async fn start(
         .await?
     } else {
         drop(tx);
+        if config.web.is_some() {
+            return Err(crate::web::WebError::NoBridge.into());
+        }
         Link::start(session, &config.cell, &config.operator, &config.link, None).await?
     };
     let link = Arc::new(link);
@@ -177,6 +194,7 @@ pub async fn start(
         stop,
         main,
         live,
+        web,
     })
 }
 

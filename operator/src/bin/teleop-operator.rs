@@ -4,7 +4,7 @@
 //! ```text
 //! teleop-operator [run] [--config operator.toml] [--cell ID] [--id NAME] [--connect EP]…
 //!                       [--listen EP]… [--rosbridge ADDR] [--task NAME [--seed N] | --replay FILE]
-//!                       [--foxglove ADDR]
+//!                       [--foxglove ADDR] [--web ADDR [--web-tls CERT KEY]]
 //! teleop-operator estop [--config …] [--cell ID] [--connect EP]… [--reason TEXT]
 //! teleop-operator print-config [--config …] [overrides…]
 //! teleop-operator check [--config …] [overrides…] [--site-wait-ms MS]   preflight checklist
@@ -85,6 +85,14 @@ struct Common {
     /// 127.0.0.1:8765 (`foxglove.bind`).
     #[arg(long, value_name = "ADDR")]
     foxglove: Option<std::net::SocketAddr>,
+    /// Browser page (WebXR / desktop) and its rosbridge WebSocket (`/rosbridge`) on this
+    /// address, e.g. 127.0.0.1:8080 (`web.bind`; docs/WEB.md).
+    #[arg(long, value_name = "ADDR")]
+    web: Option<std::net::SocketAddr>,
+    /// Serve the page over https/wss with this PEM certificate chain and key (`web.tls_cert`,
+    /// `web.tls_key`).
+    #[arg(long, value_names = ["CERT", "KEY"], num_args = 2, requires = "web")]
+    web_tls: Option<Vec<PathBuf>>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -171,6 +179,13 @@ fn load(c: &Common) -> Result<RawConfig> {
     }
     if let Some(a) = c.foxglove {
         raw.foxglove.bind = Some(a);
+    }
+    if let Some(a) = c.web {
+        raw.web.bind = Some(a);
+    }
+    if let Some([cert, key]) = c.web_tls.as_deref() {
+        raw.web.tls_cert = Some(cert.clone());
+        raw.web.tls_key = Some(key.clone());
     }
     if let Some(s) = c.header_style {
         raw.rosbridge.header_style = match s {

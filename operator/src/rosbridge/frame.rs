@@ -66,6 +66,12 @@ pub enum OutboundKind {
     EePose,
     /// `std_msgs/String` with the site status and link state as JSON.
     Status,
+    /// `geometry_msgs/PoseStamped`: the site's target `anchor ∘ delta`.
+    SiteTarget,
+    /// `geometry_msgs/PoseStamped`: the filtered pose the site last sent.
+    CommandedPose,
+    /// `geometry_msgs/PoseStamped`: the predicted pose (`crate::predict`).
+    PredictedPose,
 }
 
 impl OutboundKind {
@@ -74,7 +80,9 @@ impl OutboundKind {
         match self {
             Self::JointStates => "sensor_msgs/JointState",
             Self::Wrench => "geometry_msgs/WrenchStamped",
-            Self::EePose => "geometry_msgs/PoseStamped",
+            Self::EePose | Self::SiteTarget | Self::CommandedPose | Self::PredictedPose => {
+                "geometry_msgs/PoseStamped"
+            }
             Self::Status => "std_msgs/String",
         }
     }

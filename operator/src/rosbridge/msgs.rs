@@ -267,12 +267,23 @@ pub fn wrench_msg(style: HeaderStyle, w: &Wrench, seq: u64) -> Value {
 
 /// `geometry_msgs/PoseStamped` of the measured pose in an [`EePose`].
 pub fn ee_pose_msg(style: HeaderStyle, e: &EePose, seq: u64) -> Value {
-    let m = &e.measured;
+    pose_stamped_msg(style, e.t_ns, seq, &e.frame, &e.measured)
+}
+
+/// `geometry_msgs/PoseStamped` of `pose` in `frame`, stamped `t_ns`.
+pub fn pose_stamped_msg(
+    style: HeaderStyle,
+    t_ns: u64,
+    seq: u64,
+    frame: &str,
+    pose: &teleop_protocol::messages::Pose,
+) -> Value {
+    let q = &pose.q;
     json!({
-        "header": header(style, e.t_ns, seq, &e.frame),
+        "header": header(style, t_ns, seq, frame),
         "pose": {
-            "position": xyz(&m.p),
-            "orientation": {"x": m.q[0], "y": m.q[1], "z": m.q[2], "w": m.q[3]},
+            "position": xyz(&pose.p),
+            "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
         },
     })
 }

@@ -20,9 +20,11 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{Map, Value};
+use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, TcpSocket, TcpStream};
 use tokio::sync::{Notify, mpsc};
 use tokio::task::{JoinHandle, JoinSet};
+use tokio_tungstenite::WebSocketStream;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 
@@ -113,6 +115,8 @@ impl Client {
 
 struct Inner {
     settings: BridgeSettings,
+    fetch_param: ParamFetcher,
+    events: mpsc::Sender<ClientEvent>,
     clients: Mutex<HashMap<u64, Arc<Client>>>,
     connections: AtomicU64,
     frames: AtomicU64,
@@ -180,6 +184,22 @@ impl Bridge {
         &self.inner.settings.topics
     }
 
+    /// Serves one more client whose WebSocket handshake was done elsewhere (the web page's
+    /// server, [`crate::web`], upgrades `/rosbridge` on its own origin): the same handler,
+    /// limits and counters as a client of the rosbridge port. Returns when it disconnects.
+    pub async fn serve_upgraded<S>(&self, ws: WebSocketStream<S>, peer: SocketAddr)
+    where
+        S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+    {
+        let inner = self.inner.clone();
+        if inner.clients().len() >= inner.settings.max_clients {
+            tracing::warn!(%peer, max = inner.settings.max_clients, "rosbridge client refused: too many clients");
+            return;
+        }
+        let id = inner.connections.fetch_add(1, Ordering::Relaxed);
+        serve_ws(ws, peer, id, inner).await;
+    }
+
     /// A snapshot of the counters.
     pub fn stats(&self) -> BridgeStats {
         BridgeStats {
@@ -225,6 +245,8 @@ impl BridgeServer {
         })?;
         let inner = Arc::new(Inner {
             settings,
+            fetch_param,
+            events,
             clients: Mutex::new(HashMap::new()),
             connections: AtomicU64::new(0),
             frames: AtomicU64::new(0),
@@ -234,7 +256,7 @@ impl BridgeServer {
         let bridge = Bridge {
             inner: inner.clone(),
         };
-        let task = tokio::spawn(accept_loop(listener, inner, fetch_param, events));
+        let task = tokio::spawn(accept_loop(listener, inner));
         tracing::info!(%addr, "rosbridge v2 server listening");
         Ok(Self { bridge, addr, task })
     }
@@ -280,12 +302,7 @@ fn listen(addr: SocketAddr) -> std::io::Result<TcpListener> {
     socket.listen(1024)
 }
 
-async fn accept_loop(
-    listener: TcpListener,
-    inner: Arc<Inner>,
-    fetch_param: ParamFetcher,
-    events: mpsc::Sender<ClientEvent>,
-) {
+async fn accept_loop(listener: TcpListener, inner: Arc<Inner>) {
     // Dropping the set (when this task is aborted) aborts every client task.
     let mut conns = JoinSet::new();
     loop {
@@ -304,28 +321,25 @@ async fn accept_loop(
                     continue;
                 }
                 let id = inner.connections.fetch_add(1, Ordering::Relaxed);
-                conns.spawn(serve_client(stream, peer, id, inner.clone(), fetch_param.clone(), events.clone()));
+                conns.spawn(serve_client(stream, peer, id, inner.clone()));
             }
             Some(_) = conns.join_next(), if !conns.is_empty() => {}
         }
     }
 }
 
-async fn serve_client(
-    stream: TcpStream,
-    peer: SocketAddr,
-    id: u64,
-    inner: Arc<Inner>,
-    fetch_param: ParamFetcher,
-    events: mpsc::Sender<ClientEvent>,
-) {
+/// Frame and message limits of every client connection.
+pub(crate) fn ws_config() -> WebSocketConfig {
+    WebSocketConfig::default()
+        .max_message_size(Some(1 << 20))
+        .max_frame_size(Some(1 << 20))
+}
+
+async fn serve_client(stream: TcpStream, peer: SocketAddr, id: u64, inner: Arc<Inner>) {
     if let Err(e) = stream.set_nodelay(true) {
         tracing::warn!(%peer, error = %e, "cannot set TCP_NODELAY");
     }
-    let config = WebSocketConfig::default()
-        .max_message_size(Some(1 << 20))
-        .max_frame_size(Some(1 << 20));
-    let handshake = tokio_tungstenite::accept_async_with_config(stream, Some(config));
+    let handshake = tokio_tungstenite::accept_async_with_config(stream, Some(ws_config()));
     let ws = match tokio::time::timeout(Duration::from_secs(10), handshake).await {
         Ok(Ok(ws)) => ws,
         Ok(Err(e)) => {
@@ -337,6 +351,16 @@ async fn serve_client(
             return;
         }
     };
+    serve_ws(ws, peer, id, inner).await;
+}
+
+/// One client after its handshake, on any byte stream (plain TCP, or TLS from the web page's
+/// server).
+async fn serve_ws<S>(ws: WebSocketStream<S>, peer: SocketAddr, id: u64, inner: Arc<Inner>)
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    let (fetch_param, events) = (inner.fetch_param.clone(), inner.events.clone());
     tracing::info!(%peer, client = id, "rosbridge client connected");
     let (mut sink, mut source) = ws.split();
     let client = Arc::new(Client {

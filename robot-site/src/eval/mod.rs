@@ -25,6 +25,7 @@
 //!
 //! Must never read a clock or touch the network.
 
+pub mod ghost;
 pub mod link;
 pub mod plant;
 pub mod world;

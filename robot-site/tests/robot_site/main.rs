@@ -9,3 +9,6 @@ mod edge_props;
 // The operator's input mapper against the pipeline (the operator crate is lab-only here).
 #[cfg(feature = "lab")]
 mod keepalive;
+// The operator's predictive ghost scored on the lockstep eval (lab code).
+#[cfg(feature = "lab")]
+mod ghost_wan;

@@ -6,3 +6,4 @@
 mod foxglove;
 mod operator_check;
 mod unity_roslibpy;
+mod web_page;

@@ -1,0 +1,239 @@
+//! The operator's browser page (issue 17) in a real headless Chromium (Debian's `chromium`,
+//! which `scripts/test` installs) driven by playwright-core from web/ (`npm ci`, built by
+//! `npm run build`; both run by `scripts/test`), its WebXR emulated by Meta's iwer. A real site
+//! (embedded simulator) and a real operator with `--web` run in-process; this test watches the
+//! arm through its own Zenoh subscriber while web/test/page.mjs drives the page step by step:
+//! - the page loads with no console errors and fetches nothing off the agent; the WebGL canvas
+//!   is not blank (pixels); the joint values it shows are within 1e-3 rad of what Zenoh says;
+//! - desktop: C held (clutch) and six presses of W (5 mm each) move the site's arm 30 ± 3 mm;
+//!   releasing holds it;
+//! - "Enter VR" starts an immersive-vr session; the emulated right controller, squeeze held,
+//!   moves 30 mm and the arm moves 30 ± 3 mm; releasing squeeze holds it even as the controller
+//!   moves back;
+//! - the "E-stop" button puts the site in `estop`; after a reset, the space key does too.
+//!
+//! It also writes docs/img/web.png (desktop mode, clutched mid-move) when TELEOP_WEB_SCREENSHOT
+//! names a file.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use serde_json::Value;
+use teleop_operator::config::{Config, RawConfig};
+use teleop_protocol::messages::{JointState, SiteState};
+use teleop_tests::{free_port, measured_position, session_to, wait_state};
+
+const CELL: &str = "cell1";
+
+fn web_dir() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("web")
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The measured position once the arm is at rest (two readings 300 ms apart within 0.2 mm).
+async fn settled(s: &zenoh::Session) -> [f64; 3] {
+    let mut last = measured_position(s, CELL).await.unwrap();
+    for _ in 0..40 {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let now = measured_position(s, CELL).await.unwrap();
+        if dist(now, last) < 2e-4 {
+            return now;
+        }
+        last = now;
+    }
+    panic!("the arm never came to rest (last {last:?})");
+}
+
+async fn joints(s: &zenoh::Session) -> Vec<f64> {
+    let sub = s
+        .declare_subscriber(format!("teleop/{CELL}/site/joint_states"))
+        .await
+        .unwrap();
+    let x = sub.recv_async().await.unwrap();
+    teleop_protocol::decode::<JointState>(&x.payload().to_bytes())
+        .unwrap()
+        .position
+}
+
+async fn reset(s: &zenoh::Session) {
+    let replies = s
+        .get(format!("teleop/{CELL}/site/reset"))
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let r = replies.recv_async().await.unwrap();
+    let ok = r.result().unwrap();
+    let v: Value = serde_json::from_slice(&ok.payload().to_bytes()).unwrap();
+    assert_eq!(v["accepted"], true, "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
+    let web = web_dir();
+    assert!(
+        web.join("node_modules/playwright-core").is_dir() && web.join("dist/app.js").is_file(),
+        "web/ is not installed and built: run the tests with ./scripts/test (it runs `npm ci` and \
+         `npm run build` in web/)"
+    );
+    assert!(
+        Path::new("/usr/bin/chromium").is_file(),
+        "Chromium is missing: `apt-get update && apt-get install -y chromium` (scripts/test does \
+         this when it can)"
+    );
+    let port = free_port();
+    let mut cfg = teleop_tests::site_defaults().unwrap();
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.zenoh.multicast = false;
+    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
+        .await
+        .unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let watch = session_to(&endpoint).await.unwrap();
+    let session = session_to(&endpoint).await.unwrap();
+    let mut raw = RawConfig::default();
+    raw.operator.id = "browser".into();
+    raw.rosbridge.bind = format!("127.0.0.1:{}", free_port());
+    raw.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], free_port())));
+    let ocfg = Config::from_raw(raw).unwrap();
+    let op = teleop_operator::run::start(session.clone(), &ocfg, None)
+        .await
+        .unwrap();
+    let url = format!("http://{}", op.web_addr().unwrap());
+    for _ in 0..100 {
+        if op.lease_held() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(op.lease_held(), "the operator never got the lease");
+
+    let mut args = vec![
+        web.join("test/page.mjs").display().to_string(),
+        url.clone(),
+    ];
+    if let Ok(shot) = std::env::var("TELEOP_WEB_SCREENSHOT") {
+        args.extend(["--screenshot".into(), shot]);
+    }
+    let mut child = Command::new("node")
+        .args(&args)
+        .current_dir(&web)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("node is required (scripts/test checks for it)");
+    let mut stdin = child.stdin.take().unwrap();
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let stdout = child.stdout.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines() {
+            match line {
+                Ok(l) => {
+                    if tx.send(l).is_err() {
+                        return;
+                    }
+                }
+                Err(_) => return,
+            }
+        }
+    });
+
+    let mut before = [0.0; 3];
+    let mut moved = [0.0; 3];
+    let mut result = None;
+    let mut steps = Vec::new();
+    while let Some(line) =
+        tokio::time::timeout(Duration::from_secs(120), rx.recv())
+            .await
+            .expect("page.mjs stopped talking for 120 s")
+    {
+        let v: Value = serde_json::from_str(&line)
+            .unwrap_or_else(|e| panic!("page.mjs printed a non-JSON line ({e}): {line}"));
+        if v.get("result").is_some() {
+            result = Some(v);
+            break;
+        }
+        let step = v["step"].as_str().unwrap().to_owned();
+        steps.push(step.clone());
+        match step.as_str() {
+            "joints" => {
+                let zenoh = joints(&watch).await;
+                let shown: Vec<f64> = v["shown"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
+                assert_eq!(shown.len(), 6, "{v}");
+                for (i, (a, b)) in shown.iter().zip(&zenoh).enumerate() {
+                    assert!((a - b).abs() <= 1e-3, "j{}: page {a}, Zenoh {b}", i + 1);
+                }
+            }
+            "desktop_before" | "vr_before" => before = settled(&watch).await,
+            "desktop_moved" | "vr_moved" => {
+                moved = settled(&watch).await;
+                let d = dist(moved, before) * 1e3;
+                assert!(
+                    (d - 30.0).abs() <= 3.0,
+                    "{step}: the arm moved {d:.2} mm ({before:?} → {moved:?})"
+                );
+                if step == "desktop_moved" {
+                    // W is base +x.
+                    assert!(moved[0] - before[0] > 0.027, "{before:?} → {moved:?}");
+                }
+            }
+            "desktop_released" | "vr_released" => {
+                let held = settled(&watch).await;
+                let d = dist(held, moved) * 1e3;
+                assert!(d < 1.5, "{step}: released, yet the arm moved {d:.2} mm");
+            }
+            "estop_button" | "estop_key" => {
+                wait_state(&watch, CELL, SiteState::Estop).await.unwrap();
+                if step == "estop_button" {
+                    reset(&watch).await;
+                    wait_state(&watch, CELL, SiteState::Idle).await.unwrap();
+                }
+            }
+            other => panic!("unknown step {other}"),
+        }
+        stdin.write_all(b"ok\n").unwrap();
+        stdin.flush().unwrap();
+    }
+    drop(stdin);
+    let status = child.wait().unwrap();
+    let result = result.expect("page.mjs ended without a result");
+    let r = &result["result"];
+    assert!(
+        r["console_errors"].as_array().unwrap().is_empty(),
+        "console errors: {result}"
+    );
+    assert!(r["ok"].as_bool().unwrap() && status.success(), "{result}");
+    assert_eq!(
+        steps,
+        [
+            "joints",
+            "desktop_before",
+            "desktop_moved",
+            "desktop_released",
+            "vr_before",
+            "vr_moved",
+            "vr_released",
+            "estop_button",
+            "estop_key"
+        ]
+    );
+    assert_eq!(r["checks"]["vr_session"]["active"], true, "{result}");
+    assert!(r["checks"]["vr_poses_sent"].as_u64().unwrap() > 30, "{result}");
+    eprintln!("web page checks: {}", r["checks"]);
+    op.shutdown().await.unwrap();
+    site.shutdown().await.unwrap();
+}
