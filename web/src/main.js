@@ -296,8 +296,20 @@ window.addEventListener('pointermove', (e) => {
 
 // While clutched the copy is re-sent at SEND_HZ, so the agent sees a live pose stream (it
 // clutches out after `stale_ms` without one, as it would for a headset that lost tracking).
+// `timing`: the longest gap between two samples sent while clutched, and the longest frame
+// (the tests report them).
+state.timing = { lastSentMs: 0, maxGapMs: 0, maxFrameMs: 0 };
 setInterval(() => {
-  if (state.mode === 'desktop' && state.clutch && state.hand) sendPose(state.hand.p, state.hand.q);
+  if (state.mode !== 'desktop' || !state.clutch || !state.hand) {
+    state.timing.lastSentMs = 0;
+    return;
+  }
+  const now = performance.now();
+  if (state.timing.lastSentMs) {
+    state.timing.maxGapMs = Math.max(state.timing.maxGapMs, now - state.timing.lastSentMs);
+  }
+  state.timing.lastSentMs = now;
+  sendPose(state.hand.p, state.hand.q);
 }, 1000 / SEND_HZ);
 
 $('estop').addEventListener('click', () => estop('E-stop button (browser)'));
@@ -354,13 +366,17 @@ const handPos = new THREE.Vector3();
 const handQuat = new THREE.Quaternion();
 const handScale = new THREE.Vector3();
 
+state.xr = { frames: 0, right: 0, posed: 0 };
 function xrInput(frame) {
   const refSpace = renderer.xr.getReferenceSpace();
   if (!frame || !refSpace) return;
+  state.xr.frames += 1;
   for (const source of frame.session.inputSources) {
     if (source.handedness !== 'right' || !source.gripSpace || !source.gamepad) continue;
+    state.xr.right += 1;
     const pose = frame.getPose(source.gripSpace, refSpace);
     if (!pose) continue;
+    state.xr.posed += 1;
     const b = source.gamepad.buttons;
     // The controller pose in the base frame: through the inverse of where the arm is drawn.
     root.updateMatrixWorld();
@@ -427,8 +443,17 @@ function hud(now) {
   }
 }
 
+// On a desktop a slow (software) renderer must not starve the pose stream on the same thread:
+// a frame that took r ms is followed by at least r ms without rendering. In a headset every XR
+// frame is rendered (the compositor paces it).
+let nextRenderAt = 0;
 renderer.setAnimationLoop((t, frame) => {
   if (frame) xrInput(frame);
-  hud(performance.now());
+  const now = performance.now();
+  hud(now);
+  if (!frame && now < nextRenderAt) return;
   renderer.render(scene, camera);
+  const took = performance.now() - now;
+  state.timing.maxFrameMs = Math.max(state.timing.maxFrameMs, took);
+  nextRenderAt = now + 2 * took;
 });

@@ -27,11 +27,15 @@ const executablePath = opt('--chromium', '/usr/bin/chromium');
 const out = (obj) => process.stdout.write(`${JSON.stringify(obj)}\n`);
 const rl = readline.createInterface({ input: process.stdin });
 const lines = rl[Symbol.asyncIterator]();
+// Returns the test's answer: "ok", or "retry" (the site held for a reason of its own, e.g. a
+// starved watchdog on a loaded machine: the move is done again).
 async function step(name, extra = {}) {
   out({ step: name, ...extra });
   const { value, done } = await lines.next();
   if (done) throw new Error(`the test closed stdin at step ${name}`);
-  if (value.trim() !== 'ok') throw new Error(`step ${name}: ${value}`);
+  const answer = value.trim();
+  if (answer !== 'ok' && answer !== 'retry') throw new Error(`step ${name}: ${value}`);
+  return answer;
 }
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
@@ -59,7 +63,7 @@ try {
   context = await chromium.launchPersistentContext(profile, {
     executablePath,
     headless: true,
-    viewport: { width: 1280, height: 800 },
+    viewport: { width: 1100, height: 700 },
     args: [
       '--no-sandbox',
       '--disable-gpu',
@@ -139,23 +143,33 @@ try {
   checks.hud = hud;
 
   // Desktop: hold C (clutch), six presses of W (+x, 5 mm each), hold, then release.
-  await page.locator('#view').click({ position: { x: 700, y: 400 } });
-  await step('desktop_before');
-  await page.keyboard.down('c');
-  await sleep(400);
-  for (let i = 0; i < 6; i += 1) {
-    await page.keyboard.press('w');
-    await sleep(60);
+  await page.locator('#view').click({ position: { x: 600, y: 350 } });
+  checks.desktop_attempts = 0;
+  for (;;) {
+    checks.desktop_attempts += 1;
+    await step('desktop_before');
+    await page.keyboard.down('c');
+    await sleep(400);
+    for (let i = 0; i < 6; i += 1) {
+      await page.keyboard.press('w');
+      await sleep(60);
+    }
+    await sleep(2500);
+    await waitFor(page, () => window.teleop.received.predicted !== undefined, 'a predicted pose');
+    if (screenshot) {
+      fs.mkdirSync(path.dirname(screenshot), { recursive: true });
+      await page.screenshot({ path: screenshot });
+    }
+    checks.desktop_clutch = await page.evaluate(() => document.getElementById('clutch').textContent);
+    const answer = await step('desktop_moved', {
+      state: await page.evaluate(() => window.teleop.status && window.teleop.status.state),
+      sent: await page.evaluate(() => window.teleop.sentPoses),
+      timing: await page.evaluate(() => window.teleop.timing),
+    });
+    if (answer === 'ok') break;
+    await page.keyboard.up('c');
+    await sleep(800);
   }
-  await sleep(2500);
-  await waitFor(page, () => window.teleop.received.predicted !== undefined, 'a predicted pose');
-  if (screenshot) {
-    fs.mkdirSync(path.dirname(screenshot), { recursive: true });
-    await page.screenshot({ path: screenshot });
-  }
-  checks.desktop_clutch = await page.evaluate(() => document.getElementById('clutch').textContent);
-  checks.desktop_state = await page.evaluate(() => document.getElementById('state').textContent);
-  await step('desktop_moved');
   await page.keyboard.up('c');
   await sleep(1500);
   await step('desktop_released');
@@ -172,34 +186,47 @@ try {
     mode: window.teleop.mode,
     active: Boolean(window.teleopXR.activeSession),
   }));
-  await sleep(500);
-  await step('vr_before');
-  const posesBefore = await page.evaluate(() => window.teleop.sentPoses);
-  await page.evaluate(() => window.teleopXR.controllers.right.updateButtonValue('squeeze', 1));
-  await sleep(400);
-  for (let i = 1; i <= 10; i += 1) {
-    await page.evaluate((k) => {
-      const p = window.teleopXR.controllers.right.position;
-      p.set(0.25, 1.5, -0.4 - 0.003 * k);
-    }, i);
-    await sleep(30);
+  await waitFor(page, () => window.teleop.xr.posed > 10, 'XR frames with a posed right controller');
+  checks.vr_attempts = 0;
+  const setRight = (dz) =>
+    page.evaluate((d) => window.teleopXR.controllers.right.position.set(0.25, 1.5, -0.4 - d), dz);
+  for (;;) {
+    checks.vr_attempts += 1;
+    await step('vr_before');
+    const posesBefore = await page.evaluate(() => window.teleop.sentPoses);
+    await page.evaluate(() => window.teleopXR.controllers.right.updateButtonValue('squeeze', 1));
+    await sleep(400);
+    for (let i = 1; i <= 10; i += 1) {
+      await setRight(0.003 * i);
+      await sleep(30);
+    }
+    await sleep(2500);
+    checks.vr_poses_sent = (await page.evaluate(() => window.teleop.sentPoses)) - posesBefore;
+    const answer = await step('vr_moved', {
+      xr: await page.evaluate(() => window.teleop.xr),
+      poses: checks.vr_poses_sent,
+    });
+    if (answer === 'ok') break;
+    await page.evaluate(() => window.teleopXR.controllers.right.updateButtonValue('squeeze', 0));
+    await sleep(300);
+    await setRight(0);
+    await sleep(800);
   }
-  await sleep(2500);
-  checks.vr_poses_sent = (await page.evaluate(() => window.teleop.sentPoses)) - posesBefore;
-  await step('vr_moved');
   await page.evaluate(() => window.teleopXR.controllers.right.updateButtonValue('squeeze', 0));
   await sleep(300);
   await page.evaluate(() => window.teleopXR.controllers.right.position.set(0.25, 1.5, -0.4));
   await sleep(1200);
   await step('vr_released');
-  await page.getByRole('button', { name: 'Exit VR' }).click();
+  // The emulator's canvas covers the page during the session, so the button is pressed from
+  // script (a headset user ends the session from the browser's own menu).
+  await page.evaluate(() => document.getElementById('enter-vr').click());
   await waitFor(page, () => window.teleop.mode === 'desktop', 'the end of the VR session');
 
   // E-stop: the button, then (after the test resets the site) the space key.
   await page.getByRole('button', { name: 'E-stop' }).click();
   await step('estop_button');
   await waitFor(page, () => document.getElementById('state').textContent === 'idle', 'idle after reset');
-  await page.locator('#view').click({ position: { x: 700, y: 400 } });
+  await page.locator('#view').click({ position: { x: 600, y: 350 } });
   await page.keyboard.press('Space');
   await step('estop_key');
   await waitFor(page, () => document.getElementById('state').textContent === 'estop', 'estop in the HUD');

@@ -31,6 +31,14 @@ use teleop_tests::{free_port, measured_position, session_to, wait_state};
 
 const CELL: &str = "cell1";
 
+/// Site events that end a move for reasons of the machine, not of the page.
+const STARVED: [&str; 4] = [
+    "watchdog:wrench_stale",
+    "watchdog:feedback_stale",
+    "watchdog:latency_high",
+    "lease:lease_expired",
+];
+
 fn web_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("web")
 }
@@ -98,11 +106,28 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         .unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let watch = session_to(&endpoint).await.unwrap();
+    // The site's events (holds, faults, e-stops), for the failure messages.
+    let events = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let ev = events.clone();
+    let _events = watch
+        .declare_subscriber(format!("teleop/{CELL}/site/events"))
+        .callback(move |s| {
+            let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap_or_default();
+            ev.lock().unwrap().push(format!("{}:{}", v["kind"], v["code"]).replace('"', ""));
+        })
+        .await
+        .unwrap();
     let session = session_to(&endpoint).await.unwrap();
     let mut raw = RawConfig::default();
     raw.operator.id = "browser".into();
     raw.rosbridge.bind = format!("127.0.0.1:{}", free_port());
     raw.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], free_port())));
+    // Headless Chromium renders WebGL in software (SwiftShader); on the shared 2-core test
+    // machine at load 8–10 the page's 60 Hz pose stream was measured with gaps of 0.4–0.9 s
+    // (`timing.maxGapMs` in the log). The default `stale_ms` (250 ms) would clutch out and start
+    // a new epoch mid-move; meanwhile the agent's keep-alive re-sends the last delta, so a longer
+    // tolerance changes nothing else. A headset's browser renders on its GPU.
+    raw.input.stale_ms = 2000;
     let ocfg = Config::from_raw(raw).unwrap();
     let op = teleop_operator::run::start(session.clone(), &ocfg, None)
         .await
@@ -123,7 +148,12 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
     if let Ok(shot) = std::env::var("TELEOP_WEB_SCREENSHOT") {
         args.extend(["--screenshot".into(), shot]);
     }
-    let mut child = Command::new("node")
+    // The browser runs at nice 10: on the test machine it shares two cores with the site, and
+    // software WebGL (SwiftShader) at full priority starved the site's wrench poll past its 50 ms
+    // watchdog (`wrench_stale` holds, seen in this test at load 10). On a real cell the page
+    // runs on another machine.
+    let mut child = Command::new("nice")
+        .args(["-n", "10", "node"])
         .args(&args)
         .current_dir(&web)
         .stdin(Stdio::piped())
@@ -148,6 +178,8 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
     });
 
     let mut before = [0.0; 3];
+    let mut events_at_before = 0;
+    let mut retries = 0;
     let mut moved = [0.0; 3];
     let mut result = None;
     let mut steps = Vec::new();
@@ -163,6 +195,7 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
             break;
         }
         let step = v["step"].as_str().unwrap().to_owned();
+        eprintln!("page.mjs: {}", line.chars().take(600).collect::<String>());
         steps.push(step.clone());
         match step.as_str() {
             "joints" => {
@@ -178,13 +211,30 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
                     assert!((a - b).abs() <= 1e-3, "j{}: page {a}, Zenoh {b}", i + 1);
                 }
             }
-            "desktop_before" | "vr_before" => before = settled(&watch).await,
+            "desktop_before" | "vr_before" => {
+                events_at_before = events.lock().unwrap().len();
+                before = settled(&watch).await;
+            }
             "desktop_moved" | "vr_moved" => {
                 moved = settled(&watch).await;
                 let d = dist(moved, before) * 1e3;
+                // A hold the page did not cause (a watchdog of the site starved by the loaded
+                // test machine, or a lease renewal that came too late) spoils the attempt, not
+                // the page: the move is done again from where the arm is, three times at most.
+                let spoiled = events.lock().unwrap()[events_at_before..]
+                    .iter()
+                    .any(|e| STARVED.contains(&e.as_str()));
+                if spoiled && (d - 30.0).abs() > 3.0 && retries < 3 {
+                    retries += 1;
+                    eprintln!("{step}: attempt spoiled by {:?}; again", events.lock().unwrap());
+                    stdin.write_all(b"retry\n").unwrap();
+                    stdin.flush().unwrap();
+                    continue;
+                }
                 assert!(
                     (d - 30.0).abs() <= 3.0,
-                    "{step}: the arm moved {d:.2} mm ({before:?} → {moved:?})"
+                    "{step}: the arm moved {d:.2} mm ({before:?} → {moved:?}); page: {v}; site events: {:?}",
+                    events.lock().unwrap()
                 );
                 if step == "desktop_moved" {
                     // W is base +x.
@@ -217,8 +267,15 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         "console errors: {result}"
     );
     assert!(r["ok"].as_bool().unwrap() && status.success(), "{result}");
+    assert_eq!(steps.len(), 9 + 2 * retries, "{steps:?}");
+    let mut firsts: Vec<&str> = Vec::new();
+    for s in &steps {
+        if !firsts.contains(&s.as_str()) {
+            firsts.push(s);
+        }
+    }
     assert_eq!(
-        steps,
+        firsts,
         [
             "joints",
             "desktop_before",
