@@ -408,6 +408,33 @@ async fn serve_conn<S>(mut s: S, peer: SocketAddr, assets: &Path, bridge: &Bridg
 where
     S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
+    let Some(key) = serve_http(&mut s, peer, assets).await else {
+        // A clean close (TLS: close_notify, so a client can tell it from a truncation).
+        let _ = s.shutdown().await;
+        return;
+    };
+    let accept = derive_accept_key(key.as_bytes());
+    let reply = format!(
+        "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n"
+    );
+    if s.write_all(reply.as_bytes()).await.is_err() || s.flush().await.is_err() {
+        return;
+    }
+    let ws = WebSocketStream::from_raw_socket(
+        s,
+        Role::Server,
+        Some(crate::rosbridge::server::ws_config()),
+    )
+    .await;
+    bridge.serve_upgraded(ws, peer).await;
+}
+
+/// Serves HTTP requests until the connection should close (`None`) or a WebSocket upgrade of
+/// [`ROSBRIDGE_PATH`] is asked for (its `Sec-WebSocket-Key`).
+async fn serve_http<S>(mut s: &mut S, peer: SocketAddr, assets: &Path) -> Option<String>
+where
+    S: AsyncRead + AsyncWrite + Unpin,
+{
     let mut buf: Vec<u8> = Vec::with_capacity(2048);
     loop {
         // Read until one whole head is buffered.
@@ -418,51 +445,37 @@ where
                 Err(e) => {
                     tracing::debug!(%peer, error = %e, "web request refused");
                     let _ = respond(&mut s, "400 Bad Request", "text/plain", b"bad request\n", false, true).await;
-                    return;
+                    return None;
                 }
             }
             let mut chunk = [0u8; 4096];
             match tokio::time::timeout(HEAD_TIMEOUT, s.read(&mut chunk)).await {
-                Ok(Ok(0)) | Err(_) => return,
+                Ok(Ok(0)) | Err(_) => return None,
                 Ok(Ok(n)) => buf.extend_from_slice(&chunk[..n]),
                 Ok(Err(e)) => {
                     tracing::debug!(%peer, error = %e, "web read failed");
-                    return;
+                    return None;
                 }
             }
         };
         buf.drain(..head.len);
         if head.path == ROSBRIDGE_PATH {
-            let Some(key) = head.ws_key.as_deref().filter(|_| head.method == "GET") else {
+            let Some(key) = head.ws_key.filter(|_| head.method == "GET") else {
                 let _ = respond(&mut s, "426 Upgrade Required", "text/plain", b"rosbridge is a WebSocket\n", false, true).await;
-                return;
+                return None;
             };
             if !buf.is_empty() {
                 // A client sends frames only after the 101; bytes now are not a WebSocket.
                 let _ = respond(&mut s, "400 Bad Request", "text/plain", b"bad request\n", false, true).await;
-                return;
+                return None;
             }
-            let accept = derive_accept_key(key.as_bytes());
-            let reply = format!(
-                "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n"
-            );
-            if s.write_all(reply.as_bytes()).await.is_err() || s.flush().await.is_err() {
-                return;
-            }
-            let ws = WebSocketStream::from_raw_socket(
-                s,
-                Role::Server,
-                Some(crate::rosbridge::server::ws_config()),
-            )
-            .await;
-            bridge.serve_upgraded(ws, peer).await;
-            return;
+            return Some(key);
         }
         let head_only = head.method == "HEAD";
         let close = head.close || head.has_body;
         if head.has_body || !(head_only || head.method == "GET") {
             let _ = respond(&mut s, "405 Method Not Allowed", "text/plain", b"GET only\n", false, true).await;
-            return;
+            return None;
         }
         let file = asset_path(assets, &head.path);
         let body = match &file {
@@ -476,7 +489,7 @@ where
             _ => respond(&mut s, "404 Not Found", "text/plain", b"not found\n", head_only, close).await,
         };
         if sent.is_err() || close {
-            return;
+            return None;
         }
     }
 }

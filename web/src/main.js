@@ -169,24 +169,28 @@ const root = new THREE.Group();
 root.rotation.x = -Math.PI / 2;
 scene.add(root);
 
+// A ghost is drawn over the arm (no depth test), so it stays visible inside the tool.
 function ghost(color, radius, opacity) {
   const g = new THREE.Group();
-  g.add(
-    new THREE.Mesh(
-      new THREE.SphereGeometry(radius, 24, 16),
-      new THREE.MeshStandardMaterial({ color, transparent: true, opacity }),
-    ),
+  const ball = new THREE.Mesh(
+    new THREE.SphereGeometry(radius, 24, 16),
+    new THREE.MeshStandardMaterial({ color, transparent: true, opacity, depthTest: false }),
   );
-  g.add(new THREE.AxesHelper(radius * 3));
+  const axes = new THREE.AxesHelper(radius * 2.5);
+  axes.material.depthTest = false;
+  for (const o of [ball, axes]) {
+    o.renderOrder = 10;
+    g.add(o);
+  }
   g.visible = false;
   root.add(g);
   return g;
 }
 const ghosts = {
-  measured: ghost(0xffffff, 0.012, 0.5),
-  target: ghost(0x3fb950, 0.02, 0.55),
-  commanded: ghost(0xd29922, 0.017, 0.55),
-  predicted: ghost(0x39c5cf, 0.024, 0.45),
+  measured: ghost(0xffffff, 0.01, 0.6),
+  target: ghost(0x3fb950, 0.03, 0.5),
+  commanded: ghost(0xd29922, 0.024, 0.5),
+  predicted: ghost(0x39c5cf, 0.036, 0.4),
 };
 
 function place(obj, pose) {
@@ -214,8 +218,8 @@ function loadRobot() {
 }
 
 // Desktop camera: in front of the arm and to its right, looking at the workspace.
-camera.position.set(1.3, 0.9, 1.2);
-camera.lookAt(0.3, 0.35, 0);
+camera.position.set(1.1, 0.8, 1.0);
+camera.lookAt(0.3, 0.4, 0);
 
 function resize() {
   const w = window.innerWidth;

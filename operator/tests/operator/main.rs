@@ -5,4 +5,5 @@ mod config_props;
 mod fuzz_regressions;
 mod rosbridge_ws;
 mod tasks;
+mod web_server;
 mod zenoh_link;
