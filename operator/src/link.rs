@@ -316,13 +316,22 @@ impl Shared {
         };
         if let (Some(t), Some(p)) = (&topics.predicted, prediction) {
             let pose = teleop_protocol::pose::iso_to_pose(&p.pose);
-            bridge.publish(t, msgs::pose_stamped_msg(style, p.for_ns, seq, &e.frame, &pose));
+            bridge.publish(
+                t,
+                msgs::pose_stamped_msg(style, p.for_ns, seq, &e.frame, &pose),
+            );
         }
-        for (topic, pose) in [(&topics.target, &e.target), (&topics.commanded, &e.commanded)] {
+        for (topic, pose) in [
+            (&topics.target, &e.target),
+            (&topics.commanded, &e.commanded),
+        ] {
             if let (Some(t), Some(pose)) = (topic, pose)
                 && bridge.has_subscribers(t)
             {
-                bridge.publish(t, msgs::pose_stamped_msg(style, e.t_ns, seq, &e.frame, pose));
+                bridge.publish(
+                    t,
+                    msgs::pose_stamped_msg(style, e.t_ns, seq, &e.frame, pose),
+                );
             }
         }
     }
@@ -926,7 +935,9 @@ async fn forwarders(
         );
     }
     {
-        let topic = topics.outbound_topic(OutboundKind::EePose).map(str::to_owned);
+        let topic = topics
+            .outbound_topic(OutboundKind::EePose)
+            .map(str::to_owned);
         let ghosts = GhostTopics {
             style,
             target: topics

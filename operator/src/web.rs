@@ -338,8 +338,8 @@ pub fn parse_head(buf: &[u8]) -> Result<Option<Head>, HeadError> {
     };
     let target = req.path.unwrap_or("/");
     let path = target.split(['?', '#']).next().unwrap_or("/").to_owned();
-    let has_body = header("content-length").is_some_and(|v| v != "0")
-        || header("transfer-encoding").is_some();
+    let has_body =
+        header("content-length").is_some_and(|v| v != "0") || header("transfer-encoding").is_some();
     Ok(Some(Head {
         method: req.method.unwrap_or("").to_owned(),
         path,
@@ -444,7 +444,15 @@ where
                 Ok(None) => {}
                 Err(e) => {
                     tracing::debug!(%peer, error = %e, "web request refused");
-                    let _ = respond(&mut s, "400 Bad Request", "text/plain", b"bad request\n", false, true).await;
+                    let _ = respond(
+                        &mut s,
+                        "400 Bad Request",
+                        "text/plain",
+                        b"bad request\n",
+                        false,
+                        true,
+                    )
+                    .await;
                     return None;
                 }
             }
@@ -461,12 +469,28 @@ where
         buf.drain(..head.len);
         if head.path == ROSBRIDGE_PATH {
             let Some(key) = head.ws_key.filter(|_| head.method == "GET") else {
-                let _ = respond(&mut s, "426 Upgrade Required", "text/plain", b"rosbridge is a WebSocket\n", false, true).await;
+                let _ = respond(
+                    &mut s,
+                    "426 Upgrade Required",
+                    "text/plain",
+                    b"rosbridge is a WebSocket\n",
+                    false,
+                    true,
+                )
+                .await;
                 return None;
             };
             if !buf.is_empty() {
                 // A client sends frames only after the 101; bytes now are not a WebSocket.
-                let _ = respond(&mut s, "400 Bad Request", "text/plain", b"bad request\n", false, true).await;
+                let _ = respond(
+                    &mut s,
+                    "400 Bad Request",
+                    "text/plain",
+                    b"bad request\n",
+                    false,
+                    true,
+                )
+                .await;
                 return None;
             }
             return Some(key);
@@ -474,7 +498,15 @@ where
         let head_only = head.method == "HEAD";
         let close = head.close || head.has_body;
         if head.has_body || !(head_only || head.method == "GET") {
-            let _ = respond(&mut s, "405 Method Not Allowed", "text/plain", b"GET only\n", false, true).await;
+            let _ = respond(
+                &mut s,
+                "405 Method Not Allowed",
+                "text/plain",
+                b"GET only\n",
+                false,
+                true,
+            )
+            .await;
             return None;
         }
         let file = asset_path(assets, &head.path);
@@ -486,7 +518,17 @@ where
             (Some(p), Some(body)) => {
                 respond(&mut s, "200 OK", content_type(p), &body, head_only, close).await
             }
-            _ => respond(&mut s, "404 Not Found", "text/plain", b"not found\n", head_only, close).await,
+            _ => {
+                respond(
+                    &mut s,
+                    "404 Not Found",
+                    "text/plain",
+                    b"not found\n",
+                    head_only,
+                    close,
+                )
+                .await
+            }
         };
         if sent.is_err() || close {
             return None;
@@ -529,7 +571,10 @@ mod tests {
         let a = Path::new("/srv/page");
         assert_eq!(asset_path(a, "/"), Some(a.join("index.html")));
         assert_eq!(asset_path(a, "/app.js"), Some(a.join("app.js")));
-        assert_eq!(asset_path(a, "/img/x-1_2.png"), Some(a.join("img/x-1_2.png")));
+        assert_eq!(
+            asset_path(a, "/img/x-1_2.png"),
+            Some(a.join("img/x-1_2.png"))
+        );
         for bad in [
             "/../etc/passwd",
             "/a/../../b",

@@ -7,10 +7,10 @@
 
 use teleop_operator::predict::PredictorSettings;
 use teleop_operator::tasks::TaskName;
+use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::eval::ghost::score_ghost;
 use teleop_robot_site::eval::link::Profile;
 use teleop_robot_site::eval::{RunSpec, Variant};
-use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::pipeline::ContactConfig;
 
 fn main() {
@@ -26,7 +26,10 @@ fn main() {
     let mut settings = PredictorSettings::default();
     // `GHOST_FIT=filter_tau_s,servo_tau_s,v_max_m_s` overrides the model (for fitting).
     if let Ok(fit) = std::env::var("GHOST_FIT") {
-        let v: Vec<f64> = fit.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+        let v: Vec<f64> = fit
+            .split(',')
+            .filter_map(|x| x.trim().parse().ok())
+            .collect();
         if let [f, s, v] = v[..] {
             settings.filter_tau_s = f;
             settings.servo_tau_s = s;
@@ -34,7 +37,10 @@ fn main() {
         }
     }
     println!("predictive ghost, WAN profile, smooth filter, seed 0; {settings:?}");
-    println!("{:<26} {:>7} {:>14} {:>14} {:>7}", "task", "samples", "predicted mm", "delayed mm", "ratio");
+    println!(
+        "{:<26} {:>7} {:>14} {:>14} {:>7}",
+        "task", "samples", "predicted mm", "delayed mm", "ratio"
+    );
     let (mut se_p, mut se_d, mut n) = (0.0, 0.0, 0usize);
     for task in tasks {
         let spec = RunSpec {
@@ -65,5 +71,12 @@ fn main() {
     }
     let rp = (se_p / n.max(1) as f64).sqrt();
     let rd = (se_d / n.max(1) as f64).sqrt();
-    println!("{:<26} {:>7} {:>14.2} {:>14.2} {:>7.3}", "all", n, rp, rd, rp / rd.max(1e-12));
+    println!(
+        "{:<26} {:>7} {:>14.2} {:>14.2} {:>7.3}",
+        "all",
+        n,
+        rp,
+        rd,
+        rp / rd.max(1e-12)
+    );
 }

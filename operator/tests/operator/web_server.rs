@@ -36,12 +36,19 @@ async fn bridge() -> (BridgeServer, mpsc::Receiver<ClientEvent>) {
 
 fn assets() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::write(dir.path().join("index.html"), "<!doctype html><title>t</title>").unwrap();
+    std::fs::write(
+        dir.path().join("index.html"),
+        "<!doctype html><title>t</title>",
+    )
+    .unwrap();
     std::fs::write(dir.path().join("app.js"), "console.log(1);").unwrap();
     dir
 }
 
-fn settings(dir: &std::path::Path, tls: Option<(std::path::PathBuf, std::path::PathBuf)>) -> WebSettings {
+fn settings(
+    dir: &std::path::Path,
+    tls: Option<(std::path::PathBuf, std::path::PathBuf)>,
+) -> WebSettings {
     WebSettings {
         bind: SocketAddr::from(([127, 0, 0, 1], 0)),
         assets_dir: dir.to_owned(),
@@ -50,7 +57,11 @@ fn settings(dir: &std::path::Path, tls: Option<(std::path::PathBuf, std::path::P
 }
 
 /// One HTTP/1.1 request with `Connection: close`; the status line and the body.
-async fn http<S: AsyncRead + AsyncWrite + Unpin>(mut s: S, method: &str, path: &str) -> (String, String) {
+async fn http<S: AsyncRead + AsyncWrite + Unpin>(
+    mut s: S,
+    method: &str,
+    path: &str,
+) -> (String, String) {
     let req = format!("{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
     s.write_all(req.as_bytes()).await.unwrap();
     let mut buf = Vec::new();
@@ -68,7 +79,11 @@ where
     S: AsyncRead + AsyncWrite + Unpin,
 {
     loop {
-        let m = tokio::time::timeout(WAIT, ws.next()).await.unwrap().unwrap().unwrap();
+        let m = tokio::time::timeout(WAIT, ws.next())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
         if let Message::Text(t) = m {
             return serde_json::from_str(t.as_str()).unwrap();
         }
@@ -90,9 +105,13 @@ async fn rosbridge_round_trip<S>(
     assert_eq!(r["result"], true, "{r}");
     let value: String = serde_json::from_str(r["values"]["value"].as_str().unwrap()).unwrap();
     assert_eq!(value, URDF);
-    let estop = json!({"op": "publish", "topic": "/teleop/estop", "msg": {"data": "from the page"}});
+    let estop =
+        json!({"op": "publish", "topic": "/teleop/estop", "msg": {"data": "from the page"}});
     ws.send(Message::text(estop.to_string())).await.unwrap();
-    let ev = tokio::time::timeout(WAIT, events.recv()).await.unwrap().unwrap();
+    let ev = tokio::time::timeout(WAIT, events.recv())
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(
         ev.kind,
         ClientEventKind::Input(Inbound::Estop("from the page".into()))
@@ -118,7 +137,10 @@ async fn page_and_rosbridge_share_one_origin() {
     assert!(head.contains("text/javascript"), "{head}");
     assert_eq!(body, "console.log(1);");
     let (head, body) = get("HEAD", "/app.js").await;
-    assert!(head.starts_with("HTTP/1.1 200") && body.is_empty(), "{head}");
+    assert!(
+        head.starts_with("HTTP/1.1 200") && body.is_empty(),
+        "{head}"
+    );
     // Nothing outside the directory, nothing hidden, only GET/HEAD, rosbridge only as WebSocket.
     std::fs::write(dir.path().join(".secret"), "no").unwrap();
     for path in ["/../Cargo.toml", "/.secret", "/missing.js", "/%2e%2e/x"] {
@@ -135,14 +157,26 @@ async fn page_and_rosbridge_share_one_origin() {
         .await
         .unwrap();
     let mut buf = Vec::new();
-    tokio::time::timeout(WAIT, s.read_to_end(&mut buf)).await.unwrap().unwrap();
-    assert_eq!(String::from_utf8_lossy(&buf).matches("HTTP/1.1 200 OK").count(), 2);
+    tokio::time::timeout(WAIT, s.read_to_end(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&buf)
+            .matches("HTTP/1.1 200 OK")
+            .count(),
+        2
+    );
 
     let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/rosbridge"))
         .await
         .unwrap();
     rosbridge_round_trip(&mut ws, &mut events).await;
-    assert_eq!(server.bridge().stats().clients, 1, "one more rosbridge client");
+    assert_eq!(
+        server.bridge().stats().clients,
+        1,
+        "one more rosbridge client"
+    );
 }
 
 #[tokio::test]
@@ -154,7 +188,10 @@ async fn without_the_built_page_it_names_the_build_command() {
         .unwrap_err();
     assert!(matches!(e, WebError::NotBuilt { .. }), "{e}");
     let msg = e.to_string();
-    assert!(msg.contains(BUILD_COMMAND) && msg.contains("index.html"), "{msg}");
+    assert!(
+        msg.contains(BUILD_COMMAND) && msg.contains("index.html"),
+        "{msg}"
+    );
 }
 
 #[tokio::test]
@@ -204,7 +241,10 @@ async fn tls_serves_https_and_wss_on_the_same_port() {
     assert!(body.contains("<title>t</title>"));
     // Plain HTTP on the TLS port gets no page.
     let mut plain = TcpStream::connect(addr).await.unwrap();
-    plain.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
+    plain
+        .write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
     let mut buf = Vec::new();
     let _ = tokio::time::timeout(WAIT, plain.read_to_end(&mut buf)).await;
     assert!(!String::from_utf8_lossy(&buf).contains("<title>"));
@@ -213,8 +253,9 @@ async fn tls_serves_https_and_wss_on_the_same_port() {
         .connect(name, TcpStream::connect(addr).await.unwrap())
         .await
         .unwrap();
-    let (mut ws, _) = tokio_tungstenite::client_async(format!("wss://localhost:{}/rosbridge", addr.port()), tls)
-        .await
-        .unwrap();
+    let (mut ws, _) =
+        tokio_tungstenite::client_async(format!("wss://localhost:{}/rosbridge", addr.port()), tls)
+            .await
+            .unwrap();
     rosbridge_round_trip(&mut ws, &mut events).await;
 }

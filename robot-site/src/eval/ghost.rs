@@ -90,7 +90,7 @@ pub fn score_ghost(
     let l_s = l_ns as f64 * 1e-9;
 
     // Down-link arrivals of the site's samples, in arrival order.
-    let mut down = Link::new(profile, spec.seed, 0x6768_6f73_74);
+    let mut down = Link::new(profile, spec.seed, 0x0067_686f_7374); // "ghost"
     let mut arrivals: Vec<(u64, f64)> = Vec::new();
     let mut k = 0u64;
     loop {

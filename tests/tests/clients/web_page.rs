@@ -113,7 +113,9 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         .declare_subscriber(format!("teleop/{CELL}/site/events"))
         .callback(move |s| {
             let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap_or_default();
-            ev.lock().unwrap().push(format!("{}:{}", v["kind"], v["code"]).replace('"', ""));
+            ev.lock()
+                .unwrap()
+                .push(format!("{}:{}", v["kind"], v["code"]).replace('"', ""));
         })
         .await
         .unwrap();
@@ -141,10 +143,7 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
     }
     assert!(op.lease_held(), "the operator never got the lease");
 
-    let mut args = vec![
-        web.join("test/page.mjs").display().to_string(),
-        url.clone(),
-    ];
+    let mut args = vec![web.join("test/page.mjs").display().to_string(), url.clone()];
     if let Ok(shot) = std::env::var("TELEOP_WEB_SCREENSHOT") {
         args.extend(["--screenshot".into(), shot]);
     }
@@ -164,18 +163,21 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
     let mut stdin = child.stdin.take().unwrap();
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
     let stdout = child.stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines() {
-            match line {
-                Ok(l) => {
-                    if tx.send(l).is_err() {
-                        return;
+    std::thread::Builder::new()
+        .name("page-mjs-stdout".into())
+        .spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                match line {
+                    Ok(l) => {
+                        if tx.send(l).is_err() {
+                            return;
+                        }
                     }
+                    Err(_) => return,
                 }
-                Err(_) => return,
             }
-        }
-    });
+        })
+        .unwrap();
 
     let mut before = [0.0; 3];
     let mut events_at_before = 0;
@@ -183,10 +185,9 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
     let mut moved = [0.0; 3];
     let mut result = None;
     let mut steps = Vec::new();
-    while let Some(line) =
-        tokio::time::timeout(Duration::from_secs(120), rx.recv())
-            .await
-            .expect("page.mjs stopped talking for 120 s")
+    while let Some(line) = tokio::time::timeout(Duration::from_secs(120), rx.recv())
+        .await
+        .expect("page.mjs stopped talking for 120 s")
     {
         let v: Value = serde_json::from_str(&line)
             .unwrap_or_else(|e| panic!("page.mjs printed a non-JSON line ({e}): {line}"));
@@ -226,7 +227,10 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
                     .any(|e| STARVED.contains(&e.as_str()));
                 if spoiled && (d - 30.0).abs() > 3.0 && retries < 3 {
                     retries += 1;
-                    eprintln!("{step}: attempt spoiled by {:?}; again", events.lock().unwrap());
+                    eprintln!(
+                        "{step}: attempt spoiled by {:?}; again",
+                        events.lock().unwrap()
+                    );
                     stdin.write_all(b"retry\n").unwrap();
                     stdin.flush().unwrap();
                     continue;
@@ -289,7 +293,10 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         ]
     );
     assert_eq!(r["checks"]["vr_session"]["active"], true, "{result}");
-    assert!(r["checks"]["vr_poses_sent"].as_u64().unwrap() > 30, "{result}");
+    assert!(
+        r["checks"]["vr_poses_sent"].as_u64().unwrap() > 30,
+        "{result}"
+    );
     eprintln!("web page checks: {}", r["checks"]);
     op.shutdown().await.unwrap();
     site.shutdown().await.unwrap();
