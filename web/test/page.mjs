@@ -154,12 +154,13 @@ try {
       await page.keyboard.press('w');
       await sleep(60);
     }
-    await sleep(2500);
-    await waitFor(page, () => window.teleop.received.predicted !== undefined, 'a predicted pose');
+    // Mid-move: the target ghost ahead, the commanded and predicted ones between it and the arm.
     if (screenshot) {
       fs.mkdirSync(path.dirname(screenshot), { recursive: true });
       await page.screenshot({ path: screenshot });
     }
+    await sleep(2500);
+    await waitFor(page, () => window.teleop.received.predicted !== undefined, 'a predicted pose');
     checks.desktop_clutch = await page.evaluate(() => document.getElementById('clutch').textContent);
     const answer = await step('desktop_moved', {
       state: await page.evaluate(() => window.teleop.status && window.teleop.status.state),

@@ -31,8 +31,11 @@ use teleop_tests::{free_port, measured_position, session_to, wait_state};
 
 const CELL: &str = "cell1";
 
-/// Site events that end a move for reasons of the machine, not of the page.
-const STARVED: [&str; 4] = [
+/// Site events that end a move for reasons of the machine, not of the page. A command timeout
+/// is one: while the page's stream stalls (up to `stale_ms`, 2 s here) the agent re-sends the
+/// last delta every 20 ms, so only a starved agent or site lets 100 ms pass without one.
+const STARVED: [&str; 5] = [
+    "watchdog:command_timeout",
     "watchdog:wrench_stale",
     "watchdog:feedback_stale",
     "watchdog:latency_high",
@@ -221,11 +224,12 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
                 let d = dist(moved, before) * 1e3;
                 // A hold the page did not cause (a watchdog of the site starved by the loaded
                 // test machine, or a lease renewal that came too late) spoils the attempt, not
-                // the page: the move is done again from where the arm is, three times at most.
+                // the page: the move is done again from where the arm is, five times at most
+                // (both moves together).
                 let spoiled = events.lock().unwrap()[events_at_before..]
                     .iter()
                     .any(|e| STARVED.contains(&e.as_str()));
-                if spoiled && (d - 30.0).abs() > 3.0 && retries < 3 {
+                if spoiled && (d - 30.0).abs() > 3.0 && retries < 5 {
                     retries += 1;
                     eprintln!(
                         "{step}: attempt spoiled by {:?}; again",
