@@ -619,6 +619,22 @@ mod tests {
     }
 
     #[test]
+    fn web_section_parses_and_rejects_unknown_keys() {
+        let raw = RawConfig::from_toml("[web]\nbind = \"127.0.0.1:8080\"\n", Path::new("op.toml"))
+            .unwrap();
+        let c = Config::from_raw(raw).unwrap();
+        assert_eq!(c.web.unwrap().bind.port(), 8080);
+        let e = RawConfig::from_toml("[web]\nbindd = 1\n", Path::new("op.toml")).unwrap_err();
+        assert!(e.to_string().contains("bindd"), "{e}");
+        assert!(
+            Config::from_raw(RawConfig::default())
+                .unwrap()
+                .web
+                .is_none()
+        );
+    }
+
+    #[test]
     fn unknown_key_named() {
         let e = RawConfig::from_toml("[input]\nrate_hzz = 3\n", Path::new("op.toml")).unwrap_err();
         let msg = e.to_string();
@@ -670,6 +686,24 @@ mod tests {
             (
                 "zenoh.connect",
                 Box::new(|r| r.zenoh.connect = vec!["127.0.0.1".into()]),
+            ),
+            (
+                "web.bind",
+                Box::new(|r| {
+                    r.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], 8080)));
+                    r.rosbridge.enabled = false;
+                }),
+            ),
+            (
+                "web.tls_key",
+                Box::new(|r| {
+                    r.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], 8080)));
+                    r.web.tls_cert = Some("page.crt".into());
+                }),
+            ),
+            (
+                "topics.predicted_pose",
+                Box::new(|r| r.topics.predicted_pose = "predicted".into()),
             ),
         ];
         for (key, f) in cases {
