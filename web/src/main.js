@@ -16,8 +16,11 @@ import { Ros, Topic, Param } from 'roslib';
 import { XRDevice, metaQuest3 } from 'iwer';
 
 const params = new URLSearchParams(location.search);
-if (params.get('xr') === 'emulate') {
+const emulated = params.get('xr') === 'emulate';
+if (emulated) {
   const device = new XRDevice(metaQuest3);
+  // One view instead of two: the emulated headset renders in software.
+  device.stereoEnabled = false;
   device.installRuntime({ forceInstall: true });
   window.teleopXR = device;
 }
@@ -449,13 +452,14 @@ function hud(now) {
 
 // On a desktop a slow (software) renderer must not starve the pose stream on the same thread:
 // a frame that took r ms is followed by at least r ms without rendering. In a headset every XR
-// frame is rendered (the compositor paces it).
+// frame is rendered (the compositor paces it); the emulated headset (tests, software WebGL) is
+// throttled like the desktop, its input still sampled every frame.
 let nextRenderAt = 0;
 renderer.setAnimationLoop((t, frame) => {
   if (frame) xrInput(frame);
   const now = performance.now();
   hud(now);
-  if (!frame && now < nextRenderAt) return;
+  if ((!frame || emulated) && now < nextRenderAt) return;
   renderer.render(scene, camera);
   const took = performance.now() - now;
   state.timing.maxFrameMs = Math.max(state.timing.maxFrameMs, took);
