@@ -12,6 +12,8 @@
 //! Lines, in order:
 //! - `config`: the file and overrides validated ([`config_error`] when they are not).
 //! - `rosbridge`: the bind address is free (a bind test), unless rosbridge is off.
+//! - `web` (only with `--web` / `[web] bind`): the page is built (`web/dist`), its address is
+//!   free, and the `--web-tls` pair loads.
 //! - `zenoh listen`: each `tcp/` or `tls/` listen endpoint is free.
 //! - `zenoh connect`: a TCP connect to each `tcp/` or `tls/` connect endpoint; UDP-based ones
 //!   (`quic/`, `udp/`) are not checked here (the site lines below show whether they work).
@@ -181,6 +183,7 @@ pub async fn run_check(cfg: &Config, origin: &str, s: &CheckSettings) -> Report 
         None,
     );
     rosbridge_line(cfg, &mut r);
+    web_line(cfg, &mut r);
     let free_listen = endpoint_lines(&cfg.zenoh, s.connect_timeout, &mut r).await;
 
     let settings = ZenohSettings {
@@ -234,6 +237,50 @@ fn rosbridge_line(cfg: &Config, r: &mut Report) {
             Outcome::Fail,
             format!("cannot bind {}: {e}", b.bind),
             Some(ROSBRIDGE_FIX),
+        ),
+    }
+}
+
+fn web_line(cfg: &Config, r: &mut Report) {
+    let Some(w) = &cfg.web else {
+        return;
+    };
+    if let Err(e) = crate::web::check_assets(&w.assets_dir) {
+        let fix = format!(
+            "run `{}` in the repository, or set [web] assets_dir",
+            crate::web::BUILD_COMMAND
+        );
+        r.push("web", Outcome::Fail, e.to_string(), Some(&fix));
+        return;
+    }
+    if let Some((cert, key)) = &w.tls
+        && let Err(e) = crate::web::check_tls(cert, key)
+    {
+        r.push(
+            "web",
+            Outcome::Fail,
+            e.to_string(),
+            Some("give a PEM certificate chain and its private key (docs/WEB.md has an openssl line)"),
+        );
+        return;
+    }
+    match std::net::TcpListener::bind(w.bind) {
+        Ok(_) => r.push(
+            "web",
+            Outcome::Pass,
+            format!(
+                "page built in {}; {} is free ({})",
+                w.assets_dir.display(),
+                w.bind,
+                if w.tls.is_some() { "https" } else { "http" }
+            ),
+            None,
+        ),
+        Err(e) => r.push(
+            "web",
+            Outcome::Fail,
+            format!("cannot bind {}: {e}", w.bind),
+            Some("stop what holds the port, or choose another address with --web ADDR or web.bind"),
         ),
     }
 }
@@ -942,6 +989,7 @@ NTP (chrony, systemd-timesyncd) on both PCs so logs and recordings line up";
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::RawConfig;
 
     #[test]
     fn speed_scale_matches_design() {
@@ -964,6 +1012,34 @@ mod tests {
             r.lines[0].detail, "x.toml: line 3: bad",
             "origin not repeated"
         );
+    }
+
+    #[test]
+    fn web_line_names_the_build_command_or_passes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut raw = RawConfig::default();
+        raw.web.bind = Some("127.0.0.1:0".parse().unwrap());
+        raw.web.assets_dir = Some(dir.path().to_owned());
+        let cfg = Config::from_raw(raw).unwrap();
+        let mut r = Report::default();
+        web_line(&cfg, &mut r);
+        let l = r.line("web").unwrap();
+        assert_eq!(l.outcome, Outcome::Fail, "{l:?}");
+        assert!(
+            l.fix
+                .as_deref()
+                .unwrap()
+                .contains(crate::web::BUILD_COMMAND),
+            "{l:?}"
+        );
+        std::fs::write(dir.path().join("index.html"), "x").unwrap();
+        std::fs::write(dir.path().join("app.js"), "x").unwrap();
+        let mut r = Report::default();
+        web_line(&cfg, &mut r);
+        assert_eq!(r.line("web").unwrap().outcome, Outcome::Pass);
+        let mut r = Report::default();
+        web_line(&Config::from_raw(RawConfig::default()).unwrap(), &mut r);
+        assert!(r.line("web").is_none(), "no line without --web");
     }
 
     #[test]

@@ -197,15 +197,26 @@ fn tls_acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, We
     Ok(tokio_rustls::TlsAcceptor::from(Arc::new(config)))
 }
 
+/// Whether the built page is in `dir` (what [`WebServer::start`] checks first).
+pub fn check_assets(dir: &Path) -> Result<(), WebError> {
+    for file in ["index.html", "app.js"] {
+        let p = dir.join(file);
+        if !p.is_file() {
+            return Err(WebError::NotBuilt { missing: p });
+        }
+    }
+    Ok(())
+}
+
+/// Whether the TLS pair loads (what [`WebServer::start`] checks second).
+pub fn check_tls(cert: &Path, key: &Path) -> Result<(), WebError> {
+    tls_acceptor(cert, key).map(|_| ())
+}
+
 impl WebServer {
     /// Checks the built page, binds, and serves it with `bridge` on [`ROSBRIDGE_PATH`].
     pub async fn start(settings: &WebSettings, bridge: Bridge) -> Result<Self, WebError> {
-        for file in ["index.html", "app.js"] {
-            let p = settings.assets_dir.join(file);
-            if !p.is_file() {
-                return Err(WebError::NotBuilt { missing: p });
-            }
-        }
+        check_assets(&settings.assets_dir)?;
         let tls = match &settings.tls {
             Some((c, k)) => Some(tls_acceptor(c, k)?),
             None => None,
