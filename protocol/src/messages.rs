@@ -308,7 +308,7 @@ pub struct SiteStatus {
 }
 
 /// The latency ledger in [`SiteStatus`]: per stage, in order from the hand to the arm
-/// (`vr_to_operator`, `operator`, `network`, `site_queue`, `cycle_to_move`, `servo`), ms.
+/// (`vr_to_operator`, `operator`, `network`, `site_queue`, `cycle_to_move`, `filter`, `servo`), ms.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LedgerMs {
     /// Commands in the window.

@@ -163,6 +163,7 @@ fn eval_path(spec: &RunSpec, profile: Profile, shaper: bool) -> (Vec<[f32; 6]>, 
         &PipelineConfig::default(),
         &dcfg,
         Some(&mut trace),
+        None,
     )
     .unwrap();
     (trace, m.faults)

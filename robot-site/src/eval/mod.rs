@@ -25,6 +25,7 @@
 //!
 //! Must never read a clock or touch the network.
 
+pub mod ledger_check;
 pub mod link;
 pub mod plant;
 pub mod world;
@@ -437,16 +438,37 @@ pub fn run_with(
     base: &PipelineConfig,
     dcfg: &DriverConfig,
 ) -> Result<(TaskMetrics, Series), EvalError> {
-    run_traced(spec, profile, base, dcfg, None)
+    run_traced(spec, profile, base, dcfg, None, None)
 }
 
-/// The run; `trace` gets the joints of every MOVE sent, at wire precision.
+/// Issue 16's ledger check on one run (today's pipeline defaults, the eval's driver): the run's
+/// metrics and its ledger against the hand-to-motion delay measured from the run's ground truth
+/// ([`ledger_check`]).
+pub fn run_ledger_check(
+    spec: &RunSpec,
+    profile: Profile,
+) -> Result<(TaskMetrics, ledger_check::LedgerCheck), EvalError> {
+    let mut probe = ledger_check::LedgerProbe::default();
+    let (m, series) = run_traced(
+        spec,
+        profile,
+        &PipelineConfig::default(),
+        &eval_driver_config(),
+        None,
+        Some(&mut probe),
+    )?;
+    Ok((m, probe.finish(&series)))
+}
+
+/// The run; `trace` gets the joints of every MOVE sent, at wire precision, and `probe` the
+/// ledger's entries and the hand path.
 pub(crate) fn run_traced(
     spec: &RunSpec,
     profile: Profile,
     base: &PipelineConfig,
     dcfg: &DriverConfig,
     mut trace: Option<&mut Vec<[f32; 6]>>,
+    mut probe: Option<&mut ledger_check::LedgerProbe>,
 ) -> Result<(TaskMetrics, Series), EvalError> {
     let Setup {
         mut cycle,
@@ -530,6 +552,15 @@ pub(crate) fn run_traced(
             }
         }
         let s = &out.snapshot;
+        if let Some(p) = probe.as_deref_mut() {
+            p.after_step(
+                &shared,
+                &clock,
+                t0_mono,
+                s.counters.accepted,
+                s.target.as_ref(),
+            );
+        }
         if let Some(target) = &s.target {
             series.target.push(pose_sample(t_s, target));
         }

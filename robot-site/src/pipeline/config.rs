@@ -328,17 +328,19 @@ impl Default for SmoothConfig {
             deadband_off_rad: 0.003,
             still_speed_m_s: 0.004,
             still_speed_rad_s: 0.03,
-            k_pos_per_s: 5.0,
+            // Issue 16 (smooth.rs, "Where the lag was"): 6 /s, 0.35 m/s and 15 m/s³ instead of
+            // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 63 ms in the eval with less
+            // executed jerk. 0.35 m/s is the lowest limit that no longer clips the eval's hand
+            // motions (0.4 and 0.5 give the same lag); the stop after a link loss is bounded by
+            // v_max·(hold_after + 1 cycle) plus the joint brake's distance (README, "Latency").
+            // A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1, T1).
+            k_pos_per_s: 6.0,
             k_rot_per_s: 5.0,
-            // 0.25 m/s, ISO 10218-1's reduced speed for manual operation: teleoperation is
-            // operation with a person in the loop, and at 0.5 m/s (88 ms lag instead of 154 ms in
-            // the eval) a partition is met at twice the speed (partition test: 0.40 m/s, the
-            // hold travelled 57 mm of the 73 mm to the last target). 0.5 stays a config choice.
-            v_max_m_s: 0.25,
+            v_max_m_s: 0.35,
             w_max_rad_s: 1.0,
             a_max_m_s2: 1.5,
             alpha_max_rad_s2: 4.0,
-            j_max_m_s3: 20.0,
+            j_max_m_s3: 15.0,
             j_rot_max_rad_s3: 60.0,
             joint_speed_frac: 0.8,
             servo_lag_pos_s: 0.067,

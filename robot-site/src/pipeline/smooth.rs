@@ -23,19 +23,30 @@
 //! smooth,smooth~no-euro,smooth~no-deadband,smooth~no-gate,smooth~no-tracker,smooth~no-otg`,
 //! 8 tasks × 1 seed: 167 ms with everything; −5 ms without One Euro, −10 ms without the
 //! deadband, 0 without the glitch gate, +1 ms with a stiff tracker, +70 ms without the OTG's
-//! limits; README, latency section): none of the conditioning stages holds the lag. It sat in
-//! the velocity law's saturation: `v_max` = 0.25 m/s clipped ordinary hand motions (0.5 alone:
-//! 167 → 102 ms on that run; 8 × 5 with 0.5: lag 154 → 88 ms, RMS 17.7 → 11.3 mm, lag-compensated
-//! 10.9 → 7.6 mm, executed jerk 8.72e-6 → 8.97e-6, 0 faults). The default stays 0.25 m/s
-//! (ISO 10218-1's reduced speed for manual operation; at 0.5 the partition test meets the
-//! partition at 0.40 m/s and the hold travels 57 of the 73 mm to the last target): the lag cut
-//! is a config choice (`v_max_m_s = 0.5`) for cells whose risk assessment allows it.
-//! A stiffer law (k 8 /s, j_max 15 m/s³) reached 38 ms but overshoots a 20 mm step by 8.6 mm
-//! (`smooth_tracks_a_step_without_overshoot`), so the gain and jerk limit stay. The One Euro's
-//! own ramp lag can also be led out (`euro_lag_comp`, stage 4; exact for the discrete filter,
-//! `Tₑ(1 − α)/α = 1/(2π f_c)`): 157 → 136 ms alone, with 10 % more executed jerk, so it is off
-//! by default. `smooth~s5` keeps session 5's parameters for comparisons.
-//!
+//! limits): none of the conditioning stages holds the lag. It sat in the velocity law's
+//! saturation, `v_max` = 0.25 m/s clipping ordinary hand motions, and in the gain. What ships
+//! (session 7), with `smooth~s5` (session 5's set) beside it in the same 8 × 5 run:
+//! - `v_max` 0.25 → **0.35 m/s**: the lowest limit that no longer clips the eval's hands (0.4
+//!   and 0.5 m/s give the same lag within 0.5 ms; 0.3 leaves 78 ms). A limit above what the
+//!   hand needs buys no lag and costs stopping distance: after a link loss the arm covers at most
+//!   `v_max·(hold_after + T)` before the watchdog's hold, then the joint brake's
+//!   `v·(t_ramp + t_b/2)`, `t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i)` (the partition test checks exactly this
+//!   against the recording; README "Latency" has the numbers). 0.25 m/s is ISO 10218-1's
+//!   reduced speed for *manual* mode, a person inside the safeguarded space with a pendant; the
+//!   teleoperator is outside it, so the cell's safeguarding and its stopping-distance budget
+//!   decide. A cell where a person may stand inside sets `v_max_m_s = 0.25`.
+//! - `k` 5 → **6 /s** (position): the proportional law's time constant 200 → 167 ms.
+//! - `j_max` 20 → **15 m/s³**: the faster motion raised executed jerk by 3 % (v 0.5, k 5:
+//!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below session 5's.
+//! Result (LAN): lag 154 → 63 ms, RMS 17.7 → 9.3 mm, lag-compensated 10.9 → 7.0 mm, executed
+//! jerk 8.72e-6 → 7.77e-6, 0 faults. Rejected in the same runs: k 7 /s (44 ms, but peak joint
+//! speed 0.44 of the limit and closer to the step-overshoot test's bound; a stiffer k 8 /s with
+//! j_max 15 overshoots a 20 mm step by 8.6 mm, `smooth_tracks_a_step_without_overshoot`),
+//! j_max 12 (70 ms, jerk 6.6e-6: the lag target holds but with less margin), v 0.5 with k 5 and
+//! j_max 20 (88 ms, jerk +3 %). The One Euro's own ramp lag can also be led out
+//! (`euro_lag_comp`, stage 4; exact for the discrete filter, `Tₑ(1 − α)/α = 1/(2π f_c)`):
+//! 157 → 136 ms alone, with 10 % more executed jerk, so it is off by default.
+
 //! # Stages, per operator sample (rate f)
 //! 1. Glitch gate: a sample more than `glitch_jump_m + 1 m/s·Tₑ` (or `glitch_jump_rad + π rad/s·Tₑ`)
 //!    from the previous accepted sample is held back; if the new place persists for
@@ -66,7 +77,7 @@
 //!    `a* = (Δv/‖Δv‖)·min(a_max, √(2 j_max‖Δv‖), ‖Δv‖/(2T))`, `a ← a + clamp(a* − a, j_max T)`,
 //!    `v ← v + aT`, `p ← p + vT` (same for `ω`, `α`, `q ← exp(ωT)·q`). The `√` term starts
 //!    easing the acceleration out early enough that the velocity does not overshoot `v*`.
-//!    Defaults: `v_max` 0.25 m/s, `a_max` 1.5 m/s², `j_max` 20 m/s³; 1 rad/s, 4 rad/s², 60 rad/s³.
+//!    Defaults: `v_max` 0.35 m/s, `a_max` 1.5 m/s², `j_max` 15 m/s³; 1 rad/s, 4 rad/s², 60 rad/s³.
 //! 8. Servo-lag lead: the pose sent is `(p + L·v, exp(L_r·ω)·q)`. A critically damped position
 //!    servo follows a ramp `L = 2/ωn` (+ the Mxt filter time) behind; leading the command by
 //!    `L·v` cancels that lag to first order, so the *executed* path tracks the reference instead

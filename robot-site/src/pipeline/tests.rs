@@ -243,24 +243,27 @@ fn new_epoch_after_stop_continues_from_the_last_command() {
     // The anchor is the measured pose, the command continues from the last one sent.
     let anchor = *p.anchor().unwrap();
     assert!((pos(&anchor) - pos(&chain().fk_tool(&meas))).norm() < 1e-12);
-    // The first cycles start from rest under the jerk limit: a few µrad, growing smoothly
-    // (a jump to the measured pose would be ~1e-3 rad in one cycle).
+    // The first cycle starts from the last command (a jump to the measured pose would be
+    // ~1e-3 rad in one cycle), and the next ones grow within the joints' speed and
+    // acceleration limits (such a jump would be ~80 rad/s² against 6): smoothly, whatever
+    // the filter's gain and jerk limit make of the way back to the measured pose.
     for i in 0..6 {
         let d = out.q_cmd[i] - last[i];
         assert!(d.abs() < 1e-4, "J{} jumped {d}", i + 1);
     }
-    let mut prev = out.q_cmd;
+    let (mut prev2, mut prev) = (last, out.q_cmd);
     for k in 0..10u64 {
         p.offer(&cmd(1002 + k, 2, true, [0.0; 3]), J0, t).unwrap();
         t += DT_NS;
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
-        for i in 0..6 {
-            assert!(
-                (out.q_cmd[i] - prev[i]).abs() < 2e-4,
-                "J{} jumped at cycle {k}",
-                i + 1
-            );
-        }
+        assert_within_limits(
+            &prev2,
+            &prev,
+            &out.q_cmd,
+            0.9,
+            &format!("new epoch, cycle {k}"),
+        );
+        prev2 = prev;
         prev = out.q_cmd;
         lag(&mut meas, &out.q_cmd);
     }

@@ -681,7 +681,7 @@ pub fn stop_verdict(
 /// cycles. The driver polls the F/T monitor once per cycle and a healthy sample is one to two
 /// cycles old (3.5–7 ms on a CR800-D); 50 ms (≈ 14 cycles) lets a loaded PC miss a few polls
 /// without a spurious hold, and is still well inside the 70 ms link-loss window — at the
-/// smooth filter's 0.25 m/s the arm moves at most 12.5 mm with the force watchdog blind. The
+/// smooth filter's 0.35 m/s the arm moves at most 17.5 mm with the force watchdog blind. The
 /// 4-cycle floor keeps slow test cycles (32 ms) from holding on every poll.
 pub const WRENCH_STALE_MIN_NS: u64 = 50_000_000;
 

@@ -274,8 +274,15 @@ impl ControlCycle {
         if let Some(e) = out.event {
             shared.emit(ControlEvent::Pipeline(e));
         }
-        self.ledger
-            .stepped(now, t_wall, command_sent, &out.q_cmd, &self.q_cmd_prev);
+        self.ledger.stepped(
+            now,
+            t_wall,
+            command_sent,
+            &out.q_cmd,
+            &self.q_cmd_prev,
+            &out.commanded,
+            out.target.as_ref(),
+        );
 
         let mut qd = [0.0; 6];
         let mut qd_cmd = [0.0; 6];

@@ -586,11 +586,8 @@ fn frac(step: &[f64; 6]) -> f64 {
 async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     let _serial = SERIAL.lock().await;
     let rig = Rig::start("part").await;
-    let hold_after_s = SiteConfig::defaults()
-        .unwrap()
-        .pipeline
-        .watchdog
-        .hold_after_s;
+    let watchdog = SiteConfig::defaults().unwrap().pipeline.watchdog;
+    let hold_after_s = watchdog.hold_after_s;
 
     // A fast hand: 250 mm along +y at 0.5 m/s; the arm follows at its speed limit.
     rig.set(Hand::moving(1, [0.0, 0.5, 0.0], 0.25));
@@ -672,11 +669,31 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     let hold_meas_mm = dist(&meas(t_heal), &meas(t_last)) * 1e3;
     let target = rec.targets.iter().rev().find(|x| x.0 <= t_last).unwrap().1;
     let free_mm = dist(&target, &at_last.p_cmd) * 1e3;
+    // The braking model from the state at the hold (the cycle the `command_timeout` event
+    // names; an event logged a tick late only finds the arm slower, which the model allows).
+    let at_hold = *rec.cycle_at(t_hold);
+    let pre_hold = rec
+        .cycles
+        .iter()
+        .find(|c| c.seq + 1 == at_hold.seq)
+        .unwrap();
+    let v_hold_m_s = dist(&at_hold.p_cmd, &pre_hold.p_cmd) / CYCLE_S;
+    let t_b_s = (0..6)
+        .map(|i| {
+            (at_hold.q_cmd[i] - pre_hold.q_cmd[i]).abs()
+                / CYCLE_S
+                / (watchdog.brake_acc_frac * RV5AS_LIMITS.max_acc_rad_s2[i])
+        })
+        .fold(0.0, f64::max);
+    let brake_model_mm = v_hold_m_s * (watchdog.brake_ramp_s + t_b_s / 2.0 + 2.0 * CYCLE_S) * 1e3;
+    let brake_after_mm = dist(&at_rest.p_cmd, &at_hold.p_cmd) * 1e3;
     eprintln!(
         "partition: v {v_m_s:.3} m/s; hold {hold_delay_s:.3} s after the last command \
          (status {:.3} s after the blackhole), stopped {brake_s:.3} s later \
          (status {:.3} s); hold distance {hold_mm:.1} mm commanded, {hold_meas_mm:.1} mm \
-         measured; the last target was {free_mm:.1} mm ahead; max step {:.0} % of the limit",
+         measured; after the hold {brake_after_mm:.1} mm from {v_hold_m_s:.3} m/s (braking \
+         model ≤ {brake_model_mm:.1} mm, t_b {t_b_s:.3} s); the last target was {free_mm:.1} mm \
+         ahead; max step {:.0} % of the limit",
         to_hold.as_secs_f64(),
         to_stop.as_secs_f64(),
         frac(&max_step) * 100.0
@@ -694,8 +711,21 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
         hold_mm <= v_m_s * (hold_delay_s + brake_s) * 1e3 + 1.0,
         "{hold_mm} mm"
     );
-    // … and well short of the last target, where an arm without the watchdog would go.
-    assert!(hold_mm < 0.6 * free_mm, "{hold_mm} mm vs {free_mm} mm");
+    // … and once the watchdog fired, the stop is the joint brake's (`Brake`): from the joint
+    // speeds q̇ at the hold, deceleration at brake_acc_frac·q̈_max ramped in over brake_ramp_s,
+    // the slowest joint taking t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i) and all joints scaled alike, the arm
+    // covers at most v·(t_ramp + t_b/2) (+ 2 cycles for the ease-out) after it. Whatever the
+    // speed at the partition, this is what bounds the stopping distance (README, "Latency").
+    assert!(
+        brake_after_mm <= brake_model_mm + 0.5,
+        "{brake_after_mm:.1} mm after the hold, the braking model allows {brake_model_mm:.1} mm"
+    );
+    assert!(
+        hold_mm <= v_m_s * hold_delay_s * 1e3 + brake_model_mm + 1.0,
+        "{hold_mm:.1} mm: more than the hold delay at {v_m_s:.3} m/s plus the braking model"
+    );
+    // The hold stopped the arm short of the last target, where it would go without the watchdog.
+    assert!(hold_mm < free_mm, "{hold_mm} mm vs {free_mm} mm");
     assert!(hold_meas_mm < free_mm, "{hold_meas_mm} mm measured");
     assert!(accepted_before > 0);
     // After heal the old epoch was refused, counted in the recording, and nothing moved until

@@ -1,6 +1,6 @@
 //! The latency ledger end to end (issue 16 item 1): a WebSocket client (a VR headset's
 //! rosbridge client) streams stamped poses into the real operator agent, which drives the real
-//! site on its embedded simulator over Zenoh. The site's status carries the ledger's six stages,
+//! site on its embedded simulator over Zenoh. The site's status carries the ledger's seven stages,
 //! its recording has one `/site/ledger` entry per command, and `metrics` prints the ledger. Each
 //! entry's stages are present, the ones measured on one clock are in order (non-negative), and
 //! they sum to the whole, which is the time from the headset's own stamp to the measured motion.
@@ -130,7 +130,15 @@ async fn the_ledger_has_every_stage_in_order_summing_to_the_whole() {
             assert!(v >= 0.0, "seq {}: {n} = {v} ms", r.seq);
         }
         assert!(st("network").is_some());
-        if let Some(s) = st("servo") {
+        // `filter` and `servo` come together (a set-point that moved) or not at all.
+        assert_eq!(
+            st("filter").is_some(),
+            st("servo").is_some(),
+            "seq {}",
+            r.seq
+        );
+        if let (Some(f), Some(s)) = (st("filter"), st("servo")) {
+            assert!(f >= 0.0, "seq {}: filter = {f} ms", r.seq);
             assert!(s >= 0.0, "seq {}: servo = {s} ms", r.seq);
             with_motion += 1;
         }
