@@ -580,8 +580,8 @@ fn frac(step: &[f64; 6]) -> f64 {
 }
 
 /// The arm, moving fast towards a target far ahead, loses its operator: it holds within
-/// `hold_after` plus the braking, does not alarm, and on heal nothing moves until the operator
-/// clutches in again, although the old epoch's commands flow again.
+/// `hold_after`, brakes within the joint brake's model, does not alarm, and on heal nothing
+/// moves until the operator clutches in again, although the old epoch's commands flow again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     let _serial = SERIAL.lock().await;
@@ -669,6 +669,7 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     let hold_meas_mm = dist(&meas(t_heal), &meas(t_last)) * 1e3;
     let target = rec.targets.iter().rev().find(|x| x.0 <= t_last).unwrap().1;
     let free_mm = dist(&target, &at_last.p_cmd) * 1e3;
+    let free_meas_mm = dist(&target, &meas(t_last)) * 1e3;
     // The braking model from the state at the hold (the cycle the `command_timeout` event
     // names; an event logged a tick late only finds the arm slower, which the model allows).
     let at_hold = *rec.cycle_at(t_hold);
@@ -724,9 +725,16 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
         hold_mm <= v_m_s * hold_delay_s * 1e3 + brake_model_mm + 1.0,
         "{hold_mm:.1} mm: more than the hold delay at {v_m_s:.3} m/s plus the braking model"
     );
-    // The hold stopped the arm short of the last target, where it would go without the watchdog.
+    // The hold stopped the arm short of the last target, where it would go without the
+    // watchdog: the command, and the measured arm (which trails the command by the servo lag,
+    // so it is measured from where it was itself), and the arm came to rest on the command.
     assert!(hold_mm < free_mm, "{hold_mm} mm vs {free_mm} mm");
-    assert!(hold_meas_mm < free_mm, "{hold_meas_mm} mm measured");
+    assert!(
+        hold_meas_mm < free_meas_mm,
+        "{hold_meas_mm} mm measured vs {free_meas_mm} mm"
+    );
+    let settle_mm = dist(&meas(t_heal), &at_rest.p_cmd) * 1e3;
+    assert!(settle_mm < 1.0, "at rest {settle_mm} mm from the command");
     assert!(accepted_before > 0);
     // After heal the old epoch was refused, counted in the recording, and nothing moved until
     // the new epoch engaged.
