@@ -38,6 +38,7 @@
 //! - `k` 5 → **6 /s** (position): the proportional law's time constant 200 → 167 ms.
 //! - `j_max` 20 → **15 m/s³**: the faster motion raised executed jerk by 3 % (v 0.5, k 5:
 //!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below session 5's.
+//!
 //! Result (LAN): lag 154 → 63 ms, RMS 17.7 → 9.3 mm, lag-compensated 10.9 → 7.0 mm, executed
 //! jerk 8.72e-6 → 7.77e-6, 0 faults. Rejected in the same runs: k 7 /s (44 ms, but peak joint
 //! speed 0.44 of the limit and closer to the step-overshoot test's bound; a stiffer k 8 /s with

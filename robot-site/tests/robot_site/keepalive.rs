@@ -13,6 +13,7 @@ use teleop_protocol::Validate;
 use teleop_protocol::messages::SiteState;
 use teleop_robot_site::kinematics::{Chain, Joints};
 use teleop_robot_site::pipeline::intake::CmdAge;
+use teleop_robot_site::pipeline::supervisor::HoldReason;
 use teleop_robot_site::pipeline::{Pipeline, PipelineConfig};
 
 const HOME: Joints = [0.0, 0.0, 1.571, 0.0, 1.571, 0.0];
@@ -149,4 +150,97 @@ fn without_the_keep_alive_the_same_stall_trips_the_watchdog() {
         "held only {} ms into the stall",
         (held.0 - STALL_FROM_NS) / MS
     );
+}
+
+/// The lease lapses 50 ms into the stall (renewals lost: the site's watch holds every cycle
+/// while it is gone) and comes back 100 ms later, while the operator, not noticing, keeps
+/// re-sending the engaged epoch's last delta (issue 16 item 2). The hold ended the epoch: the
+/// keep-alive's commands are refused as of an ended epoch, the site never engages again and
+/// the command does not move once stopped. (A lapse is not a stall the keep-alive may bridge.)
+#[test]
+fn the_keep_alive_does_not_keep_a_lapsed_leases_epoch_driving() {
+    const LAPSE_FROM_NS: u64 = STALL_FROM_NS + 50 * MS;
+    const LAPSE_TO_NS: u64 = STALL_FROM_NS + 150 * MS;
+    let chain = Chain::rv5as().unwrap();
+    let mut p = Pipeline::new(PipelineConfig::default(), chain).unwrap();
+    p.seed(&HOME);
+    let mut m = InputMapper::new("alice", InputSettings::default());
+    let mut q_meas = HOME;
+    let mut next_vr = 0u64;
+    let mut pending = Vec::new();
+    let (mut after_lapse, mut refused_ended, mut accepted_after) = (0, 0, 0);
+    let mut stopped_at: Option<[f64; 6]> = None;
+    let mut states = Vec::new();
+    m.on_arrival(&Inbound::Engage(true), now(0));
+    for k in 1..=(1_500 * MS / CYCLE_NS) {
+        let t = k * CYCLE_NS;
+        while next_vr <= t {
+            if next_vr < STALL_FROM_NS {
+                let input = Inbound::TargetPose {
+                    pose: hand(next_vr),
+                    stamp_ns: Some(now(next_vr).unix_ns),
+                };
+                pending.extend(m.on_arrival(&input, now(next_vr)));
+            }
+            pending.extend(m.keep_alive(now(next_vr + VR_PERIOD_NS / 2)));
+            next_vr += VR_PERIOD_NS;
+        }
+        let lapsed = (LAPSE_FROM_NS..LAPSE_TO_NS).contains(&t);
+        for c in pending.drain(..) {
+            let engaged = c.engaged;
+            let v = c.validate().unwrap();
+            let age = CmdAge::Judged {
+                age_ns: 0,
+                link_ns: 0,
+            };
+            let r = p.offer(&v, age, t);
+            if t >= LAPSE_TO_NS && engaged {
+                after_lapse += 1;
+                match r {
+                    Err(teleop_robot_site::pipeline::Reject::EpochEnded { .. }) => {
+                        refused_ended += 1
+                    }
+                    Ok(_) => accepted_after += 1,
+                    Err(_) => {}
+                }
+            }
+        }
+        if lapsed {
+            // As the control cycle does while `watch::decide` finds the lease gone.
+            let _ = p.hold(HoldReason::LeaseLost, t);
+        }
+        let out = p.step(t, &q_meas, &[0.0; 6], 1.0);
+        q_meas = out.q_cmd;
+        if (100 * MS..LAPSE_FROM_NS).contains(&t) {
+            assert_eq!(out.state, SiteState::Engaged, "at {} ms", t / MS);
+        }
+        if t >= LAPSE_FROM_NS {
+            states.push(out.state);
+            assert_ne!(
+                out.state,
+                SiteState::Engaged,
+                "engaged again {} ms after the lapse began",
+                (t - LAPSE_FROM_NS) / MS
+            );
+        }
+        if out.state == SiteState::Stopped && stopped_at.is_none() {
+            stopped_at = Some(out.q_cmd);
+        }
+        if let Some(q) = stopped_at {
+            assert_eq!(out.q_cmd, q, "moved after stopping, at {} ms", t / MS);
+        }
+    }
+    assert!(states.contains(&SiteState::Holding), "{states:?}");
+    assert!(stopped_at.is_some(), "never stopped");
+    // The keep-alive kept sending the engaged epoch after the lease came back (it clutches out
+    // only 250 ms into the stall) and every one of those commands was refused as ended.
+    assert!(
+        after_lapse >= 3,
+        "{after_lapse} engaged commands after the lapse"
+    );
+    assert_eq!(
+        accepted_after, 0,
+        "an engaged command of the lapsed epoch was accepted"
+    );
+    assert_eq!(refused_ended, after_lapse);
 }
