@@ -328,13 +328,13 @@ impl Default for SmoothConfig {
             deadband_off_rad: 0.003,
             still_speed_m_s: 0.004,
             still_speed_rad_s: 0.03,
-            // Issue 16 (smooth.rs, "Where the lag was"): 6 /s, 0.35 m/s and 15 m/s³ instead of
+            // Issue 16 (smooth.rs, "Where the lag was"): 5.5 /s, 0.35 m/s and 15 m/s³ instead of
             // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 63 ms in the eval with less
             // executed jerk. 0.35 m/s is the lowest limit that no longer clips the eval's hand
             // motions (0.4 and 0.5 give the same lag); the stop after a link loss is bounded by
             // v_max·(hold_after + 1 cycle) plus the joint brake's distance (README, "Latency").
             // A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1, T1).
-            k_pos_per_s: 6.0,
+            k_pos_per_s: 5.5,
             k_rot_per_s: 5.0,
             v_max_m_s: 0.35,
             w_max_rad_s: 1.0,
