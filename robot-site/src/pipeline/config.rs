@@ -329,7 +329,7 @@ impl Default for SmoothConfig {
             still_speed_m_s: 0.004,
             still_speed_rad_s: 0.03,
             // Issue 16 (smooth.rs, "Where the lag was"): 5.5 /s, 0.35 m/s and 15 m/s³ instead of
-            // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 63 ms in the eval with less
+            // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 77 ms in the eval with less
             // executed jerk. 0.35 m/s is the lowest limit that no longer clips the eval's hand
             // motions (0.4 and 0.5 give the same lag); the stop after a link loss is bounded by
             // v_max·(hold_after + 1 cycle) plus the joint brake's distance (README, "Latency").

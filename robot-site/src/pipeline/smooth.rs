@@ -26,28 +26,33 @@
 //! limits): none of the conditioning stages holds the lag. It sat in the velocity law's
 //! saturation, `v_max` = 0.25 m/s clipping ordinary hand motions, and in the gain. What ships
 //! (session 7), with `smooth~s5` (session 5's set) beside it in the same 8 × 5 run:
-//! - `v_max` 0.25 → **0.35 m/s**: the lowest limit that no longer clips the eval's hands (0.4
-//!   and 0.5 m/s give the same lag within 0.5 ms; 0.3 leaves 78 ms). A limit above what the
-//!   hand needs buys no lag and costs stopping distance: after a link loss the arm covers at most
-//!   `v_max·(hold_after + T)` before the watchdog's hold, then the joint brake's
-//!   `v·(t_ramp + t_b/2)`, `t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i)` (the partition test checks exactly this
-//!   against the recording; README "Latency" has the numbers). 0.25 m/s is ISO 10218-1's
+//! - `v_max` 0.25 → **0.35 m/s**: the lowest limit that no longer clips the eval's hands
+//!   (measured with k 6: 0.4 and 0.5 m/s give the same lag within 0.5 ms, 0.3 leaves 78 ms
+//!   against 62). A limit above what the hand needs buys no lag and costs stopping distance:
+//!   after a link loss the arm covers at most `v_max·(hold_after + T)` before the watchdog's
+//!   hold, then the joint brake's `v·(t_ramp + t_b/2)`, `t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i)` (the
+//!   partition test checks exactly this against the recording; README "Latency" has numbers). 0.25 m/s is ISO 10218-1's
 //!   reduced speed for *manual* mode, a person inside the safeguarded space with a pendant; the
 //!   teleoperator is outside it, so the cell's safeguarding and its stopping-distance budget
 //!   decide. A cell where a person may stand inside sets `v_max_m_s = 0.25`.
-//! - `k` 5 → **6 /s** (position): the proportional law's time constant 200 → 167 ms.
+//! - `k` 5 → **5.5 /s** (position): the proportional law's time constant 200 → 182 ms. 6 /s
+//!   gave 62 ms, but the edge property test (`random_ramps_never_wander`, 400 fixed-seed ramps)
+//!   then found a ramp into the reach limit that ends 81 mm off the commanded line (k 6 with
+//!   j_max 15 or 17; k 5.5 and k 5 pass): why a stiffer law wanders at that edge is not
+//!   understood yet, so the gain stays where the property holds.
 //! - `j_max` 20 → **15 m/s³**: the faster motion raised executed jerk by 3 % (v 0.5, k 5:
 //!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below session 5's.
 //!
-//! Result (LAN): lag 154 → 63 ms, RMS 17.7 → 9.3 mm, lag-compensated 10.9 → 7.0 mm, executed
-//! jerk 8.72e-6 → 7.77e-6, 0 faults. Rejected in the same runs: k 7 /s (44 ms, but peak joint
-//! speed 0.44 of the limit and closer to the step-overshoot test's bound; a stiffer k 8 /s with
-//! j_max 15 overshoots a 20 mm step by 8.6 mm, `smooth_tracks_a_step_without_overshoot`),
-//! j_max 12 (70 ms, jerk 6.6e-6: the lag target holds but with less margin), v 0.5 with k 5 and
-//! j_max 20 (88 ms, jerk +3 %). The One Euro's own ramp lag can also be led out
-//! (`euro_lag_comp`, stage 4; exact for the discrete filter, `Tₑ(1 − α)/α = 1/(2π f_c)`):
-//! 157 → 136 ms alone, with 10 % more executed jerk, so it is off by default.
-
+//! Result (LAN): lag 154 → 77 ms, RMS 17.7 → 10.7 mm, lag-compensated 10.9 → 7.7 mm, executed
+//! jerk 8.72e-6 → 7.63e-6, 0 faults (WAN 186 → 106 ms, Wi-Fi: README "Latency"). Rejected in
+//! the same kind of runs: k 7 /s (44 ms, peak joint speed 0.44 of the limit), k 6 (the edge
+//! wander above), j_max 12 with k 6 (70 ms, jerk 6.6e-6), v 0.5 with k 5 and j_max 20 (88 ms,
+//! jerk +3 %), v 0.3 with k 6 (78 ms against 62 at 0.35). A stiffer k 8 /s with j_max 15
+//! overshoots a 20 mm step by 8.6 mm (`smooth_tracks_a_step_without_overshoot`). The One
+//! Euro's own ramp lag can also be led out (`euro_lag_comp`, stage 4; exact for the discrete
+//! filter, `Tₑ(1 − α)/α = 1/(2π f_c)`): 157 → 136 ms alone, with 10 % more executed jerk, so it
+//! is off by default.
+//!
 //! # Stages, per operator sample (rate f)
 //! 1. Glitch gate: a sample more than `glitch_jump_m + 1 m/s·Tₑ` (or `glitch_jump_rad + π rad/s·Tₑ`)
 //!    from the previous accepted sample is held back; if the new place persists for
