@@ -52,10 +52,11 @@ impl Default for PredictorSettings {
     fn default() -> Self {
         // Fitted (grid search, robot-site's `ghost` benchmark with GHOST_FIT) on three of the
         // eval's tasks over the WAN profile with the default smooth filter, then checked on all
-        // eight (BENCHMARKS.md "Predictive ghost"); v_max is the smooth filter's 0.25 m/s.
+        // eight (BENCHMARKS.md "Predictive ghost"); v_max is the smooth filter's default
+        // (0.35 m/s since issue 16; the fit is flat in it: 0.347 at 0.25, 0.348 at 0.35).
         Self {
             filter_tau_s: 0.1,
-            v_max_m_s: 0.25,
+            v_max_m_s: 0.35,
             w_max_rad_s: 1.0,
             servo_tau_s: 0.07,
             step_s: 0.002,
