@@ -116,7 +116,7 @@ impl Script {
         let n = self.count(care.n);
         self.fine(n, care.pos_m, care.rot_rad);
         let settle = self.uni(0.3, 0.7);
-        self.nudge(release, r, settle);
+        self.touch_and_press(release, r, settle);
         self.grip(0.0);
         let h = self.uni(0.2, 0.5);
         self.hold(h);
@@ -131,16 +131,22 @@ impl Script {
     /// [`PRESS_M`] above `seated`, and the plate around the ±[`HOLE_OPENING_M`] opening at the
     /// height the tool point has when the peg's tip reaches the plate.
     fn socket(&mut self, seated: Vector3<f64>, from: usize) {
+        let (x, y, o) = (seated.x, seated.y, HOLE_OPENING_M);
+        self.fixture(
+            "hole_bottom",
+            Vector3::new(x - o, y - o, TABLE_Z_M - 0.1),
+            Vector3::new(x + o, y + o, seated.z + PRESS_M),
+            from,
+        );
+        self.socket_walls(seated, from);
+    }
+
+    /// The plate of a socket alone: a peg drawn out of it meets its walls, never its bottom.
+    fn socket_walls(&mut self, seated: Vector3<f64>, from: usize) {
         let (x, y) = (seated.x, seated.y);
         let (o, p) = (HOLE_OPENING_M, PLATE_HALF_M);
         let low = TABLE_Z_M - 0.1;
         let plate_z = seated.z + PEG_DEPTH_M;
-        self.fixture(
-            "hole_bottom",
-            Vector3::new(x - o, y - o, low),
-            Vector3::new(x + o, y + o, seated.z + PRESS_M),
-            from,
-        );
         for (min, max) in [
             ([x - p, y - p], [x - o, y + p]),
             ([x + o, y - p], [x + p, y + p]),
@@ -154,6 +160,17 @@ impl Script {
                 from,
             );
         }
+    }
+
+    /// Lowers the held object onto what is under it and presses it there: a guarded move that
+    /// ends where the object touches ([`PRESS_M`] above `p`, at rest), then the press of
+    /// [`PRESS_M`] to `p`. A person sets a block down and then pushes on it; driving through the
+    /// touching point in the middle of one quick stroke would meet the support at the stroke's
+    /// full speed (docs/CONTACT.md "The synthetic operator").
+    fn touch_and_press(&mut self, p: Vector3<f64>, r: Vector3<f64>, touch_s: f64) {
+        self.nudge(p + Vector3::z() * PRESS_M, r, touch_s);
+        let press = self.uni(0.4, 0.7);
+        self.nudge(p, r, press);
     }
 
     fn begin(&mut self) {
@@ -456,16 +473,18 @@ fn peg_in_hole(s: &mut Script) {
     let yaw = s.uni(-deg(20.0), deg(20.0));
     let r0 = rv(yaw, 0.0, 0.0);
     let grasp = at(holder, PEG_HOLDER_M[2]);
-    let from = s.mark();
     s.reach(grasp + Vector3::z() * 0.08, r0);
     s.pause(0.2, 0.6);
     s.approach(grasp + Vector3::z() * 0.004, r0, 1.8);
     s.fine(2, 0.003, deg(2.0));
     s.nudge(grasp, r0, 0.4);
+    // The open fingers straddle the standing peg, so the empty hand touches nothing; once the
+    // peg is in it, the holder's walls guide it out (its bottom is behind it).
+    let from = s.mark();
     s.grip(1.0);
     s.approach(grasp + Vector3::z() * PEG_DEPTH_M, r0, 3.0);
     s.approach(grasp + Vector3::z() * 0.12, r0, 1.2);
-    s.socket(grasp, from);
+    s.socket_walls(grasp, from);
     s.regrasp();
     let yaw_h = s.uni(-deg(15.0), deg(15.0));
     let rh = rv(yaw_h, 0.0, 0.0);
@@ -492,9 +511,14 @@ fn peg_in_hole(s: &mut Script) {
     let steps = 3;
     for k in 1..=steps {
         let z = PEG_DEPTH_M * (1.0 - k as f64 / steps as f64);
-        s.approach(seated + Vector3::z() * z, rh, 4.0);
         if k < steps {
+            s.approach(seated + Vector3::z() * z, rh, 4.0);
             s.fine(2, 0.0012, deg(1.5));
+        } else {
+            // The last step ends where the tip meets the bottom, then presses it there.
+            s.approach(seated + Vector3::z() * PRESS_M, rh, 4.0);
+            let press = s.uni(0.4, 0.7);
+            s.nudge(seated, rh, press);
         }
     }
     let h = s.uni(0.3, 0.8);
@@ -511,12 +535,13 @@ fn peg_unplugging(s: &mut Script) {
     let yaw = s.uni(-deg(20.0), deg(20.0));
     let r0 = rv(yaw, 0.0, 0.0);
     let grasp = at(hole, HOLE_M[2]);
-    let from = s.mark();
     s.reach(grasp + Vector3::z() * 0.08, r0);
     s.pause(0.3, 0.8);
     s.approach(grasp + Vector3::z() * 0.004, r0, 1.9);
     s.fine(2, 0.003, deg(2.0));
     s.nudge(grasp, r0, 0.4);
+    // As at the holder: the empty hand touches nothing, the drawn peg the hole's walls.
+    let from = s.mark();
     s.grip(1.0);
     s.hold(0.4);
     // Wiggle out: alternating tilts about x and y with a little upward progress each time.
@@ -546,7 +571,7 @@ fn peg_unplugging(s: &mut Script) {
     }
     s.nudge(grasp + Vector3::z() * PEG_DEPTH_M, r0, 0.6);
     s.approach(grasp + Vector3::z() * 0.13, r0, 1.3);
-    s.socket(grasp, from);
+    s.socket_walls(grasp, from);
     s.regrasp();
     // Back into the holder (looser fit).
     let yaw_h = s.uni(-deg(15.0), deg(15.0));
@@ -560,7 +585,9 @@ fn peg_unplugging(s: &mut Script) {
     s.fine(4, 0.002, deg(2.0));
     s.approach(seated + Vector3::z() * (PEG_DEPTH_M / 2.0), rh, 3.5);
     s.fine(1, 0.001, deg(1.0));
-    s.approach(seated, rh, 3.5);
+    s.approach(seated + Vector3::z() * PRESS_M, rh, 3.5);
+    let press = s.uni(0.4, 0.7);
+    s.nudge(seated, rh, press);
     s.grip(0.0);
     let h = s.uni(0.3, 0.7);
     s.hold(h);

@@ -717,6 +717,7 @@ impl Pipeline {
         }
 
         // 4. Desired joints.
+        let yield_before = *self.admittance.yield_twist();
         let mut clamps = Clamps::default();
         let mut saturated = false;
         let mut limit = None;
@@ -825,8 +826,12 @@ impl Pipeline {
         {
             // Also after the edge guard scaled the step: the filter continues from what was
             // really sent, so it cannot wind up against the edge and jump on the way back.
-            let twist = jac * Vector6::from(d) / dt;
-            let unyielded = apply_twist(&commanded, &(-self.admittance.yield_twist()));
+            // The filter's own motion: what was sent minus the yield's change this cycle (a
+            // yield moving the command is not the operator's velocity, and resyncing to it
+            // would wind the filter's reference up along the contact normal).
+            let y = *self.admittance.yield_twist();
+            let twist = jac * Vector6::from(d) / dt - (y - yield_before) / dt;
+            let unyielded = apply_twist(&commanded, &(-y));
             self.filter.get().resync(&unyielded, &twist);
         }
         if limit.is_some() {
