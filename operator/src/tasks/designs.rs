@@ -112,7 +112,11 @@ impl Script {
         let above = release + Vector3::z() * clear_m;
         self.reach(above, r);
         self.pause(0.2, 0.8);
-        self.approach(release + Vector3::z() * 0.006, r, care.slow);
+        // The corrections align the object above its support (their vertical reach is
+        // 0.6 × `pos_m`, so they start that far plus 2 mm above the touching point); the
+        // object meets the support with the touch that follows, not with a correction.
+        let align = PRESS_M + 0.002 + 0.6 * care.pos_m;
+        self.approach(release + Vector3::z() * align, r, care.slow);
         let n = self.count(care.n);
         self.fine(n, care.pos_m, care.rot_rad);
         let settle = self.uni(0.3, 0.7);

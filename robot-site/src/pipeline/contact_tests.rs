@@ -2,8 +2,8 @@
 //! the tool (injected clock, the core's immediate path), the in-process twin of the end-to-end
 //! contact test (tests/tests/site/contact_e2e.rs).
 
-use teleop_protocol::Validate;
 use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
+use teleop_protocol::{Valid, Validate};
 
 use super::intake::CmdAge;
 use super::{ContactConfig, ContactMode, Pipeline, PipelineConfig};
@@ -53,6 +53,11 @@ struct Press {
 /// A table 10 mm below the tool; the operator's delta ramps from 0 to 30 mm down in 3 s and
 /// stays there 2 s; `mode` and `K = 1000 N/m`.
 fn press(mode: ContactMode) -> Press {
+    press_in(mode, 3.0)
+}
+
+/// [`press`] with the 30 mm ramp taking `ramp_s`.
+fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
     let chain = Chain::rv5as().unwrap();
     let mut sim = SimCore::new(SimConfig::default()).unwrap();
     let mut t = 1_000_000_000u64;
@@ -100,7 +105,7 @@ fn press(mode: ContactMode) -> Press {
                 epoch: 1,
                 engaged: true,
                 delta: Delta {
-                    p: [0.0, 0.0, -0.030 * (ts / 3.0).min(1.0)],
+                    p: [0.0, 0.0, -0.030 * (ts / ramp_s).min(1.0)],
                     r: [0.0; 3],
                 },
                 gripper: None,
@@ -168,6 +173,22 @@ fn mode_off_never_stays_engaged_and_pushing_and_never_passes_through() {
 }
 
 #[test]
+fn a_force_hold_in_stiffness_mode_holds_the_yielded_pose_instead_of_pressing_on() {
+    // The target goes the 30 mm down in 0.8 s: the table is met at ≈ 4 cm/s, the servo's lag
+    // carries the arm past the force limit, and the site holds. The hold keeps the stage
+    // yielding, so the arm comes to rest where the stage puts it (23 N), not pressed into the
+    // table at the force the brake left it with (without the yield in the hold: 71 N at rest,
+    // above the 60 N limit that held it; with a 1 s ramp 100 N).
+    let r = press_in(ContactMode::Stiffness, 0.8);
+    eprintln!("fast stiffness: {r:?}");
+    assert!(r.force_holds > 0, "{r:?}");
+    assert_eq!(r.alarm, None, "{r:?}");
+    assert_eq!(r.end, SiteState::Stopped, "{r:?}");
+    assert!(r.settled_n < 40.0, "at rest after the hold: {r:?}");
+    assert!(r.deepest_m < 0.005, "{r:?}");
+}
+
+#[test]
 fn the_contact_mode_switches_only_at_rest() {
     let chain = Chain::rv5as().unwrap();
     let mut p = Pipeline::new(PipelineConfig::default(), chain).unwrap();
@@ -210,4 +231,153 @@ fn the_contact_mode_switches_only_at_rest() {
             .to_string()
             .contains("contact.stiffness_n_m")
     );
+}
+
+/// The engaged operator's command of `epoch` at delta `z_m` (down is negative).
+fn down_cmd(seq: u64, t_ns: u64, epoch: u64, engaged: bool, z_m: f64) -> Valid<DeltaCommand> {
+    DeltaCommand {
+        op: "alice".into(),
+        seq,
+        t_ns,
+        epoch,
+        engaged,
+        delta: Delta {
+            p: [0.0, 0.0, z_m],
+            r: [0.0; 3],
+        },
+        gripper: None,
+        stamps: None,
+    }
+    .validate()
+    .unwrap()
+}
+
+fn norm3(w: &[f64; 6]) -> f64 {
+    (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt()
+}
+
+#[test]
+fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_resume() {
+    // Pressed onto a table 10 mm below the tool, the target 30 mm down: the stage yields
+    // ≈ 20 mm (the command rests on the table). Then the e-stop, a reset and a new epoch.
+    let chain = Chain::rv5as().unwrap();
+    let mut sim = SimCore::new(SimConfig::default()).unwrap();
+    let mut t = 1_000_000_000u64;
+    sim.tick(t);
+    let table = chain.fk_tool(&sim.joints()).translation.vector.z - 0.010;
+    sim.set_world(World {
+        table_z_m: Some(table),
+        boxes: vec![],
+    });
+    let mut p = Pipeline::new(
+        PipelineConfig {
+            filter: FilterKind::Smooth,
+            ..PipelineConfig::default()
+        },
+        chain.clone(),
+    )
+    .unwrap();
+    p.set_contact(&ContactConfig {
+        stiffness_n_m: [1000.0; 3],
+        ..ContactConfig::default()
+    })
+    .unwrap();
+    p.seed(&sim.joints());
+    let mut seq = 0;
+    // One cycle: the operator's command every third cycle (if any), the step, the simulator.
+    let mut cycle = |p: &mut Pipeline,
+                     sim: &mut SimCore,
+                     t: &mut u64,
+                     cmd: Option<(u64, bool, f64)>,
+                     k: u64| {
+        if let Some((epoch, engaged, z)) = cmd
+            && k % 3 == 0
+        {
+            seq += 1;
+            let _ = p.offer(&down_cmd(seq, *t, epoch, engaged, z), J0, *t);
+        }
+        let w = sim.wrench_tool();
+        let out = p.step(*t, &sim.joints(), &w, 1.0);
+        assert!(
+            sim.handle(&move_packet(&out.q_cmd), *t).is_some(),
+            "{:?}",
+            sim.alarm()
+        );
+        *t += DT_NS;
+        sim.tick(*t);
+        out
+    };
+    let n = |s: f64| (s * 1e9 / DT_NS as f64) as u64;
+    let mut last = None;
+    for k in 0..n(4.0) {
+        let ts = k as f64 * DT_NS as f64 * 1e-9;
+        last = Some(cycle(
+            &mut p,
+            &mut sim,
+            &mut t,
+            Some((1, true, -0.030 * (ts / 3.0).min(1.0))),
+            k,
+        ));
+    }
+    let pressed = last.unwrap();
+    assert_eq!(pressed.state, SiteState::Engaged);
+    let yield_z = p.contact_yield()[2];
+    assert!(yield_z > 0.015, "the stage is yielding: {yield_z}");
+    let f_pressed = norm3(&sim.wrench_tool());
+    assert!((14.0..=26.0).contains(&f_pressed), "{f_pressed}");
+
+    // E-stop while yielding, the operator still pushing down: the state is estop and stays,
+    // the arm never pushes harder than it did (no brake into the table, no yield dropped),
+    // and the command stops without a jump.
+    assert!(p.estop(t).is_some());
+    let q_at_estop = *p.q_sent();
+    let mut q_prev = q_at_estop;
+    let mut f_max = 0.0f64;
+    for k in 0..n(1.0) {
+        let out = cycle(&mut p, &mut sim, &mut t, Some((1, true, -0.030)), k);
+        assert_eq!(out.state, SiteState::Estop);
+        let step = (0..6)
+            .map(|i| (out.q_cmd[i] - q_prev[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(step < 1e-4, "no jump in the e-stop: {step} rad");
+        q_prev = out.q_cmd;
+        f_max = f_max.max(norm3(&sim.wrench_tool()));
+    }
+    assert!(
+        f_max < f_pressed + 3.0,
+        "no push: {f_max} N after {f_pressed} N"
+    );
+    let z = chain.fk_tool(&sim.joints()).translation.vector.z;
+    assert!(
+        z > table - 0.001,
+        "on the table, not through it: {}",
+        table - z
+    );
+
+    // Reset: idle, not a single cycle of motion.
+    assert!(p.reset(t).is_some());
+    for k in 0..n(0.5) {
+        let out = cycle(&mut p, &mut sim, &mut t, None, k);
+        assert_eq!(out.state, SiteState::Idle);
+        assert_eq!(out.q_cmd, q_prev, "a reset never moves the arm");
+    }
+
+    // Resume with a new epoch from the origin: the filter starts from the last command (the
+    // old yield in it), the yield from zero with the resting wrench as its bias, so the first
+    // cycles move by no more than a cycle's worth, and the press does not grow.
+    let mut f_max = 0.0f64;
+    let mut engaged = false;
+    for k in 0..n(1.5) {
+        let out = cycle(&mut p, &mut sim, &mut t, Some((2, true, 0.0)), k);
+        engaged |= out.state == SiteState::Engaged;
+        let step = (0..6)
+            .map(|i| (out.q_cmd[i] - q_prev[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(step < 1e-3, "no jump on resume: {step} rad at cycle {k}");
+        q_prev = out.q_cmd;
+        f_max = f_max.max(norm3(&sim.wrench_tool()));
+    }
+    assert!(engaged, "the new epoch engaged");
+    assert_eq!(p.state(), SiteState::Engaged);
+    assert!(f_max < f_pressed + 3.0, "no push on resume: {f_max} N");
 }

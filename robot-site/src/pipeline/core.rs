@@ -794,14 +794,21 @@ impl Pipeline {
             SiteState::Fault => self.q_sent,
             _ => {
                 let d = self.brake.as_mut().map_or([0.0; 6], Brake::next_increment);
-                if self.state == SiteState::Holding
-                    && event.is_none()
-                    && self.brake.as_ref().is_none_or(Brake::at_rest)
+                let braking_hold = self.state == SiteState::Holding;
+                if braking_hold && event.is_none() && self.brake.as_ref().is_none_or(Brake::at_rest)
                 {
                     self.state = SiteState::Stopped;
                     event = Some(self.event(EventCode::Stopped, now_ns));
                 }
-                std::array::from_fn(|i| self.q_sent[i] + d[i])
+                let q_brake = std::array::from_fn(|i| self.q_sent[i] + d[i]);
+                if braking_hold && self.admittance.active() {
+                    // A hold never pushes further into a contact: the yield goes on acting on
+                    // the braked pose, so the arm holds the *yielded* pose (the e-stop brakes
+                    // alone: it wins over everything, the yield included).
+                    self.yield_on(&q_brake, measured_q, wrench_tool, dt)
+                } else {
+                    q_brake
+                }
             }
         };
 
@@ -866,6 +873,25 @@ impl Pipeline {
         k.clamp_velocity += u64::from(c.velocity);
         k.clamp_acceleration += u64::from(c.acceleration);
         k.filter_saturated += u64::from(saturated);
+    }
+
+    /// `q` moved by this cycle's change of the admittance yield: the yield is stepped with the
+    /// pose of `q` without the yield it already has as the desired pose (one DLS step).
+    fn yield_on(
+        &mut self,
+        q: &Joints,
+        measured_q: &Joints,
+        wrench_tool: &[f64; 6],
+        dt: f64,
+    ) -> Joints {
+        let (fk, jac) = self.chain.fk_and_jacobian(q);
+        let base = apply_twist(&fk, &(-self.admittance.yield_twist()));
+        let measured = self.chain.fk_tool(measured_q);
+        let y = self.admittance.step(wrench_tool, &base, &measured, dt);
+        let x_des = apply_twist(&base, &y);
+        let lambda = self.damping.lambda(manipulability(&jac));
+        let dq = dls_solve(&jac, &twist_between(&x_des, &fk), lambda);
+        std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
     }
 
     /// Damped-least-squares IK from the last command toward `x_des`.
