@@ -15,6 +15,15 @@
 //! `lease.clock_sync_hz` (4 Hz) and at once for a new holder, one at a time with a 500 ms
 //! timeout; the signals are refreshed every 50 ms.
 //!
+//! After a hold the operator re-aims: a person who sees the arm stop short (a force hold, a
+//! timeout) and grasps the virtual copy again steers the arm to where the task's objects are,
+//! not on from where the hand happened to be. So at the first clutch-in after the site reported
+//! `holding` / `stopped`, the operator notes how far the arm (the site's measured pose, the
+//! status it sees) is from the script's pose, and takes that offset out of its hand motion over
+//! the next free-space reach ([`Reaim`]). Without it one hold shifted every later move by the
+//! distance the hand went on while the arm stood, and the run ended crashing a reach into the
+//! table (docs/CONTACT.md).
+//!
 //! Owns: the synthetic operator, the two link directions and the desk of one run.
 //! Must never: read a clock, touch the network, or decide anything the desk or the control
 //! cycle decides.
@@ -128,8 +137,45 @@ pub struct World {
     order: u64,
     clock_busy: bool,
     reset_asked: bool,
+    reaim: Reaim,
     /// What happened.
     pub counters: WorldCounters,
+}
+
+/// An offset of the arm from the hand the operator notices and re-aims for, m (our choice:
+/// below it the arm stopped where the hand was, as after a clutch-out).
+const REAIM_MIN_M: f64 = 0.005;
+
+/// The operator's re-aim after a hold (module documentation): the hand's offset from the script,
+/// in the base frame, m.
+#[derive(Debug, Clone, Copy, Default)]
+struct Reaim {
+    /// The site held (or stopped) since the last clutch-in.
+    saw_hold: bool,
+    /// The clutch as of the previous VR tick.
+    engaged: bool,
+    /// Offset taken out in full.
+    done_m: nalgebra::Vector3<f64>,
+    /// Offset being taken out over `[t0_s, t1_s]` (a reach).
+    pending: Option<(nalgebra::Vector3<f64>, f64, f64)>,
+}
+
+impl Reaim {
+    /// The hand's offset at task time `t_s`.
+    fn offset_at(&mut self, t_s: f64) -> nalgebra::Vector3<f64> {
+        match self.pending {
+            Some((o, _, t1)) if t_s >= t1 => {
+                self.done_m += o;
+                self.pending = None;
+                self.done_m
+            }
+            Some((o, t0, t1)) => {
+                let tau = ((t_s - t0) / (t1 - t0)).clamp(0.0, 1.0);
+                self.done_m + o * teleop_operator::tasks::motion::min_jerk(tau)
+            }
+            None => self.done_m,
+        }
+    }
 }
 
 impl World {
@@ -165,6 +211,7 @@ impl World {
             order: 0,
             clock_busy: false,
             reset_asked: false,
+            reaim: Reaim::default(),
             counters: WorldCounters::default(),
             op,
         };
@@ -220,7 +267,34 @@ impl World {
         let now = self.now(t);
         match ev {
             Ev::Vr => {
-                let vr = self.task.sample((t - self.t0_ns) as f64 * 1e-9);
+                let t_s = (t - self.t0_ns) as f64 * 1e-9;
+                let mut vr = self.task.sample(t_s);
+                let site = shared.latest();
+                if site.is_some_and(|s| matches!(s.state, SiteState::Holding | SiteState::Stopped))
+                {
+                    self.reaim.saw_hold = true;
+                }
+                let offset = self.reaim.offset_at(t_s);
+                if vr.engaged && !self.reaim.engaged && self.reaim.saw_hold {
+                    self.reaim.saw_hold = false;
+                    if let Some(s) = site {
+                        // Where the arm is against where the hand (with what it took out so
+                        // far) thinks it is; out over the next reach, if there is one.
+                        let o =
+                            s.measured.translation.vector - (vr.pose.translation.vector + offset);
+                        let reach = self.task.segments().iter().find(|g| {
+                            g.t0_s >= t_s && g.kind == teleop_operator::tasks::SegmentKind::Reach
+                        });
+                        if let Some(g) = reach
+                            && self.reaim.pending.is_none()
+                            && o.norm() > REAIM_MIN_M
+                        {
+                            self.reaim.pending = Some((-o, g.t0_s, g.t0_s + g.dur_s));
+                        }
+                    }
+                }
+                self.reaim.engaged = vr.engaged;
+                vr.pose.translation.vector += offset;
                 self.mapper.set_pose(vr.pose, t);
                 self.mapper.set_clutch(vr.engaged);
                 self.mapper.set_gripper(vr.gripper);

@@ -77,6 +77,10 @@ pub struct ContactConfig {
     pub yield_time_constant_s: f64,
     /// Largest yield speed, m/s.
     pub max_yield_speed_m_s: f64,
+    /// Without a force above the deadband the yield lets go at least this fast, m/s (and
+    /// faster only as the desired pose comes back out of the surface): the speed at which the
+    /// command returns to a surface the yield lifted it off.
+    pub release_speed_m_s: f64,
     /// Largest yield rotation rate, rad/s.
     pub max_yield_rate_rad_s: f64,
     /// Largest yield, m (the watchdog's force limit over the stiffness is reached first with the
@@ -107,6 +111,7 @@ impl Default for ContactConfig {
             stiffness_nm_rad: [30.0; 3],
             yield_time_constant_s: 0.01,
             max_yield_speed_m_s: 0.25,
+            release_speed_m_s: 0.005,
             max_yield_rate_rad_s: 1.0,
             max_yield_m: 0.08,
             max_yield_rad: 0.5,
@@ -132,6 +137,7 @@ impl ContactConfig {
         }
         for (key, v) in [
             ("max_yield_speed_m_s", self.max_yield_speed_m_s),
+            ("release_speed_m_s", self.release_speed_m_s),
             ("max_yield_rate_rad_s", self.max_yield_rate_rad_s),
             ("max_yield_m", self.max_yield_m),
             ("max_yield_rad", self.max_yield_rad),
@@ -255,20 +261,50 @@ impl Admittance {
         let dp_target = {
             let mag = f.norm();
             let excess = mag - self.cfg.deadband_n;
-            if excess > 0.0 {
-                let n = f / mag;
-                let fade = if self.cfg.deadband_n > 0.0 {
+            let held = self.yield_.fixed_rows::<3>(0).into_owned();
+            // The contact: the force's direction, or while the stage still yields and the force
+            // has dropped below the deadband (the arm lifted off by the yield, the servo lagging)
+            // the direction it yields in. Releasing the yield then would drive the command back
+            // into the surface it just left at the rate limit; the prediction instead holds the
+            // command at the measured pose and lets it down at the damping's pace.
+            let contact = if excess > 0.0 {
+                // The prediction fades in over one deadband at first contact (the yield starts
+                // continuous) and acts in full once the stage yields.
+                let fade = if self.cfg.deadband_n > 0.0 && held.norm() == 0.0 {
                     (excess / self.cfg.deadband_n).min(1.0)
                 } else {
                     1.0
                 };
-                let k_hat = fade * self.cfg.surface_stiffness_n_m;
-                let m = (measured.translation.vector - desired.translation.vector).dot(&n);
-                let c_nn = n.dot(&(c * n));
-                let f_pred = ((excess + k_hat * m) / (1.0 + k_hat * c_nn)).max(0.0);
-                c * n * f_pred
+                Some((f / mag, excess, fade))
+            } else if held.norm() > 0.0 {
+                Some((held / held.norm(), 0.0, 1.0))
             } else {
-                Vector3::zeros()
+                None
+            };
+            match contact {
+                Some((n, excess, fade)) => {
+                    let k_hat = fade * self.cfg.surface_stiffness_n_m;
+                    let m = (measured.translation.vector - desired.translation.vector).dot(&n);
+                    let c_nn = n.dot(&(c * n));
+                    let f_pred = ((excess + k_hat * m) / (1.0 + k_hat * c_nn)).max(0.0);
+                    let target = c * n * f_pred;
+                    if excess > 0.0 {
+                        target
+                    } else {
+                        // Without a force the yield never grows, and lets go at least at the
+                        // release speed: the command comes back down to the surface that slowly,
+                        // and in free space (the desired pose moving on along the normal) the
+                        // held yield is gone within its size over that speed.
+                        let held_n = held.norm();
+                        let most = (held_n - self.cfg.release_speed_m_s * dt_s).max(0.0);
+                        if target.norm() > most {
+                            held * (most / held_n)
+                        } else {
+                            target
+                        }
+                    }
+                }
+                None => Vector3::zeros(),
             }
         };
         let dr_target = {
@@ -510,6 +546,69 @@ mod tests {
         b.begin(&[0.0; 6]);
         let y = b.step(&w, &desired, &measured, DT);
         assert!((y[2] - 2.0 / 1000.0).abs() < 1e-9, "{y}");
+    }
+
+    #[test]
+    fn a_force_dropping_below_the_deadband_does_not_release_the_yield_into_the_surface() {
+        // Pressed: the desired pose 2 mm below the measured one, 3 N. The yield holds the
+        // command near the measured pose.
+        let cfg = ContactConfig {
+            yield_time_constant_s: 0.0,
+            ..ContactConfig::default()
+        };
+        let mut a = Admittance::new(&cfg);
+        let desired = down();
+        let mut measured = desired;
+        measured.translation.vector.z += 0.002;
+        a.begin(&[0.0; 6]);
+        let w = sensed(&measured, Vector3::new(0.0, 0.0, 3.0));
+        let mut y = Vector6::zeros();
+        for _ in 0..50 {
+            y = a.step(&w, &desired, &measured, DT);
+        }
+        assert!(y[2] > 0.0019, "{y}");
+        // The arm lifts off (the servo overshot the yield): no force, the desired pose still
+        // below. The yield lets go at the release speed (the command comes down to the surface
+        // at 5 mm/s) instead of dropping to zero at the rate limit, which would drive the
+        // command 2 mm down at 0.25 m/s; it never grows without a force.
+        let held = y[2];
+        for k in 0..50 {
+            let before = a.yield_twist()[2];
+            y = a.step(&[0.0; 6], &desired, &measured, DT);
+            let released = before - y[2];
+            // (The first cycle also drops the 2 N over the deadband from the prediction:
+            // 2 N / (1 + k̂/K) = 0.02 mm.)
+            assert!(
+                (0.0..=2.5e-5).contains(&released),
+                "released {} mm in cycle {k}",
+                released * 1e3
+            );
+        }
+        assert!(
+            y[2] > held - 50.0 * cfg.release_speed_m_s * DT - 2.5e-5,
+            "{y}"
+        );
+        // In free space with the desired pose moving on along the normal, the held yield is
+        // gone within its size over the release speed.
+        let mut deeper = desired;
+        deeper.translation.vector.z -= 0.05;
+        for _ in 0..((held / (cfg.release_speed_m_s * DT)).ceil() as usize) {
+            y = a.step(&[0.0; 6], &deeper, &measured, DT);
+        }
+        assert_eq!(y, Vector6::zeros());
+        // Again pressed, then the desired pose comes up above the measured one (the operator
+        // withdraws): released at once.
+        for _ in 0..50 {
+            y = a.step(&w, &desired, &measured, DT);
+        }
+        assert!(y[2] > 0.0019, "{y}");
+        // The desired pose comes up above the measured one (the operator withdraws): released.
+        let mut up = desired;
+        up.translation.vector.z += 0.004;
+        for _ in 0..50 {
+            y = a.step(&[0.0; 6], &up, &measured, DT);
+        }
+        assert_eq!(y, Vector6::zeros());
     }
 
     #[test]
