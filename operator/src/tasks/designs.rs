@@ -12,8 +12,15 @@
 //! a hole (or holder) with a bottom [`PRESS_M`] above the seated height and a plate around an
 //! opening of ±[`HOLE_OPENING_M`]. They are recorded from the same numbers the motion uses, for
 //! the time from the reach towards them to the withdrawal, so pegs meet holes and blocks meet
-//! blocks whatever the seed's jitter. The flipping bottle moves and the handover's person takes
-//! the tool: a static world cannot push back there, so those two tasks touch nothing.
+//! blocks whatever the seed's jitter. A peg picked from a socket meets only its walls, from the
+//! grasp on (the open fingers straddle the standing peg). The flipping bottle moves and the
+//! handover's person takes the tool: a static world cannot push back there, so those two tasks
+//! touch nothing.
+//!
+//! Near contact the operator aligns the object above its support (the corrections stay clear of
+//! it), lowers it until it touches (a guarded move that ends at the touching point) and then
+//! presses ([`PRESS_M`] in 0.4–0.7 s): the contact comes at the end of a move, not in the middle
+//! of one that drives through the touching point (docs/CONTACT.md "The synthetic operator").
 
 use std::f64::consts::PI;
 
