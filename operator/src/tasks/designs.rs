@@ -19,7 +19,7 @@
 //!
 //! Near contact the operator aligns the object above its support (the corrections stay clear of
 //! it), lowers it until it touches (a guarded move that ends at the touching point) and then
-//! presses ([`PRESS_M`] in 0.4–0.7 s): the contact comes at the end of a move, not in the middle
+//! presses ([`PRESS_M`], as slowly as it touched; a peg's insertion is slow enough as it is): the contact comes at the end of a move, not in the middle
 //! of one that drives through the touching point (docs/CONTACT.md "The synthetic operator").
 
 use std::f64::consts::PI;
@@ -178,10 +178,11 @@ impl Script {
     /// [`PRESS_M`] to `p`. A person sets a block down and then pushes on it; driving through the
     /// touching point in the middle of one quick stroke would meet the support at the stroke's
     /// full speed (docs/CONTACT.md "The synthetic operator").
+    /// The press takes as long as the touch (no draw of its own, so a seed's other draws stay
+    /// what they were).
     fn touch_and_press(&mut self, p: Vector3<f64>, r: Vector3<f64>, touch_s: f64) {
         self.nudge(p + Vector3::z() * PRESS_M, r, touch_s);
-        let press = self.uni(0.4, 0.7);
-        self.nudge(p, r, press);
+        self.nudge(p, r, touch_s);
     }
 
     fn begin(&mut self) {
@@ -522,14 +523,9 @@ fn peg_in_hole(s: &mut Script) {
     let steps = 3;
     for k in 1..=steps {
         let z = PEG_DEPTH_M * (1.0 - k as f64 / steps as f64);
+        s.approach(seated + Vector3::z() * z, rh, 4.0);
         if k < steps {
-            s.approach(seated + Vector3::z() * z, rh, 4.0);
             s.fine(2, 0.0012, deg(1.5));
-        } else {
-            // The last step ends where the tip meets the bottom, then presses it there.
-            s.approach(seated + Vector3::z() * PRESS_M, rh, 4.0);
-            let press = s.uni(0.4, 0.7);
-            s.nudge(seated, rh, press);
         }
     }
     let h = s.uni(0.3, 0.8);
@@ -596,9 +592,7 @@ fn peg_unplugging(s: &mut Script) {
     s.fine(4, 0.002, deg(2.0));
     s.approach(seated + Vector3::z() * (PEG_DEPTH_M / 2.0), rh, 3.5);
     s.fine(1, 0.001, deg(1.0));
-    s.approach(seated + Vector3::z() * PRESS_M, rh, 3.5);
-    let press = s.uni(0.4, 0.7);
-    s.nudge(seated, rh, press);
+    s.approach(seated, rh, 3.5);
     s.grip(0.0);
     let h = s.uni(0.3, 0.7);
     s.hold(h);
