@@ -672,7 +672,7 @@ impl<'a> LagProbe<'a> {
         let (lo, hi) = if self.sorted {
             (
                 self.t_s.partition_point(|&t| t + lag_s < first),
-                self.t_s.partition_point(|&t| !(t + lag_s > last)),
+                self.t_s.partition_point(|&t| t + lag_s <= last),
             )
         } else {
             (0, self.t_s.len())

@@ -218,6 +218,15 @@ impl Admittance {
         self.yield_ = Vector6::zeros();
     }
 
+    /// Whether the force less the bias is above the deadband (a finite wrench only).
+    pub fn pressed(&self, wrench_tool: &[f64; 6]) -> bool {
+        if !wrench_tool.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let f: [f64; 3] = std::array::from_fn(|i| wrench_tool[i] - self.bias[i]);
+        (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() > self.cfg.deadband_n
+    }
+
     /// The F/T bias in use (tool frame, N and N·m).
     pub fn bias(&self) -> &[f64; 6] {
         &self.bias

@@ -176,9 +176,11 @@ fn mode_off_never_stays_engaged_and_pushing_and_never_passes_through() {
 fn a_force_hold_in_stiffness_mode_holds_the_yielded_pose_instead_of_pressing_on() {
     // The target goes the 30 mm down in 0.8 s: the table is met at ≈ 4 cm/s, the servo's lag
     // carries the arm past the force limit, and the site holds. The hold keeps the stage
-    // yielding, so the arm comes to rest where the stage puts it (23 N), not pressed into the
-    // table at the force the brake left it with (without the yield in the hold: 71 N at rest,
-    // above the 60 N limit that held it; with a 1 s ramp 100 N).
+    // yielding, and once stopped it goes on yielding while still pressed, so the arm comes to
+    // rest where the stage puts it (11 N with the session-7 filter), not pressed into the table
+    // at the force the brake left it with (without the yield in the hold: 71 N at rest with the
+    // session-6 filter; with the faster session-7 filter the brake comes to rest before the
+    // yield has caught up, and without the yield while stopped it rests at 75 N).
     let r = press_in(ContactMode::Stiffness, 0.8);
     eprintln!("fast stiffness: {r:?}");
     assert!(r.force_holds > 0, "{r:?}");

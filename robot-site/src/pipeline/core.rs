@@ -801,7 +801,14 @@ impl Pipeline {
                     event = Some(self.event(EventCode::Stopped, now_ns));
                 }
                 let q_brake = std::array::from_fn(|i| self.q_sent[i] + d[i]);
-                if braking_hold && self.admittance.active() {
+                // Stopped after a hold while still pressed on (the brake came to rest before the
+                // yield had caught up with the force): the stage goes on yielding, so the arm
+                // settles where the stage puts it instead of resting pressed into the contact
+                // at the force the brake left. Only while the force is above the deadband: a
+                // stopped arm never moves back toward a surface on its own.
+                let resting_pressed =
+                    self.state == SiteState::Stopped && self.admittance.pressed(wrench_tool);
+                if (braking_hold || resting_pressed) && self.admittance.active() {
                     // A hold never pushes further into a contact: the yield goes on acting on
                     // the braked pose, so the arm holds the *yielded* pose (the e-stop brakes
                     // alone: it wins over everything, the yield included).
