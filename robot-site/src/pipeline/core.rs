@@ -234,6 +234,9 @@ pub struct Pipeline {
     admittance: Admittance,
     /// The wrench of the current step (the bias an epoch engaging in it takes).
     wrench_now: [f64; 6],
+    /// The last hold was the force limit's (cleared when an epoch begins): only then does a
+    /// stopped arm go on yielding.
+    force_held: bool,
 }
 
 impl Pipeline {
@@ -276,6 +279,7 @@ impl Pipeline {
             counters: PipelineCounters::default(),
             admittance: Admittance::new(&ContactConfig::default()),
             wrench_now: [0.0; 6],
+            force_held: false,
         })
     }
 
@@ -517,6 +521,7 @@ impl Pipeline {
             self.epoch_ended = true;
         }
         self.target = None;
+        self.force_held = reason == HoldReason::ForceLimit;
         self.start_brake();
         self.count_hold(reason);
         Some(self.event(EventCode::Hold(reason), now_ns))
@@ -801,13 +806,17 @@ impl Pipeline {
                     event = Some(self.event(EventCode::Stopped, now_ns));
                 }
                 let q_brake = std::array::from_fn(|i| self.q_sent[i] + d[i]);
-                // Stopped after a hold while still pressed on (the brake came to rest before the
-                // yield had caught up with the force): the stage goes on yielding, so the arm
-                // settles where the stage puts it instead of resting pressed into the contact
-                // at the force the brake left. Only while the force is above the deadband: a
-                // stopped arm never moves back toward a surface on its own.
-                let resting_pressed =
-                    self.state == SiteState::Stopped && self.admittance.pressed(wrench_tool);
+                // Stopped by the force limit's hold and still pressed on (the brake came to rest
+                // before the yield had caught up with the force): the stage goes on yielding, so
+                // the arm settles where the stage puts it instead of resting pressed into the
+                // contact at the force the brake left. Only after a force hold, once the brake is
+                // at rest, and while the force is above the deadband: any other stop (a shutdown
+                // braking, a clutch-out, a stale bias after the payload turned) never yields, and
+                // a stopped arm never moves back toward a surface on its own.
+                let resting_pressed = self.state == SiteState::Stopped
+                    && self.force_held
+                    && self.brake.as_ref().is_none_or(Brake::at_rest)
+                    && self.admittance.pressed(wrench_tool);
                 if (braking_hold || resting_pressed) && self.admittance.active() {
                     // A hold never pushes further into a contact: the yield goes on acting on
                     // the braked pose, so the arm holds the *yielded* pose (the e-stop brakes
@@ -1018,6 +1027,7 @@ impl Pipeline {
         // The F/T bias is the wrench at clutch-in; the yield restarts (the last command, with
         // the yield it had, is where the filter starts).
         self.admittance.begin(&self.wrench_now);
+        self.force_held = false;
         let twist = jac * Vector6::from(self.d_prev) / self.cfg.cycle_s;
         self.filter.get().begin(fk_cmd, &twist);
     }
