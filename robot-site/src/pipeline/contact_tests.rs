@@ -6,7 +6,7 @@ use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::{Valid, Validate};
 
 use super::intake::CmdAge;
-use super::{ContactConfig, ContactMode, Pipeline, PipelineConfig};
+use super::{ContactConfig, ContactMode, HoldReason, Pipeline, PipelineConfig};
 use crate::kinematics::Chain;
 use crate::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
 use crate::melfa::sim::{SimConfig, SimCore, World, codes};
@@ -48,6 +48,8 @@ struct Press {
     force_holds: u32,
     /// The simulator's alarm, if any.
     alarm: Option<u32>,
+    /// Largest joint change between consecutive commands from `watch_from_s` on, rad.
+    moved_after_hold_rad: f64,
 }
 
 /// A table 10 mm below the tool; the operator's delta ramps from 0 to 30 mm down in 3 s and
@@ -58,6 +60,13 @@ fn press(mode: ContactMode) -> Press {
 
 /// [`press`] with the 30 mm ramp taking `ramp_s`.
 fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
+    press_with(mode, ramp_s, None, f64::INFINITY)
+}
+
+/// [`press_in`], with a hold requested every cycle from `hold_at_s` on (as the control cycle
+/// does while a shutdown, a stale wrench or a lost lease lasts), and the commands' motion
+/// watched from `watch_from_s` on.
+fn press_with(mode: ContactMode, ramp_s: f64, hold_at_s: Option<f64>, watch_from_s: f64) -> Press {
     let chain = Chain::rv5as().unwrap();
     let mut sim = SimCore::new(SimConfig::default()).unwrap();
     let mut t = 1_000_000_000u64;
@@ -90,7 +99,9 @@ fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
         end: SiteState::Idle,
         force_holds: 0,
         alarm: None,
+        moved_after_hold_rad: 0.0,
     };
+    let mut q_prev: Option<[f64; 6]> = None;
     let (mut settled_sum, mut settled_n) = (0.0, 0u32);
     let total = (5.0e9 / DT_NS as f64) as u64;
     let mut seq = 0;
@@ -116,7 +127,20 @@ fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
             let _ = p.offer(&c, J0, t);
         }
         let w = sim.wrench_tool();
+        let hold_at = hold_at_s.unwrap_or(f64::INFINITY);
+        if ts >= hold_at {
+            let _ = p.hold(HoldReason::External, t);
+        }
         let out = p.step(t, &sim.joints(), &w, 1.0);
+        if ts >= watch_from_s
+            && let Some(q) = q_prev
+        {
+            let d = (0..6)
+                .map(|i| (out.q_cmd[i] - q[i]).abs())
+                .fold(0.0, f64::max);
+            r.moved_after_hold_rad = r.moved_after_hold_rad.max(d);
+        }
+        q_prev = Some(out.q_cmd);
         if out.event.is_some_and(|e| e.code.as_str() == "force_limit") {
             r.force_holds += 1;
         }
@@ -188,6 +212,24 @@ fn a_force_hold_in_stiffness_mode_holds_the_yielded_pose_instead_of_pressing_on(
     assert_eq!(r.end, SiteState::Stopped, "{r:?}");
     assert!(r.settled_n < 40.0, "at rest after the hold: {r:?}");
     assert!(r.deepest_m < 0.005, "{r:?}");
+}
+
+#[test]
+fn a_later_hold_ends_the_force_holds_settling_yield() {
+    // After the force hold of the fast press the stopped arm settles by yielding (it moves);
+    // a hold condition arriving then (shutdown, stale wrench, lease lost: here an external
+    // hold requested every cycle from HOLD_S) ends that at once: the arm stays where it is.
+    const HOLD_S: f64 = 0.75;
+    let settling = press_with(ContactMode::Stiffness, 0.8, None, HOLD_S);
+    let held = press_with(ContactMode::Stiffness, 0.8, Some(HOLD_S), HOLD_S + 0.004);
+    eprintln!("no later hold: {settling:?}\nlater hold: {held:?}");
+    assert!(settling.force_holds > 0, "{settling:?}");
+    assert!(
+        settling.moved_after_hold_rad > 1e-6,
+        "the check must be able to fail: {settling:?}"
+    );
+    assert_eq!(held.end, SiteState::Stopped, "{held:?}");
+    assert!(held.moved_after_hold_rad < 1e-12, "{held:?}");
 }
 
 #[test]

@@ -234,9 +234,23 @@ pub struct Pipeline {
     admittance: Admittance,
     /// The wrench of the current step (the bias an epoch engaging in it takes).
     wrench_now: [f64; 6],
-    /// The last hold was the force limit's (cleared when an epoch begins): only then does a
-    /// stopped arm go on yielding.
-    force_held: bool,
+    /// Until when (site ns) the arm may go on yielding after the force limit's hold: set by that
+    /// hold (`None` while its brake runs: then `Some(stop + FORCE_HOLD_SETTLE_NS)`), cleared by
+    /// any other hold or hold request, a contact switch, a seed, a reset and a new epoch. Only
+    /// the force hold's own brake and settle yield; every other stop brakes alone.
+    force_hold: Option<ForceHold>,
+}
+
+/// After a force hold, how long a stopped arm may go on yielding to settle on the contact.
+const FORCE_HOLD_SETTLE_NS: u64 = 1_000_000_000;
+
+/// The force limit's hold in progress (see `Pipeline::force_hold`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ForceHold {
+    /// Its brake is running.
+    Braking,
+    /// Stopped; yielding allowed until this site time, ns.
+    SettlingUntil(u64),
 }
 
 impl Pipeline {
@@ -279,7 +293,7 @@ impl Pipeline {
             counters: PipelineCounters::default(),
             admittance: Admittance::new(&ContactConfig::default()),
             wrench_now: [0.0; 6],
-            force_held: false,
+            force_hold: None,
         })
     }
 
@@ -296,6 +310,7 @@ impl Pipeline {
             return Err(ContactSwitchError::NotAtRest(self.state.as_str()));
         }
         self.admittance = Admittance::new(cfg);
+        self.force_hold = None;
         Ok(())
     }
 
@@ -313,6 +328,7 @@ impl Pipeline {
     /// Starts (or restarts) from encoder feedback: command = `measured_q`, at rest, `idle`
     /// (unless in `fault` / `estop`, which only [`Pipeline::reset`] leaves).
     pub fn seed(&mut self, measured_q: &Joints) {
+        self.force_hold = None;
         self.q_sent = *measured_q;
         self.d_prev = [0.0; 6];
         self.d_prev2 = [0.0; 6];
@@ -508,6 +524,9 @@ impl Pipeline {
     /// cycle, before the step).
     pub fn hold(&mut self, reason: HoldReason, now_ns: u64) -> Option<PipelineEvent> {
         if self.state != SiteState::Engaged {
+            // Any later hold condition (shutdown, stale wrench or feedback, lease lost) ends a
+            // force hold's settling yield: from then on the arm brakes / stays alone.
+            self.force_hold = None;
             self.engage_inhibit = Some(reason);
             return None;
         }
@@ -521,7 +540,7 @@ impl Pipeline {
             self.epoch_ended = true;
         }
         self.target = None;
-        self.force_held = reason == HoldReason::ForceLimit;
+        self.force_hold = (reason == HoldReason::ForceLimit).then_some(ForceHold::Braking);
         self.start_brake();
         self.count_hold(reason);
         Some(self.event(EventCode::Hold(reason), now_ns))
@@ -597,6 +616,7 @@ impl Pipeline {
         if self.faulted {
             self.reseed = true;
         }
+        self.force_hold = None;
         self.state = SiteState::Idle;
         Some(self.event(EventCode::Reset, now_ns))
     }
@@ -804,23 +824,31 @@ impl Pipeline {
                 {
                     self.state = SiteState::Stopped;
                     event = Some(self.event(EventCode::Stopped, now_ns));
+                    if self.force_hold == Some(ForceHold::Braking) {
+                        self.force_hold = Some(ForceHold::SettlingUntil(
+                            now_ns.saturating_add(FORCE_HOLD_SETTLE_NS),
+                        ));
+                    }
                 }
                 let q_brake = std::array::from_fn(|i| self.q_sent[i] + d[i]);
-                // Stopped by the force limit's hold and still pressed on (the brake came to rest
-                // before the yield had caught up with the force): the stage goes on yielding, so
-                // the arm settles where the stage puts it instead of resting pressed into the
-                // contact at the force the brake left. Only after a force hold, once the brake is
-                // at rest, and while the force is above the deadband: any other stop (a shutdown
-                // braking, a clutch-out, a stale bias after the payload turned) never yields, and
-                // a stopped arm never moves back toward a surface on its own.
-                let resting_pressed = self.state == SiteState::Stopped
-                    && self.force_held
-                    && self.brake.as_ref().is_none_or(Brake::at_rest)
-                    && self.admittance.pressed(wrench_tool);
-                if (braking_hold || resting_pressed) && self.admittance.active() {
-                    // A hold never pushes further into a contact: the yield goes on acting on
-                    // the braked pose, so the arm holds the *yielded* pose (the e-stop brakes
-                    // alone: it wins over everything, the yield included).
+                // Only the force limit's hold yields (`force_hold`): its brake keeps the stage
+                // acting on the braked pose, so a hold never pushes further into a contact; once
+                // stopped, the arm goes on yielding for at most FORCE_HOLD_SETTLE_NS while the
+                // force is above the deadband (the brake came to rest before the yield had caught
+                // up with the force), so it settles where the stage puts it instead of resting
+                // pressed in at the force the brake left. Every other hold (shutdown, clutch-out,
+                // stale wrench or feedback, lease) brakes alone, and the e-stop wins over all.
+                let yielding = self.admittance.active()
+                    && match self.force_hold {
+                        Some(ForceHold::Braking) => braking_hold,
+                        Some(ForceHold::SettlingUntil(until)) => {
+                            self.state == SiteState::Stopped
+                                && now_ns <= until
+                                && self.admittance.pressed(wrench_tool)
+                        }
+                        None => false,
+                    };
+                if yielding {
                     self.yield_on(&q_brake, measured_q, wrench_tool, dt)
                 } else {
                     q_brake
@@ -904,7 +932,16 @@ impl Pipeline {
         let base = apply_twist(&fk, &(-self.admittance.yield_twist()));
         let measured = self.chain.fk_tool(measured_q);
         let y = self.admittance.step(wrench_tool, &base, &measured, dt);
-        let x_des = apply_twist(&base, &y);
+        let mut x_des = apply_twist(&base, &y);
+        // A push on a holding arm never carries it out of the workspace box either.
+        if self.cfg.safety.enabled
+            && let Some(b) = &self.cfg.safety.workspace
+        {
+            let mut p = x_des.translation.vector;
+            if clamp_workspace(&mut p, &fk.translation.vector, b) {
+                x_des.translation.vector = p;
+            }
+        }
         let lambda = self.damping.lambda(manipulability(&jac));
         let dq = dls_solve(&jac, &twist_between(&x_des, &fk), lambda);
         std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
@@ -1027,7 +1064,7 @@ impl Pipeline {
         // The F/T bias is the wrench at clutch-in; the yield restarts (the last command, with
         // the yield it had, is where the filter starts).
         self.admittance.begin(&self.wrench_now);
-        self.force_held = false;
+        self.force_hold = None;
         let twist = jac * Vector6::from(self.d_prev) / self.cfg.cycle_s;
         self.filter.get().begin(fk_cmd, &twist);
     }
