@@ -195,8 +195,9 @@ impl Predictor {
         let s = self.sample?;
         let set = &self.settings;
         let for_ns = now_ns.saturating_add(up_ns);
-        let horizon_s =
-            (for_ns.saturating_sub(s.at_ns) as f64 * 1e-9).clamp(0.0, set.max_horizon_s);
+        let horizon_s = (for_ns.saturating_sub(s.at_ns) as f64 * 1e-9)
+            .min(set.max_horizon_s)
+            .max(0.0);
         let q0 = s.measured.rotation;
         let rel = |q: &UnitQuaternion<f64>| quat_to_rotvec(&(q * q0.inverse()));
         let mut x = s.measured.translation.vector;

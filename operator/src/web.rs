@@ -303,6 +303,9 @@ pub struct Head {
     pub len: usize,
     /// A request body was announced (not accepted: the page only GETs).
     pub has_body: bool,
+    /// An `Origin` header naming another host than `Host` (a page from elsewhere, open in the
+    /// operator's browser, asking for the rosbridge socket that drives the arm: refused).
+    pub cross_origin: bool,
 }
 
 /// Why a request head is refused.
@@ -349,8 +352,26 @@ pub fn parse_head(buf: &[u8]) -> Result<Option<Head>, HeadError> {
     };
     let target = req.path.unwrap_or("/");
     let path = target.split(['?', '#']).next().unwrap_or("/").to_owned();
+    let lengths: Vec<&str> = req
+        .headers
+        .iter()
+        .filter(|h| h.name.eq_ignore_ascii_case("content-length"))
+        .map(|h| std::str::from_utf8(h.value).map_or("", str::trim))
+        .collect();
+    if lengths.len() > 1 || lengths.iter().any(|v| v.parse::<u64>().is_err()) {
+        // Two lengths (or a non-numeric one) would let a body pass as the next request.
+        return Err(HeadError::Malformed(
+            "bad or repeated Content-Length".into(),
+        ));
+    }
     let has_body =
-        header("content-length").is_some_and(|v| v != "0") || header("transfer-encoding").is_some();
+        lengths.first().is_some_and(|v| *v != "0") || header("transfer-encoding").is_some();
+    // Browsers send `Origin` on WebSocket requests: scheme://host[:port]. Same origin = the
+    // host[:port] the request was sent to (`Host`).
+    let cross_origin = header("origin").is_some_and(|o| {
+        let authority = o.split_once("://").map_or(o, |(_, a)| a);
+        !header("host").is_some_and(|h| h.eq_ignore_ascii_case(authority))
+    });
     Ok(Some(Head {
         method: req.method.unwrap_or("").to_owned(),
         path,
@@ -358,6 +379,7 @@ pub fn parse_head(buf: &[u8]) -> Result<Option<Head>, HeadError> {
         close: has_token("connection", "close") || req.version == Some(0),
         len,
         has_body,
+        cross_origin,
     }))
 }
 
@@ -479,6 +501,19 @@ where
         };
         buf.drain(..head.len);
         if head.path == ROSBRIDGE_PATH {
+            if head.cross_origin {
+                tracing::warn!(%peer, "rosbridge upgrade from another origin refused");
+                let _ = respond(
+                    &mut s,
+                    "403 Forbidden",
+                    "text/plain",
+                    b"rosbridge only for this origin's page\n",
+                    false,
+                    true,
+                )
+                .await;
+                return None;
+            }
             let Some(key) = head.ws_key.filter(|_| head.method == "GET") else {
                 let _ = respond(
                     &mut s,
@@ -572,6 +607,28 @@ mod tests {
         ));
         let big = vec![b'a'; MAX_HEAD_BYTES];
         assert!(parse_head(&big).is_err());
+        // Same origin or none: allowed; another host (or port): refused at the upgrade.
+        let origin = |o: &str| {
+            let req = format!("GET /rosbridge HTTP/1.1\r\nHost: 127.0.0.1:8080\r\n{o}\r\n");
+            parse_head(req.as_bytes()).unwrap().unwrap().cross_origin
+        };
+        assert!(!origin("Origin: http://127.0.0.1:8080\r\n"));
+        assert!(!origin("Origin: https://127.0.0.1:8080\r\n"));
+        assert!(!origin(""));
+        assert!(origin("Origin: http://evil.example\r\n"));
+        assert!(origin("Origin: http://127.0.0.1:9999\r\n"));
+        assert!(origin("Origin: null\r\n"));
+        // Two Content-Lengths (or a non-numeric one) are refused, not guessed at.
+        for h in [
+            "Content-Length: 0\r\nContent-Length: 5\r\n",
+            "Content-Length: five\r\n",
+        ] {
+            let req = format!("GET / HTTP/1.1\r\nHost: x\r\n{h}\r\n");
+            assert!(
+                matches!(parse_head(req.as_bytes()), Err(HeadError::Malformed(_))),
+                "{h}"
+            );
+        }
         let mut long = b"GET / HTTP/1.1\r\nX: ".to_vec();
         long.resize(MAX_HEAD_BYTES, b'a');
         assert_eq!(parse_head(&long), Err(HeadError::TooLarge));

@@ -151,6 +151,24 @@ async fn page_and_rosbridge_share_one_origin() {
     assert!(head.starts_with("HTTP/1.1 405"), "{head}");
     let (head, _) = get("GET", "/rosbridge").await;
     assert!(head.starts_with("HTTP/1.1 426"), "{head}");
+    // A page from another origin, open in the operator's browser, cannot take the socket
+    // that drives the arm.
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    s.write_all(
+        format!(
+            "GET /rosbridge HTTP/1.1\r\nHost: {addr}\r\nOrigin: http://evil.example\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+        )
+        .as_bytes(),
+    )
+    .await
+    .unwrap();
+    let mut buf = Vec::new();
+    tokio::time::timeout(WAIT, s.read_to_end(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = String::from_utf8_lossy(&buf);
+    assert!(reply.starts_with("HTTP/1.1 403"), "{reply}");
     // Two requests on one keep-alive connection.
     let mut s = TcpStream::connect(addr).await.unwrap();
     s.write_all(b"GET /app.js HTTP/1.1\r\nHost: x\r\n\r\nGET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
