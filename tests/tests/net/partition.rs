@@ -480,8 +480,19 @@ impl Recording {
             .sum()
     }
 
-    /// Largest joint change between `from_ns` and `to_ns` relative to the first cycle there.
+    /// Largest joint change between `from_ns` and `to_ns` relative to the first cycle there,
+    /// for a window that starts with the arm not engaged (stopped or holding). The window also
+    /// ends at the first engaged cycle in it: a cycle is stamped when it begins and a command
+    /// when the network thread receives it, so a cycle that began just before a command's
+    /// receipt can still take it from the inbox and engage on it (CI saw a 2e-5 rad first step
+    /// of the next epoch counted as motion "while stopped").
     fn motion_between_rad(&self, from_ns: u64, to_ns: u64) -> f64 {
+        let engaged_ns = self
+            .targets
+            .iter()
+            .find(|t| t.0 >= from_ns)
+            .map_or(u64::MAX, |t| t.0);
+        let to_ns = to_ns.min(engaged_ns);
         let w: Vec<&Cycle> = self
             .cycles
             .iter()
