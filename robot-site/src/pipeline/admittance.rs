@@ -350,6 +350,32 @@ impl Admittance {
     }
 }
 
+impl Admittance {
+    /// The safety layer or the edge guard sent less than was asked: `shortfall` = asked ⊖ sent
+    /// (base frame `[Δp; Δθ]`). The part of it along this cycle's change of the yield (from
+    /// `before`) was not realised, so the yield becomes what was sent: the next cycle asks for
+    /// the rest again. Without this the core's resync of the filter to "sent minus the yield"
+    /// took the unrealised yield into the filter, which then went on into the contact (a hit
+    /// with the joint acceleration caps acting never yielded at all). Translation and rotation
+    /// separately; a shortfall against the change (or across it) leaves the yield as it is.
+    pub fn keep_realised(&mut self, before: &Vector6<f64>, shortfall: &Vector6<f64>) {
+        let mut y = self.yield_;
+        for r in [0, 3] {
+            let dy = y.fixed_rows::<3>(r) - before.fixed_rows::<3>(r);
+            let n2 = dy.norm_squared();
+            if n2.is_nan() || n2 <= 0.0 {
+                continue;
+            }
+            let k = (shortfall.fixed_rows::<3>(r).dot(&dy) / n2).clamp(0.0, 1.0);
+            if k.is_finite() {
+                let kept = y.fixed_rows::<3>(r) - dy * k;
+                y.fixed_rows_mut::<3>(r).copy_from(&kept);
+            }
+        }
+        self.yield_ = y;
+    }
+}
+
 /// `x + step`, the step at most `max_step` long and the result at most `max_norm` long.
 fn limited(x: Vector3<f64>, step: Vector3<f64>, max_step: f64, max_norm: f64) -> Vector3<f64> {
     let s = step.norm();
@@ -392,6 +418,42 @@ mod tests {
     fn sensed(pose: &Isometry3<f64>, f_base: Vector3<f64>) -> [f64; 6] {
         let f = pose.rotation.inverse() * f_base;
         [f.x, f.y, f.z, 0.0, 0.0, 0.0]
+    }
+
+    #[test]
+    fn a_yield_the_caps_did_not_let_through_stays_in_the_stage() {
+        let mut a = Admittance::new(&cfg());
+        let x = down();
+        a.begin(&[0.0; 6]);
+        let w = sensed(&x, Vector3::new(0.0, 0.0, 21.0));
+        let before = *a.yield_twist();
+        let y = a.step(&w, &x, &x, DT);
+        assert!(y[2] > 1e-5, "{y}");
+        // Only a quarter of the change was sent (the rest is the shortfall along it): the
+        // yield is the quarter, and the next step goes on from there.
+        let mut short = Vector6::zeros();
+        short[2] = 0.75 * y[2];
+        a.keep_realised(&before, &short);
+        assert!(
+            (a.yield_twist()[2] - 0.25 * y[2]).abs() < 1e-15,
+            "{}",
+            a.yield_twist()
+        );
+        // A shortfall across or against the change keeps the yield; more than the change
+        // takes it all back, never past where it was.
+        let kept = *a.yield_twist();
+        let mut across = Vector6::zeros();
+        across[0] = 0.01;
+        across[2] = -0.01;
+        a.keep_realised(
+            &(kept - Vector6::new(0.0, 0.0, 1e-4, 0.0, 0.0, 0.0)),
+            &across,
+        );
+        assert_eq!(*a.yield_twist(), kept);
+        let mut all = Vector6::zeros();
+        all[2] = 1.0;
+        a.keep_realised(&before, &all);
+        assert_eq!(*a.yield_twist(), before);
     }
 
     #[test]

@@ -353,17 +353,32 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     };
     let n = |s: f64| (s * 1e9 / DT_NS as f64) as u64;
     let mut last = None;
+    // The largest joint step of the last 0.1 s pressed: the arm is never perfectly still on a
+    // contact (the yield follows the noisy force direction), so "no jump" means the e-stop's
+    // brake never steps further than the arm was already moving.
+    let mut step_pressed = 0.0f64;
     for k in 0..n(4.0) {
         let ts = k as f64 * DT_NS as f64 * 1e-9;
-        last = Some(cycle(
+        let q_before = *p.q_sent();
+        let out = cycle(
             &mut p,
             &mut sim,
             &mut t,
             Some((1, true, -0.030 * (ts / 3.0).min(1.0))),
             k,
-        ));
+        );
+        if k + n(0.1) >= n(4.0) {
+            step_pressed = (0..6)
+                .map(|i| (out.q_cmd[i] - q_before[i]).abs())
+                .fold(step_pressed, f64::max);
+        }
+        last = Some(out);
     }
     let pressed = last.unwrap();
+    assert!(
+        step_pressed < 3e-4,
+        "pressed, the arm is nearly still: {step_pressed} rad"
+    );
     assert_eq!(pressed.state, SiteState::Engaged);
     let yield_z = p.contact_yield()[2];
     assert!(yield_z > 0.015, "the stage is yielding: {yield_z}");
@@ -376,6 +391,12 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     assert!(p.estop(t).is_some());
     let q_at_estop = *p.q_sent();
     let mut q_prev = q_at_estop;
+    // The brake's deceleration ramps up from the acceleration it finds (jerk-limited), so its
+    // first steps may exceed the last by up to one cycle of the acceleration cap (the smallest).
+    let dt_s = DT_NS as f64 * 1e-9;
+    let acc_cap_rad = (0..6)
+        .map(|i| chain.limits().max_acc_rad_s2[i] * dt_s * dt_s)
+        .fold(f64::INFINITY, f64::min);
     let mut f_max = 0.0f64;
     for k in 0..n(1.0) {
         let out = cycle(&mut p, &mut sim, &mut t, Some((1, true, -0.030)), k);
@@ -383,7 +404,10 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
         let step = (0..6)
             .map(|i| (out.q_cmd[i] - q_prev[i]).abs())
             .fold(0.0, f64::max);
-        assert!(step < 1e-4, "no jump in the e-stop: {step} rad");
+        assert!(
+            step <= step_pressed + acc_cap_rad,
+            "no jump in the e-stop: {step} rad after {step_pressed} rad steps pressed"
+        );
         q_prev = out.q_cmd;
         f_max = f_max.max(norm3(&sim.wrench_tool()));
     }
@@ -424,4 +448,21 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     assert!(engaged, "the new epoch engaged");
     assert_eq!(p.state(), SiteState::Engaged);
     assert!(f_max < f_pressed + 3.0, "no push on resume: {f_max} N");
+}
+
+#[test]
+fn a_touch_at_2_cm_s_is_yielded_as_fast_as_the_joint_caps_allow() {
+    // The target goes the 30 mm down in 1.5 s: the table is met at ≈ 2 cm/s, the servo's lag
+    // carries the arm on into it and the safety layer's joint acceleration caps bound how fast
+    // the command can turn back. The stage's yield that the caps did not let through stays in
+    // the stage (asked again next cycle): 34–35 N, engaged. When the core's resync took it into
+    // the filter instead (the filter believed it had gone deeper), the command went on down for
+    // 50 ms after the touch: 48–52 N.
+    let r = press_in(ContactMode::Stiffness, 1.5);
+    eprintln!("2 cm/s touch: {r:?}");
+    assert_eq!(r.alarm, None, "{r:?}");
+    assert_eq!(r.force_holds, 0, "{r:?}");
+    assert_eq!(r.end, SiteState::Engaged, "{r:?}");
+    assert!(r.peak_n < 42.0, "{r:?}");
+    assert!((14.0..=26.0).contains(&r.settled_n), "{r:?}");
 }

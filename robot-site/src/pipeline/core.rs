@@ -747,6 +747,9 @@ impl Pipeline {
         let mut saturated = false;
         let mut limit = None;
         let mut guarded = false;
+        // The pose this cycle asked for, when it included a yield (checked against what the
+        // safety layer lets through: an unrealised yield stays in the stage, not the filter).
+        let mut asked: Option<Isometry3<f64>> = None;
         let q_raw = match self.state {
             SiteState::Engaged => {
                 // The filter continues from the command without its yield.
@@ -771,6 +774,7 @@ impl Pipeline {
                     let measured = self.chain.fk_tool(measured_q);
                     let y = self.admittance.step(wrench_tool, &x_des, &measured, dt);
                     x_des = apply_twist(&x_des, &y);
+                    asked = Some(x_des);
                 }
                 if self.cfg.safety.enabled
                     && let Some(b) = &self.cfg.safety.workspace
@@ -849,7 +853,9 @@ impl Pipeline {
                         None => false,
                     };
                 if yielding {
-                    self.yield_on(&q_brake, measured_q, wrench_tool, dt)
+                    let q = self.yield_on(&q_brake, measured_q, wrench_tool, dt);
+                    asked = Some(self.chain.fk_tool(&q));
+                    q
                 } else {
                     q_brake
                 }
@@ -872,6 +878,10 @@ impl Pipeline {
         };
         let commanded = self.chain.fk_tool(&q_cmd);
         let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
+        if let Some(a) = asked.filter(|_| q_cmd != q_raw || guarded || clamps.any()) {
+            self.admittance
+                .keep_realised(&yield_before, &twist_between(&a, &commanded));
+        }
         if self.state == SiteState::Engaged
             && (clamps.any() || q_cmd != q_raw || guarded || limit.is_some())
         {

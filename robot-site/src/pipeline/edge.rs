@@ -438,12 +438,34 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
             }
         }
         None if edge || scale < 1.0 || near_joint_limit(s) => stop(why),
-        None => EdgeVerdict {
-            q: std::array::from_fn(|i| s.q_sent[i] + d[i]),
-            scale: 1.0,
-            limit: None,
-        },
+        // No factor along `d` fits the caps: the step turns back against the joints' motion
+        // (the admittance yield reversing an approach at first contact, an operator reversing).
+        // Blend the increment from the last one toward `d`, every joint by the same fraction of
+        // its change, so the tool's velocity moves along the straight line from the old one to
+        // the new one. The safety layer's per-joint clamp instead reversed the joints with the
+        // most acceleration headroom first and swung the tool sideways (13 mm along x while a
+        // block-stacking contact yielded upward).
+        None => {
+            let lam = blend_factor(&d, s.d_prev, &a_cap);
+            EdgeVerdict {
+                q: std::array::from_fn(|i| s.q_sent[i] + s.d_prev[i] + lam * (d[i] - s.d_prev[i])),
+                scale: 1.0,
+                limit: None,
+            }
+        }
     }
+}
+
+/// The largest `λ ∈ [0, 1]` with `|λ·(dᵢ − d_prev,i)| ≤ A_i` on every joint.
+fn blend_factor(d: &Joints, d_prev: &Joints, a_cap: &Joints) -> f64 {
+    let mut lam: f64 = 1.0;
+    for ((&di, &pi), &ai) in d.iter().zip(d_prev).zip(a_cap) {
+        let change = (di - pi).abs();
+        if change > 1e-15 {
+            lam = lam.min(ai / change);
+        }
+    }
+    lam.max(0.0)
 }
 
 /// `q_sent + J⁺·(k · (FK(q_sent) ⊖ FK(q_sent − d_prev)))`: continue the last Cartesian step,
@@ -528,6 +550,47 @@ mod tests {
         });
         assert_eq!(v.limit, None);
         assert_eq!(v.q, q_raw);
+    }
+
+    #[test]
+    fn a_reversal_blends_the_velocity_within_the_caps_and_stays_on_its_line() {
+        // Moving down at 20 mm/s; the next step asks for 130 mm/s up (a yield at first
+        // contact). No factor along the asked step fits the acceleration caps; the guard
+        // blends every joint by the same fraction, so the tool stays on the vertical.
+        let c = Chain::rv5as().unwrap();
+        let cfg = SafetyConfig::default();
+        let q0: Joints = [0.3, 0.4, 1.2, 0.1, 1.3, -0.2];
+        let fk = c.fk_tool(&q0);
+        let dt = 0.0035;
+        let along_z = |v_m_s: f64| {
+            let mut x = fk;
+            x.translation.vector.z += v_m_s * dt;
+            c.dls_step(&q0, &twist_between(&x, &fk), 0.0)
+        };
+        let d_prev: Joints = along_z(-0.02);
+        let up = along_z(0.13);
+        let q_raw: Joints = std::array::from_fn(|i| q0[i] + up[i]);
+        let mut x_des = fk;
+        x_des.translation.vector.z += 0.13 * dt;
+        let v = guard(&EdgeStep {
+            d_prev: &d_prev,
+            ..step(&c, &cfg, &q0, &fk, &x_des, &q_raw)
+        });
+        let caps = acc_caps(&step(&c, &cfg, &q0, &fk, &x_des, &q_raw));
+        for i in 0..6 {
+            let change = v.q[i] - q0[i] - d_prev[i];
+            assert!(
+                change.abs() <= caps[i] * (1.0 + 1e-9),
+                "J{}: {change} > {}",
+                i + 1,
+                caps[i]
+            );
+        }
+        let moved = twist_between(&c.fk_tool(&v.q), &fk);
+        let sideways = (moved[0].powi(2) + moved[1].powi(2)).sqrt();
+        // The increment has turned toward the asked one, and no sideways swing.
+        assert!(moved[2] > -0.02 * dt, "{moved:?}");
+        assert!(sideways < 0.02 * moved[2].abs().max(1e-7), "{moved:?}");
     }
 
     #[test]
