@@ -324,6 +324,31 @@ pub fn present_fixtures(fixtures: &[Fixture], t_s: f64) -> u128 {
         .fold(0u128, |m, (i, _)| m | 1 << i)
 }
 
+/// `present` less the fixtures that would appear now (in `present`, not in `before`) around the
+/// tool point `tool_m`: an object does not materialise around the arm. The script's clock puts
+/// the column "built so far" in place at the next reach; when a force hold kept the arm at the
+/// previous release point, the block it never let go of is still in the gripper, so the column
+/// does not have it until the tool is clear (it used to appear around the stopped tool, and the
+/// simulator took the sudden penetration for a collision: block-stacking, 13 s after the hold).
+pub fn appearing_clear_of(
+    fixtures: &[Fixture],
+    present: u128,
+    before: u128,
+    tool_m: &[f64; 3],
+) -> u128 {
+    fixtures
+        .iter()
+        .take(128)
+        .enumerate()
+        .filter(|(i, f)| {
+            let bit = 1u128 << i;
+            present & bit != 0
+                && before & bit == 0
+                && (0..3).all(|k| tool_m[k] >= f.min_m[k] && tool_m[k] <= f.max_m[k])
+        })
+        .fold(present, |m, (i, _)| m & !(1u128 << i))
+}
+
 /// Faults after which a run is abandoned.
 pub const MAX_FAULTS: u64 = 50;
 
@@ -505,7 +530,10 @@ pub(crate) fn run_traced(
         let now = t0_mono + k * cycle_ns;
         let t_s = (now - t0_mono) as f64 * 1e-9;
         // The task's world as of now (a stack grows, a hole appears).
-        let p = present_fixtures(&fixtures, t_s);
+        let mut p = present_fixtures(&fixtures, t_s);
+        if let Some(tool) = series.measured.last() {
+            p = appearing_clear_of(&fixtures, p, present, &tool.p_m);
+        }
         if p != present {
             present = p;
             plant.set_world(task_world(&fixtures, present));
@@ -746,4 +774,32 @@ pub fn run_eval_contact(
         }
     }
     Ok(runs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fixture_appears_only_clear_of_the_tool() {
+        let column = |from_s| Fixture {
+            name: "column",
+            min_m: [0.45, -0.05, 0.0],
+            max_m: [0.55, 0.05, 0.06],
+            from_s,
+            until_s: 100.0,
+        };
+        let f = [column(0.0), column(10.0)];
+        let before = present_fixtures(&f, 5.0);
+        assert_eq!(before, 0b01);
+        let now = present_fixtures(&f, 12.0);
+        assert_eq!(now, 0b11);
+        // The tool inside the second column's box: it waits; the one already there stays.
+        let inside = [0.5, 0.0, 0.05];
+        assert_eq!(appearing_clear_of(&f, now, before, &inside), 0b01);
+        // Clear of it (above), it appears.
+        assert_eq!(appearing_clear_of(&f, now, before, &[0.5, 0.0, 0.07]), 0b11);
+        // Once present it stays, wherever the tool is.
+        assert_eq!(appearing_clear_of(&f, now, now, &inside), 0b11);
+    }
 }
