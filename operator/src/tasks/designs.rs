@@ -18,9 +18,9 @@
 //! touch nothing.
 //!
 //! Near contact the operator aligns the object above its support (the corrections stay clear of
-//! it), lowers it until it touches (a guarded move that ends at the touching point) and then
-//! presses ([`PRESS_M`], as slowly as it touched; a peg's insertion is slow enough as it is): the contact comes at the end of a move, not in the middle
-//! of one that drives through the touching point (docs/CONTACT.md "The synthetic operator").
+//! it), lowers it to [`GUARD_M`] above the touching point and then goes on down slowly (at most
+//! [`TOUCH_SPEED_M_S`]) through the touch and the press of [`PRESS_M`]; a peg's insertion is
+//! slow enough as it is (docs/CONTACT.md "The synthetic operator").
 
 use std::f64::consts::PI;
 
@@ -173,16 +173,20 @@ impl Script {
         }
     }
 
-    /// Lowers the held object onto what is under it and presses it there: a guarded move that
-    /// ends where the object touches ([`PRESS_M`] above `p`, at rest), then the press of
-    /// [`PRESS_M`] to `p`. A person sets a block down and then pushes on it; driving through the
-    /// touching point in the middle of one quick stroke would meet the support at the stroke's
-    /// full speed (docs/CONTACT.md "The synthetic operator").
-    /// The press takes as long as the touch (no draw of its own, so a seed's other draws stay
-    /// what they were).
+    /// Lowers the held object onto what is under it and presses it there: a move that ends
+    /// [`GUARD_M`] above where the object touches ([`PRESS_M`] above `p`), then one slow descent
+    /// through the touching point to `p`, never faster than [`TOUCH_SPEED_M_S`]. A person sets a
+    /// block down and then pushes on it; where exactly it touches they cannot see to the
+    /// millimetre (the hand's sway and tremor move it by up to ≈ 1.7 mm), so they go slowly over
+    /// the last millimetres instead of ending a quicker stroke at the touching point they think
+    /// it is (that met the support at 1–3 cm/s: session 8, docs/CONTACT.md "The synthetic
+    /// operator"). No draw of its own, so a seed's other draws stay what they were.
     fn touch_and_press(&mut self, p: Vector3<f64>, r: Vector3<f64>, touch_s: f64) {
-        self.nudge(p + Vector3::z() * PRESS_M, r, touch_s);
-        self.nudge(p, r, touch_s);
+        let d = PRESS_M + GUARD_M;
+        self.nudge(p + Vector3::z() * d, r, touch_s);
+        // A minimum-jerk move's peak speed is 1.875 × its mean.
+        let slow_s = touch_s.max(1.875 * d / TOUCH_SPEED_M_S);
+        self.nudge(p, r, slow_s);
     }
 
     fn begin(&mut self) {

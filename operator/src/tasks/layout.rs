@@ -73,6 +73,14 @@ pub const PEG_DEPTH_M: f64 = 0.04;
 /// (and seating) heights are this far below where the object touches, so a placement ends in
 /// contact, as a person presses a block onto a stack or a peg into the bottom of its hole.
 pub const PRESS_M: f64 = 0.004;
+
+/// How far above the touching point a placement's slow final descent starts, m: more than the
+/// hand's sway and tremor move it (≈ 1.7 mm at most), so the touch always falls within it.
+pub const GUARD_M: f64 = 0.0025;
+
+/// The slow final descent's peak speed, m/s (an assumption: the careful last millimetres of a
+/// teleoperated placement, not a measured human figure).
+pub const TOUCH_SPEED_M_S: f64 = 0.006;
 /// Half the opening of the hole and of the peg holder in their plates, m: the entry is chamfered
 /// to 8 mm either side of the axis (the peg itself is not modelled, only the tool point).
 pub const HOLE_OPENING_M: f64 = 0.008;

@@ -319,7 +319,12 @@ impl Default for SmoothConfig {
             extrapolate_max_s: 0.03,
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
-            glitch_jump_m: 0.03,
+            // 5 mm + 1 m/s·Tₑ = 16 mm between 90 Hz samples (a hand at 1.45 m/s, four times the
+            // arm's v_max): the tracker's 2–5 cm glitches are held back (reference/filtering.md
+            // stage 1: a 2 cm floor). At 30 mm (session 7) the gate let the 2–4 cm ones through;
+            // one at a placement's slow descent drove the command 3 mm below the target into
+            // the support (session 8, fixtures eval: 143 N).
+            glitch_jump_m: 0.005,
             glitch_jump_rad: 0.3,
             glitch_confirm_s: 0.15,
             deadband_on_m: 0.001,

@@ -55,7 +55,8 @@
 //!
 //! # Stages, per operator sample (rate f)
 //! 1. Glitch gate: a sample more than `glitch_jump_m + 1 m/s·Tₑ` (or `glitch_jump_rad + π rad/s·Tₑ`)
-//!    from the previous accepted sample is held back; if the new place persists for
+//!    from the previous accepted sample (`Tₑ` here: the spacing from the previous sample
+//!    received, held back or not) is held back; if the new place persists for
 //!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
 //!    a tracking glitch and never reaches the arm.
 //! 2. One Euro (Casiez 2012) on position (one cutoff from the speed norm) and on orientation in
@@ -306,6 +307,8 @@ pub struct SmoothFilter {
     raw_last: Option<Isometry3<f64>>,
     glitch_pose: Option<(Isometry3<f64>, u64)>,
     last_sample_t_ns: Option<u64>,
+    /// The stamp of the last sample received, gated or not (the gate's spacing).
+    gate_t_ns: Option<u64>,
     target: Option<Isometry3<f64>>,
     v_ff: Vector3<f64>,
     w_ff: Vector3<f64>,
@@ -334,6 +337,7 @@ impl SmoothFilter {
             raw_last: None,
             glitch_pose: None,
             last_sample_t_ns: None,
+            gate_t_ns: None,
             target: None,
             v_ff: Vector3::zeros(),
             w_ff: Vector3::zeros(),
@@ -418,7 +422,18 @@ impl MotionFilter for SmoothFilter {
             }
             _ => fallback_s,
         };
-        if !self.gate(target, te_s, now_ns) {
+        // The gate allows the hand's motion over one sample spacing, from the previous sample
+        // received: measured from the last *accepted* one, its allowance grew with every
+        // glitch sample it held back, so a glitch's second frame passed (a 25 mm, two-frame
+        // glitch reached the arm in the session-8 fixtures eval).
+        let gate_te_s = match self.gate_t_ns {
+            Some(prev) if sample_t_ns > prev => {
+                ((sample_t_ns - prev) as f64 * 1e-9).clamp(1e-3, 0.1)
+            }
+            _ => te_s,
+        };
+        self.gate_t_ns = Some(sample_t_ns);
+        if !self.gate(target, gate_te_s, now_ns) {
             return;
         }
         self.raw_last = Some(*target);

@@ -1097,6 +1097,30 @@ fn smooth_ignores_a_tracking_glitch() {
     assert!(dev < 1e-3, "glitch moved the arm by {dev} m");
 }
 
+#[test]
+fn smooth_ignores_the_eval_operators_glitches_of_two_and_three_frames() {
+    // The synthetic operator's glitches (tasks::human): 2–5 cm for 1–3 frames at 90 Hz. Each
+    // sample of one must be judged against the sample spacing, not the time since the last
+    // sample accepted (that allowance grew with each held-back frame and let the second pass).
+    let x0 = pos(&chain().fk_tool(&HOME));
+    for frames in [1.0, 2.0, 3.0] {
+        for jump_m in [0.021, 0.03, 0.05] {
+            let log = run_smooth(1.5, true, |t| {
+                if (0.5..0.5 + frames / 90.0).contains(&t) {
+                    [jump_m * 0.6, 0.0, jump_m * 0.8]
+                } else {
+                    [0.0; 3]
+                }
+            });
+            let dev = log.iter().map(|(_, p)| (p - x0).norm()).fold(0.0, f64::max);
+            assert!(
+                dev < 1e-3,
+                "a {jump_m} m, {frames}-frame glitch moved the arm by {dev} m"
+            );
+        }
+    }
+}
+
 // ---------------------------------------------------------------- closed loop with the simulator
 
 /// A synthetic operator: minimum-jerk moves between waypoints with 9 Hz tremor and 0.2 mm
