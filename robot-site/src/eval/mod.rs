@@ -324,29 +324,34 @@ pub fn present_fixtures(fixtures: &[Fixture], t_s: f64) -> u128 {
         .fold(0u128, |m, (i, _)| m | 1 << i)
 }
 
-/// `present` less the fixtures that would appear now (in `present`, not in `before`) around the
-/// tool point `tool_m`: an object does not materialise around the arm. The script's clock puts
-/// the column "built so far" in place at the next reach; when a force hold kept the arm at the
-/// previous release point, the block it never let go of is still in the gripper, so the column
-/// does not have it until the tool is clear (it used to appear around the stopped tool, and the
-/// simulator took the sudden penetration for a collision: block-stacking, 13 s after the hold).
+/// Which fixtures are in the world: `present` (the script's clock) less those that would appear
+/// around the tool point `tool_m` while the arm stands still. The script's clock puts the column
+/// "built so far" in place at the next reach; when a force hold kept the arm at the previous
+/// release point, the block it never let go of is still in the gripper, so the column does not
+/// have it until the tool is clear (it used to appear around the stopped tool, and the simulator
+/// took the sudden penetration for a collision: block-stacking, 13 s after the hold). Only a
+/// stopped arm defers a fixture (`arm_stopped`: holding or stopped when it is due); an arm that
+/// is moving where a fixture appears meets it. Returns `(in the world, deferred)`; a deferred
+/// fixture appears as soon as the tool is clear of it. Only the tool point is tested.
 pub fn appearing_clear_of(
     fixtures: &[Fixture],
     present: u128,
     before: u128,
+    deferred: u128,
     tool_m: &[f64; 3],
-) -> u128 {
-    fixtures
-        .iter()
-        .take(128)
-        .enumerate()
-        .filter(|(i, f)| {
-            let bit = 1u128 << i;
-            present & bit != 0
-                && before & bit == 0
-                && (0..3).all(|k| tool_m[k] >= f.min_m[k] && tool_m[k] <= f.max_m[k])
-        })
-        .fold(present, |m, (i, _)| m & !(1u128 << i))
+    arm_stopped: bool,
+) -> (u128, u128) {
+    let (mut world, mut held) = (present, 0u128);
+    for (i, f) in fixtures.iter().take(128).enumerate() {
+        let bit = 1u128 << i;
+        let due = present & bit != 0 && before & bit == 0;
+        let inside = (0..3).all(|k| tool_m[k] >= f.min_m[k] && tool_m[k] <= f.max_m[k]);
+        if due && inside && (arm_stopped || deferred & bit != 0) {
+            world &= !bit;
+            held |= bit;
+        }
+    }
+    (world, held)
 }
 
 /// Faults after which a run is abandoned.
@@ -509,6 +514,7 @@ pub(crate) fn run_traced(
         fixtures,
     } = Setup::new(spec, profile, base, dcfg)?;
     let mut present = present_fixtures(&fixtures, 0.0);
+    let (mut deferred, mut arm_stopped) = (0u128, false);
     let send_after_ns = send_after_wake_ns(cycle_ns);
     let mut series = Series {
         info: RunInfo {
@@ -532,7 +538,8 @@ pub(crate) fn run_traced(
         // The task's world as of now (a stack grows, a hole appears).
         let mut p = present_fixtures(&fixtures, t_s);
         if let Some(tool) = series.measured.last() {
-            p = appearing_clear_of(&fixtures, p, present, &tool.p_m);
+            (p, deferred) =
+                appearing_clear_of(&fixtures, p, present, deferred, &tool.p_m, arm_stopped);
         }
         if p != present {
             present = p;
@@ -581,6 +588,11 @@ pub(crate) fn run_traced(
             }
         }
         let s = &out.snapshot;
+        arm_stopped = matches!(
+            s.state,
+            teleop_protocol::messages::SiteState::Holding
+                | teleop_protocol::messages::SiteState::Stopped
+        );
         if let Some(p) = probe.as_deref_mut() {
             p.after_step(
                 &shared,
@@ -781,7 +793,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_fixture_appears_only_clear_of_the_tool() {
+    fn a_fixture_appears_only_clear_of_a_stopped_tool() {
         let column = |from_s| Fixture {
             name: "column",
             min_m: [0.45, -0.05, 0.0],
@@ -794,12 +806,29 @@ mod tests {
         assert_eq!(before, 0b01);
         let now = present_fixtures(&f, 12.0);
         assert_eq!(now, 0b11);
-        // The tool inside the second column's box: it waits; the one already there stays.
         let inside = [0.5, 0.0, 0.05];
-        assert_eq!(appearing_clear_of(&f, now, before, &inside), 0b01);
-        // Clear of it (above), it appears.
-        assert_eq!(appearing_clear_of(&f, now, before, &[0.5, 0.0, 0.07]), 0b11);
+        // A stopped tool inside the second column's box: it waits; the one already there stays.
+        let (world, held) = appearing_clear_of(&f, now, before, 0, &inside, true);
+        assert_eq!((world, held), (0b01, 0b10));
+        // Still inside, the arm moving again: it keeps waiting (it was deferred) …
+        assert_eq!(
+            appearing_clear_of(&f, now, world, held, &inside, false),
+            (0b01, 0b10)
+        );
+        // … until the tool is clear of it.
+        assert_eq!(
+            appearing_clear_of(&f, now, world, held, &[0.5, 0.0, 0.07], false),
+            (0b11, 0)
+        );
+        // A moving arm where a fixture becomes due meets it (the collision is counted).
+        assert_eq!(
+            appearing_clear_of(&f, now, before, 0, &inside, false),
+            (0b11, 0)
+        );
         // Once present it stays, wherever the tool is.
-        assert_eq!(appearing_clear_of(&f, now, now, &inside), 0b11);
+        assert_eq!(
+            appearing_clear_of(&f, now, now, 0, &inside, true),
+            (0b11, 0)
+        );
     }
 }

@@ -353,10 +353,11 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     };
     let n = |s: f64| (s * 1e9 / DT_NS as f64) as u64;
     let mut last = None;
-    // The largest joint step of the last 0.1 s pressed: the arm is never perfectly still on a
-    // contact (the yield follows the noisy force direction), so "no jump" means the e-stop's
-    // brake never steps further than the arm was already moving.
-    let mut step_pressed = 0.0f64;
+    // The arm is never perfectly still on a contact (the yield follows the noisy force
+    // direction: steps up to ≈ 1e-4 rad per cycle, as before session 8), so "no jump" is per
+    // joint: the e-stop's brake never steps further than that joint was moving when it came.
+    let mut steady = [0.0f64; 6];
+    let mut d_at_estop = [0.0f64; 6];
     for k in 0..n(4.0) {
         let ts = k as f64 * DT_NS as f64 * 1e-9;
         let q_before = *p.q_sent();
@@ -367,17 +368,18 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
             Some((1, true, -0.030 * (ts / 3.0).min(1.0))),
             k,
         );
-        if k + n(0.1) >= n(4.0) {
-            step_pressed = (0..6)
-                .map(|i| (out.q_cmd[i] - q_before[i]).abs())
-                .fold(step_pressed, f64::max);
+        d_at_estop = std::array::from_fn(|i| out.q_cmd[i] - q_before[i]);
+        if k + n(0.5) >= n(4.0) {
+            for (m, d) in steady.iter_mut().zip(&d_at_estop) {
+                *m = m.max(d.abs());
+            }
         }
         last = Some(out);
     }
     let pressed = last.unwrap();
     assert!(
-        step_pressed < 3e-4,
-        "pressed, the arm is nearly still: {step_pressed} rad"
+        steady.iter().all(|m| *m < 1.5e-4),
+        "pressed, the arm is nearly still: {steady:?} rad per cycle"
     );
     assert_eq!(pressed.state, SiteState::Engaged);
     let yield_z = p.contact_yield()[2];
@@ -391,23 +393,26 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     assert!(p.estop(t).is_some());
     let q_at_estop = *p.q_sent();
     let mut q_prev = q_at_estop;
-    // The brake's deceleration ramps up from the acceleration it finds (jerk-limited), so its
-    // first steps may exceed the last by up to one cycle of the acceleration cap (the smallest).
+    // The brake's deceleration ramps up from the acceleration it finds (jerk-limited), so a
+    // joint's step may exceed its last one by at most what the safety layer's acceleration cap
+    // allows in a cycle (`acc_frac` of its limit).
     let dt_s = DT_NS as f64 * 1e-9;
-    let acc_cap_rad = (0..6)
-        .map(|i| chain.limits().max_acc_rad_s2[i] * dt_s * dt_s)
-        .fold(f64::INFINITY, f64::min);
+    let acc_frac = PipelineConfig::default().safety.acc_frac;
+    let cap: [f64; 6] =
+        std::array::from_fn(|i| acc_frac * chain.limits().max_acc_rad_s2[i] * dt_s * dt_s);
     let mut f_max = 0.0f64;
     for k in 0..n(1.0) {
         let out = cycle(&mut p, &mut sim, &mut t, Some((1, true, -0.030)), k);
         assert_eq!(out.state, SiteState::Estop);
-        let step = (0..6)
-            .map(|i| (out.q_cmd[i] - q_prev[i]).abs())
-            .fold(0.0, f64::max);
-        assert!(
-            step <= step_pressed + acc_cap_rad,
-            "no jump in the e-stop: {step} rad after {step_pressed} rad steps pressed"
-        );
+        for i in 0..6 {
+            let step = (out.q_cmd[i] - q_prev[i]).abs();
+            assert!(
+                step <= d_at_estop[i].abs() + cap[i] + 1e-12,
+                "no jump in the e-stop: J{} {step} rad after {} rad at the e-stop",
+                i + 1,
+                d_at_estop[i].abs()
+            );
+        }
         q_prev = out.q_cmd;
         f_max = f_max.max(norm3(&sim.wrench_tool()));
     }

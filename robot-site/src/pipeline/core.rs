@@ -853,8 +853,8 @@ impl Pipeline {
                         None => false,
                     };
                 if yielding {
-                    let q = self.yield_on(&q_brake, measured_q, wrench_tool, dt);
-                    asked = Some(self.chain.fk_tool(&q));
+                    let (q, x_asked) = self.yield_on(&q_brake, measured_q, wrench_tool, dt);
+                    asked = Some(x_asked);
                     q
                 } else {
                     q_brake
@@ -878,7 +878,13 @@ impl Pipeline {
         };
         let commanded = self.chain.fk_tool(&q_cmd);
         let d: Joints = std::array::from_fn(|i| q_cmd[i] - self.q_sent[i]);
-        if let Some(a) = asked.filter(|_| q_cmd != q_raw || guarded || clamps.any()) {
+        // Whatever cut the step (the box, the edge guard, the caps), the part of the shortfall
+        // along this cycle's change of the yield stays unrealised in the stage. A release (the
+        // yield shrinking) that the caps slow is slowed the same way: the arm then stays off
+        // the surface a little longer, never closer.
+        // (On a holding arm the box inside `yield_on` may cut it with no clamp flagged: always.)
+        let cut = q_cmd != q_raw || guarded || clamps.any() || self.state != SiteState::Engaged;
+        if let Some(a) = asked.filter(|_| cut) {
             self.admittance
                 .keep_realised(&yield_before, &twist_between(&a, &commanded));
         }
@@ -930,19 +936,22 @@ impl Pipeline {
     }
 
     /// `q` moved by this cycle's change of the admittance yield: the yield is stepped with the
-    /// pose of `q` without the yield it already has as the desired pose (one DLS step).
+    /// pose of `q` without the yield it already has as the desired pose (one DLS step). Also
+    /// returns the pose asked for before the workspace box (as on the engaged path: what the
+    /// box or the caps cut of the yield stays unrealised in the stage).
     fn yield_on(
         &mut self,
         q: &Joints,
         measured_q: &Joints,
         wrench_tool: &[f64; 6],
         dt: f64,
-    ) -> Joints {
+    ) -> (Joints, Isometry3<f64>) {
         let (fk, jac) = self.chain.fk_and_jacobian(q);
         let base = apply_twist(&fk, &(-self.admittance.yield_twist()));
         let measured = self.chain.fk_tool(measured_q);
         let y = self.admittance.step(wrench_tool, &base, &measured, dt);
         let mut x_des = apply_twist(&base, &y);
+        let asked = x_des;
         // A push on a holding arm never carries it out of the workspace box either.
         if self.cfg.safety.enabled
             && let Some(b) = &self.cfg.safety.workspace
@@ -954,7 +963,8 @@ impl Pipeline {
         }
         let lambda = self.damping.lambda(manipulability(&jac));
         let dq = dls_solve(&jac, &twist_between(&x_des, &fk), lambda);
-        std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 })
+        let q_out = std::array::from_fn(|i| q[i] + if dq[i].is_finite() { dq[i] } else { 0.0 });
+        (q_out, asked)
     }
 
     /// Damped-least-squares IK from the last command toward `x_des`.

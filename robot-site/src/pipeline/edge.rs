@@ -445,24 +445,50 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         // the new one. The safety layer's per-joint clamp instead reversed the joints with the
         // most acceleration headroom first and swung the tool sideways (13 mm along x while a
         // block-stacking contact yielded upward).
+        // The blended step keeps part of the last one, which the checks above did not judge:
+        // it is sent only if it keeps the branch and stays clear of the singularity stop (the
+        // safety layer after it still enforces the joint margins); otherwise the stop.
         None => {
-            let lam = blend_factor(&d, s.d_prev, &a_cap);
-            EdgeVerdict {
-                q: std::array::from_fn(|i| s.q_sent[i] + s.d_prev[i] + lam * (d[i] - s.d_prev[i])),
-                scale: 1.0,
-                limit: None,
+            let lam = blend_factor(&d, s.d_prev, &a_cap, &vel_caps(s));
+            let q: Joints =
+                std::array::from_fn(|i| s.q_sent[i] + s.d_prev[i] + lam * (d[i] - s.d_prev[i]));
+            let keeps_branch = match (b0, s.chain.branch(&q)) {
+                (Some(b0), Some(b1)) => !b0.differs(&b1),
+                (None, _) => true,
+                (Some(_), None) => false,
+            };
+            let w = manipulability(&s.chain.jacobian(&q));
+            if keeps_branch && (w >= W_SLOW || w >= s.manipulability) {
+                EdgeVerdict {
+                    q,
+                    scale: 1.0,
+                    limit: None,
+                }
+            } else {
+                stop(why)
             }
         }
     }
 }
 
-/// The largest `λ ∈ [0, 1]` with `|λ·(dᵢ − d_prev,i)| ≤ A_i` on every joint.
-fn blend_factor(d: &Joints, d_prev: &Joints, a_cap: &Joints) -> f64 {
+/// Per-joint speed caps per cycle, `V_i = f_v·q̇_max,i·T` (the safety layer's).
+fn vel_caps(s: &EdgeStep<'_>) -> Joints {
+    let l = s.chain.limits();
+    std::array::from_fn(|i| s.cfg.vel_frac * l.max_vel_rad_s[i] * s.dt_s)
+}
+
+/// The largest `λ ∈ [0, 1]` with `|λ·(dᵢ − d_prev,i)| ≤ A_i` and `|d_prev,i + λ·(dᵢ − d_prev,i)|
+/// ≤ V_i` on every joint (the latter holds at `λ = 0` whenever the last step kept its caps), so
+/// the safety layer after it has nothing to clamp joint by joint.
+fn blend_factor(d: &Joints, d_prev: &Joints, a_cap: &Joints, v_cap: &Joints) -> f64 {
     let mut lam: f64 = 1.0;
-    for ((&di, &pi), &ai) in d.iter().zip(d_prev).zip(a_cap) {
-        let change = (di - pi).abs();
-        if change > 1e-15 {
-            lam = lam.min(ai / change);
+    for (((&di, &pi), &ai), &vi) in d.iter().zip(d_prev).zip(a_cap).zip(v_cap) {
+        let change = di - pi;
+        if change.abs() > 1e-15 {
+            lam = lam.min(ai / change.abs());
+            // The speed bound the blend may reach on this joint: |pi + λ·change| ≤ vi.
+            let room = if change > 0.0 { vi - pi } else { vi + pi };
+            lam = lam.min((room / change.abs()).max(0.0));
         }
     }
     lam.max(0.0)
@@ -577,6 +603,7 @@ mod tests {
             ..step(&c, &cfg, &q0, &fk, &x_des, &q_raw)
         });
         let caps = acc_caps(&step(&c, &cfg, &q0, &fk, &x_des, &q_raw));
+        let mut used = 0.0f64;
         for i in 0..6 {
             let change = v.q[i] - q0[i] - d_prev[i];
             assert!(
@@ -585,11 +612,15 @@ mod tests {
                 i + 1,
                 caps[i]
             );
+            used = used.max(change.abs() / caps[i]);
         }
+        // As fast as the caps allow: the binding joint uses all of its cap.
+        assert!(used > 1.0 - 1e-9, "{used}");
         let moved = twist_between(&c.fk_tool(&v.q), &fk);
         let sideways = (moved[0].powi(2) + moved[1].powi(2)).sqrt();
-        // The increment has turned toward the asked one, and no sideways swing.
-        assert!(moved[2] > -0.02 * dt, "{moved:?}");
+        // The tool's velocity turned measurably toward the asked one (from −20 mm/s; one cycle
+        // of the caps is a few mm/s here), along the vertical, with no sideways swing.
+        assert!(moved[2] / dt > -0.017, "{} m/s", moved[2] / dt);
         assert!(sideways < 0.02 * moved[2].abs().max(1e-7), "{moved:?}");
     }
 

@@ -56,7 +56,8 @@
 //! # Stages, per operator sample (rate f)
 //! 1. Glitch gate: a sample more than `glitch_jump_m + 1 m/s·Tₑ` (or `glitch_jump_rad + π rad/s·Tₑ`)
 //!    from the previous accepted sample (`Tₑ` here: the spacing from the previous sample
-//!    received, held back or not) is held back; if the new place persists for
+//!    received, held back or not; so after a lost frame the allowance doubles, and a glitch
+//!    right after a gap can still pass) is held back; if the new place persists for
 //!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
 //!    a tracking glitch and never reaches the arm.
 //! 2. One Euro (Casiez 2012) on position (one cutoff from the speed norm) and on orientation in

@@ -1001,6 +1001,18 @@ fn run_smooth(
     lead: bool,
     target: impl Fn(f64) -> [f64; 3],
 ) -> Vec<(f64, Vector3<f64>)> {
+    run_smooth_at(seconds, lead, 90.0, target).0
+}
+
+/// [`run_smooth`] with the operator sampling at `rate_hz`; also the samples the glitch gate
+/// held back.
+fn run_smooth_at(
+    seconds: f64,
+    lead: bool,
+    rate_hz: f64,
+    target: impl Fn(f64) -> [f64; 3],
+) -> (Vec<(f64, Vector3<f64>)>, u64) {
+    let period_ns = (1e9 / rate_hz) as u64;
     let mut cfg = PipelineConfig::default();
     if !lead {
         cfg.smooth.servo_lag_pos_s = 0.0;
@@ -1015,8 +1027,8 @@ fn run_smooth(
     for k in 0..steps {
         let t_ns = k * DT_NS;
         let t_s = k as f64 * DT;
-        // Operator samples at 90 Hz (every 11.1 ms).
-        if k == 0 || (t_ns / 11_111_111) != ((t_ns - DT_NS) / 11_111_111) {
+        // Operator samples at `rate_hz` (90 Hz: every 11.1 ms).
+        if k == 0 || (t_ns / period_ns) != ((t_ns - DT_NS) / period_ns) {
             seq += 1;
             let c = DeltaCommand {
                 op: "alice".into(),
@@ -1040,7 +1052,7 @@ fn run_smooth(
         lag(&mut meas, &out.q_cmd);
         out_log.push((t_s, pos(&out.commanded)));
     }
-    out_log
+    (out_log, p.glitches())
 }
 
 #[test]
@@ -1118,6 +1130,21 @@ fn smooth_ignores_the_eval_operators_glitches_of_two_and_three_frames() {
                 "a {jump_m} m, {frames}-frame glitch moved the arm by {dev} m"
             );
         }
+    }
+}
+
+#[test]
+fn smooth_never_holds_back_a_real_hand_motion_of_up_to_1_m_s() {
+    // The gate's allowance is 5 mm + 1 m/s × the sample spacing: a hand at 1 m/s (three times
+    // the arm's v_max) passes at 90 Hz and at 30 Hz, and the target is followed.
+    for rate_hz in [90.0, 30.0] {
+        let (log, held) = run_smooth_at(1.0, true, rate_hz, |t| {
+            [(t - 0.2).clamp(0.0, 0.3), 0.0, 0.0]
+        });
+        assert_eq!(held, 0, "{rate_hz} Hz: {held} samples held back");
+        let x0 = log[0].1.x;
+        let end = log.last().map_or(0.0, |(_, p)| p.x - x0);
+        assert!(end > 0.2, "{rate_hz} Hz: followed only {end} m of 0.3");
     }
 }
 

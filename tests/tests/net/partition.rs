@@ -377,6 +377,10 @@ struct Cycle {
     p_cmd: [f64; 3],
 }
 
+/// How long before a command's receipt stamp a cycle may begin and still engage on it: the
+/// cycle's own step (stamped at its start) plus scheduling delay on a loaded machine.
+const ENGAGE_RACE_NS: u64 = 50_000_000;
+
 #[derive(Debug, Default)]
 struct Recording {
     cycles: Vec<Cycle>,
@@ -492,6 +496,12 @@ impl Recording {
             .iter()
             .find(|t| t.0 >= from_ns)
             .map_or(u64::MAX, |t| t.0);
+        // Only that race: engaging well before the command that allows it is a failure.
+        assert!(
+            engaged_ns.saturating_add(ENGAGE_RACE_NS) >= to_ns,
+            "engaged at {engaged_ns}, {} ms before the command at {to_ns} that allows it",
+            (to_ns - engaged_ns) / 1_000_000
+        );
         let to_ns = to_ns.min(engaged_ns);
         let w: Vec<&Cycle> = self
             .cycles
