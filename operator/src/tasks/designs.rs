@@ -186,7 +186,7 @@ impl Script {
         self.nudge(p + Vector3::z() * d, r, touch_s);
         // A minimum-jerk move's peak speed is 1.875 × its mean.
         let slow_s = touch_s.max(1.875 * d / TOUCH_SPEED_M_S);
-        self.nudge(p, r, slow_s);
+        self.descend(p, r, slow_s);
     }
 
     fn begin(&mut self) {

@@ -279,6 +279,12 @@ impl Script {
         self.push(SegmentKind::Approach, dur, p, r);
     }
 
+    /// A slow guarded descent of the given duration (an approach: the last millimetres onto a
+    /// support, through the touch and the press).
+    pub fn descend(&mut self, p: Vector3<f64>, r: Vector3<f64>, dur_s: f64) {
+        self.push(SegmentKind::Approach, dur_s, p, r);
+    }
+
     /// A single small move (fine adjustment step) of the given duration.
     pub fn nudge(&mut self, p: Vector3<f64>, r: Vector3<f64>, dur_s: f64) {
         self.push(SegmentKind::Fine, dur_s, p, r);

@@ -329,9 +329,9 @@ pub fn present_fixtures(fixtures: &[Fixture], t_s: f64) -> u128 {
 /// "built so far" in place at the next reach; when a force hold kept the arm at the previous
 /// release point, the block it never let go of is still in the gripper, so the column does not
 /// have it until the tool is clear (it used to appear around the stopped tool, and the simulator
-/// took the sudden penetration for a collision: block-stacking, 13 s after the hold). Only a
-/// stopped arm defers a fixture (`arm_stopped`: holding or stopped when it is due); an arm that
-/// is moving where a fixture appears meets it. Returns `(in the world, deferred)`; a deferred
+/// took the sudden penetration for a collision: block-stacking, 13 s after the hold). Only an
+/// arm standing still defers a fixture (`arm_stopped`: its measured tool speed below 1 mm/s
+/// when the fixture is due, in any site state); an arm moving where a fixture appears meets it. Returns `(in the world, deferred)`; a deferred
 /// fixture appears as soon as the tool is clear of it. Only the tool point is tested.
 pub fn appearing_clear_of(
     fixtures: &[Fixture],
@@ -353,6 +353,9 @@ pub fn appearing_clear_of(
     }
     (world, held)
 }
+
+/// Below this measured tool speed the arm stands still for [`appearing_clear_of`], m/s.
+const STILL_M_S: f64 = 0.001;
 
 /// Faults after which a run is abandoned.
 pub const MAX_FAULTS: u64 = 50;
@@ -588,11 +591,14 @@ pub(crate) fn run_traced(
             }
         }
         let s = &out.snapshot;
-        arm_stopped = matches!(
-            s.state,
-            teleop_protocol::messages::SiteState::Holding
-                | teleop_protocol::messages::SiteState::Stopped
-        );
+        // Still, whatever the state (an arm re-engaged where the hold left it is still too).
+        arm_stopped = series.measured.last().is_some_and(|m| {
+            let p = s.measured.translation.vector;
+            let d =
+                ((p.x - m.p_m[0]).powi(2) + (p.y - m.p_m[1]).powi(2) + (p.z - m.p_m[2]).powi(2))
+                    .sqrt();
+            d < STILL_M_S * dt_s
+        });
         if let Some(p) = probe.as_deref_mut() {
             p.after_step(
                 &shared,

@@ -393,25 +393,28 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     assert!(p.estop(t).is_some());
     let q_at_estop = *p.q_sent();
     let mut q_prev = q_at_estop;
-    // The brake's deceleration ramps up from the acceleration it finds (jerk-limited), so a
-    // joint's step may exceed its last one by at most what the safety layer's acceleration cap
-    // allows in a cycle (`acc_frac` of its limit).
+    // No jump: every joint's step changes by at most what the safety layer's acceleration cap
+    // allows in a cycle (`acc_frac` of its limit), from the step it had when the e-stop came;
+    // and the brake comes to rest. (The jerk-limited brake ramps its deceleration up from the
+    // acceleration it finds, so its first steps may be a little larger than the last one.)
     let dt_s = DT_NS as f64 * 1e-9;
     let acc_frac = PipelineConfig::default().safety.acc_frac;
     let cap: [f64; 6] =
         std::array::from_fn(|i| acc_frac * chain.limits().max_acc_rad_s2[i] * dt_s * dt_s);
+    let mut d_prev = d_at_estop;
     let mut f_max = 0.0f64;
     for k in 0..n(1.0) {
         let out = cycle(&mut p, &mut sim, &mut t, Some((1, true, -0.030)), k);
         assert_eq!(out.state, SiteState::Estop);
         for i in 0..6 {
-            let step = (out.q_cmd[i] - q_prev[i]).abs();
+            let step = out.q_cmd[i] - q_prev[i];
             assert!(
-                step <= d_at_estop[i].abs() + cap[i] + 1e-12,
-                "no jump in the e-stop: J{} {step} rad after {} rad at the e-stop",
+                (step - d_prev[i]).abs() <= cap[i] + 1e-12,
+                "no jump in the e-stop: J{} step {step} rad after {} rad",
                 i + 1,
-                d_at_estop[i].abs()
+                d_prev[i]
             );
+            d_prev[i] = step;
         }
         q_prev = out.q_cmd;
         f_max = f_max.max(norm3(&sim.wrench_tool()));

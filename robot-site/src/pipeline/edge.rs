@@ -446,26 +446,31 @@ pub fn guard(s: &EdgeStep<'_>) -> EdgeVerdict {
         // most acceleration headroom first and swung the tool sideways (13 mm along x while a
         // block-stacking contact yielded upward).
         // The blended step keeps part of the last one, which the checks above did not judge:
-        // it is sent only if it keeps the branch and stays clear of the singularity stop (the
-        // safety layer after it still enforces the joint margins); otherwise the stop.
+        // it is sent only if it keeps the branch and stays out of the singularity slow band
+        // (the safety layer after it still enforces the joint margins); otherwise the stop.
         None => {
-            let lam = blend_factor(&d, s.d_prev, &a_cap, &vel_caps(s));
+            // Toward the step as the safety layer's speed scaling would leave it (uniform, so
+            // the direction is kept): the blend of two steps within the speed caps stays within
+            // them, and the per-joint clamps after it have nothing to do.
+            let v_cap = vel_caps(s);
+            let k_v = (0..6)
+                .filter(|&i| d[i].abs() > v_cap[i])
+                .map(|i| v_cap[i] / d[i].abs())
+                .fold(1.0f64, f64::min);
+            let d_v: Joints = std::array::from_fn(|i| d[i] * k_v);
+            let lam = blend_factor(&d_v, s.d_prev, &a_cap);
             let q: Joints =
-                std::array::from_fn(|i| s.q_sent[i] + s.d_prev[i] + lam * (d[i] - s.d_prev[i]));
-            let keeps_branch = match (b0, s.chain.branch(&q)) {
-                (Some(b0), Some(b1)) => !b0.differs(&b1),
-                (None, _) => true,
-                (Some(_), None) => false,
-            };
+                std::array::from_fn(|i| s.q_sent[i] + s.d_prev[i] + lam * (d_v[i] - s.d_prev[i]));
+            // (Here `w(q_sent) ≥ W_SLOW`: a step that starts in the slow band is at the edge.)
             let w = manipulability(&s.chain.jacobian(&q));
-            if keeps_branch && (w >= W_SLOW || w >= s.manipulability) {
-                EdgeVerdict {
+            match (b0, s.chain.branch(&q)) {
+                (Some(b0), Some(b1)) if b0.differs(&b1) => stop(EdgeLimit::Branch),
+                _ if w < W_SLOW => stop(singular_reason(s.chain, s.q_sent)),
+                _ => EdgeVerdict {
                     q,
                     scale: 1.0,
                     limit: None,
-                }
-            } else {
-                stop(why)
+                },
             }
         }
     }
@@ -477,18 +482,13 @@ fn vel_caps(s: &EdgeStep<'_>) -> Joints {
     std::array::from_fn(|i| s.cfg.vel_frac * l.max_vel_rad_s[i] * s.dt_s)
 }
 
-/// The largest `λ ∈ [0, 1]` with `|λ·(dᵢ − d_prev,i)| ≤ A_i` and `|d_prev,i + λ·(dᵢ − d_prev,i)|
-/// ≤ V_i` on every joint (the latter holds at `λ = 0` whenever the last step kept its caps), so
-/// the safety layer after it has nothing to clamp joint by joint.
-fn blend_factor(d: &Joints, d_prev: &Joints, a_cap: &Joints, v_cap: &Joints) -> f64 {
+/// The largest `λ ∈ [0, 1]` with `|λ·(dᵢ − d_prev,i)| ≤ A_i` on every joint.
+fn blend_factor(d: &Joints, d_prev: &Joints, a_cap: &Joints) -> f64 {
     let mut lam: f64 = 1.0;
-    for (((&di, &pi), &ai), &vi) in d.iter().zip(d_prev).zip(a_cap).zip(v_cap) {
-        let change = di - pi;
-        if change.abs() > 1e-15 {
-            lam = lam.min(ai / change.abs());
-            // The speed bound the blend may reach on this joint: |pi + λ·change| ≤ vi.
-            let room = if change > 0.0 { vi - pi } else { vi + pi };
-            lam = lam.min((room / change.abs()).max(0.0));
+    for ((&di, &pi), &ai) in d.iter().zip(d_prev).zip(a_cap) {
+        let change = (di - pi).abs();
+        if change > 1e-15 {
+            lam = lam.min(ai / change);
         }
     }
     lam.max(0.0)
@@ -622,6 +622,49 @@ mod tests {
         // of the caps is a few mm/s here), along the vertical, with no sideways swing.
         assert!(moved[2] / dt > -0.017, "{} m/s", moved[2] / dt);
         assert!(sideways < 0.02 * moved[2].abs().max(1e-7), "{moved:?}");
+    }
+
+    #[test]
+    fn a_blend_at_a_joints_speed_cap_still_turns() {
+        // J1 at its speed cap wants more while the others reverse: the blend goes toward the
+        // speed-scaled step (as the safety layer would scale it), so it turns instead of
+        // repeating the last step forever, and stays within every cap.
+        let c = Chain::rv5as().unwrap();
+        let cfg = SafetyConfig::default();
+        let q0: Joints = [0.0, 0.4, 1.2, 0.1, 1.3, -0.2];
+        let fk = c.fk_tool(&q0);
+        let dt = 0.0035;
+        let l = c.limits();
+        let v_cap: Joints = std::array::from_fn(|i| cfg.vel_frac * l.max_vel_rad_s[i] * dt);
+        let a_cap: Joints = std::array::from_fn(|i| cfg.acc_frac * l.max_acc_rad_s2[i] * dt * dt);
+        let mut d_prev: Joints = std::array::from_fn(|i| 0.2 * v_cap[i]);
+        d_prev[0] = v_cap[0];
+        let d: Joints = std::array::from_fn(|i| if i == 0 { 2.0 * v_cap[0] } else { -d_prev[i] });
+        let q_raw: Joints = std::array::from_fn(|i| q0[i] + d[i]);
+        let x_des = c.fk_tool(&q_raw);
+        let v = guard(&EdgeStep {
+            d_prev: &d_prev,
+            ..step(&c, &cfg, &q0, &fk, &x_des, &q_raw)
+        });
+        let sent: Joints = std::array::from_fn(|i| v.q[i] - q0[i]);
+        assert_eq!((v.scale, v.limit), (1.0, None), "not the blend: {v:?}");
+        for i in 0..6 {
+            assert!(
+                sent[i].abs() <= v_cap[i] * (1.0 + 1e-9),
+                "J{} speed {}",
+                i + 1,
+                sent[i]
+            );
+            assert!(
+                (sent[i] - d_prev[i]).abs() <= a_cap[i] * (1.0 + 1e-9),
+                "J{} acceleration",
+                i + 1
+            );
+        }
+        let turned = (0..6)
+            .map(|i| (sent[i] - d_prev[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(turned > 0.5 * a_cap[0], "frozen at the last step: {sent:?}");
     }
 
     #[test]

@@ -377,10 +377,6 @@ struct Cycle {
     p_cmd: [f64; 3],
 }
 
-/// How long before a command's receipt stamp a cycle may begin and still engage on it: the
-/// cycle's own step (stamped at its start) plus scheduling delay on a loaded machine.
-const ENGAGE_RACE_NS: u64 = 50_000_000;
-
 #[derive(Debug, Default)]
 struct Recording {
     cycles: Vec<Cycle>,
@@ -496,12 +492,19 @@ impl Recording {
             .iter()
             .find(|t| t.0 >= from_ns)
             .map_or(u64::MAX, |t| t.0);
-        // Only that race: engaging well before the command that allows it is a failure.
-        assert!(
-            engaged_ns.saturating_add(ENGAGE_RACE_NS) >= to_ns,
-            "engaged at {engaged_ns}, {} ms before the command at {to_ns} that allows it",
-            (to_ns - engaged_ns) / 1_000_000
-        );
+        // Only that race: the engaging cycle took the command from the inbox after its receipt,
+        // so the cycle after it began after the receipt. An arm that engaged earlier (a cycle
+        // after the engaging one still stamped before the command arrived) fails.
+        if let Some(next) = self.cycles.iter().find(|c| c.t_ns > engaged_ns)
+            && engaged_ns < to_ns
+        {
+            assert!(
+                next.t_ns > to_ns,
+                "engaged at {engaged_ns}, before the command at {to_ns} that allows it \
+                 (the next cycle began at {})",
+                next.t_ns
+            );
+        }
         let to_ns = to_ns.min(engaged_ns);
         let w: Vec<&Cycle> = self
             .cycles
