@@ -331,8 +331,9 @@ pub fn present_fixtures(fixtures: &[Fixture], t_s: f64) -> u128 {
 /// have it until the tool is clear (it used to appear around the stopped tool, and the simulator
 /// took the sudden penetration for a collision: block-stacking, 13 s after the hold). Only an
 /// arm standing still defers a fixture (`arm_stopped`: its measured tool speed below 1 mm/s
-/// when the fixture is due, in any site state); an arm moving where a fixture appears meets it. Returns `(in the world, deferred)`; a deferred
-/// fixture appears as soon as the tool is clear of it. Only the tool point is tested.
+/// when the fixture is due, in any site state); an arm moving where a fixture appears meets
+/// it. Returns `(in the world, deferred)`; a deferred fixture appears as soon as the tool is
+/// clear of it. Only the tool point is tested.
 pub fn appearing_clear_of(
     fixtures: &[Fixture],
     present: u128,
