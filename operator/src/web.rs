@@ -417,6 +417,11 @@ pub fn content_type(path: &Path) -> &'static str {
     }
 }
 
+/// A plain-text refusal that closes the connection (the peer gets no second chance on it).
+async fn refuse<S: AsyncWrite + Unpin>(s: &mut S, status: &str, body: &[u8]) {
+    let _ = respond(s, status, "text/plain", body, false, true).await;
+}
+
 async fn respond<S: AsyncWrite + Unpin>(
     s: &mut S,
     status: &str,
@@ -477,15 +482,7 @@ where
                 Ok(None) => {}
                 Err(e) => {
                     tracing::debug!(%peer, error = %e, "web request refused");
-                    let _ = respond(
-                        &mut s,
-                        "400 Bad Request",
-                        "text/plain",
-                        b"bad request\n",
-                        false,
-                        true,
-                    )
-                    .await;
+                    refuse(&mut s, "400 Bad Request", b"bad request\n").await;
                     return None;
                 }
             }
@@ -503,40 +500,26 @@ where
         if head.path == ROSBRIDGE_PATH {
             if head.cross_origin {
                 tracing::warn!(%peer, "rosbridge upgrade from another origin refused");
-                let _ = respond(
+                refuse(
                     &mut s,
                     "403 Forbidden",
-                    "text/plain",
                     b"rosbridge only for this origin's page\n",
-                    false,
-                    true,
                 )
                 .await;
                 return None;
             }
             let Some(key) = head.ws_key.filter(|_| head.method == "GET") else {
-                let _ = respond(
+                refuse(
                     &mut s,
                     "426 Upgrade Required",
-                    "text/plain",
                     b"rosbridge is a WebSocket\n",
-                    false,
-                    true,
                 )
                 .await;
                 return None;
             };
             if !buf.is_empty() {
                 // A client sends frames only after the 101; bytes now are not a WebSocket.
-                let _ = respond(
-                    &mut s,
-                    "400 Bad Request",
-                    "text/plain",
-                    b"bad request\n",
-                    false,
-                    true,
-                )
-                .await;
+                refuse(&mut s, "400 Bad Request", b"bad request\n").await;
                 return None;
             }
             return Some(key);
@@ -544,15 +527,7 @@ where
         let head_only = head.method == "HEAD";
         let close = head.close || head.has_body;
         if head.has_body || !(head_only || head.method == "GET") {
-            let _ = respond(
-                &mut s,
-                "405 Method Not Allowed",
-                "text/plain",
-                b"GET only\n",
-                false,
-                true,
-            )
-            .await;
+            refuse(&mut s, "405 Method Not Allowed", b"GET only\n").await;
             return None;
         }
         let file = asset_path(assets, &head.path);

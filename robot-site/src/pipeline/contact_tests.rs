@@ -58,18 +58,13 @@ fn press(mode: ContactMode) -> Press {
     press_in(mode, 3.0)
 }
 
-/// [`press`] with the 30 mm ramp taking `ramp_s`.
-fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
-    press_with(mode, ramp_s, None, f64::INFINITY)
-}
-
-/// [`press_in`], with a hold requested every cycle from `hold_at_s` on (as the control cycle
-/// does while a shutdown, a stale wrench or a lost lease lasts), and the commands' motion
-/// watched from `watch_from_s` on.
-fn press_with(mode: ContactMode, ramp_s: f64, hold_at_s: Option<f64>, watch_from_s: f64) -> Press {
+/// The rig of these tests: the simulator with a table 10 mm below the tool, and a seeded
+/// `smooth` pipeline in `mode` with 1000 N/m; returns the chain, the simulator, the time (ns),
+/// the table height (m) and the pipeline.
+fn table_rig(mode: ContactMode) -> (Chain, SimCore, u64, f64, Pipeline) {
     let chain = Chain::rv5as().unwrap();
     let mut sim = SimCore::new(SimConfig::default()).unwrap();
-    let mut t = 1_000_000_000u64;
+    let t = 1_000_000_000u64;
     sim.tick(t);
     let table = chain.fk_tool(&sim.joints()).translation.vector.z - 0.010;
     sim.set_world(World {
@@ -91,6 +86,19 @@ fn press_with(mode: ContactMode, ramp_s: f64, hold_at_s: Option<f64>, watch_from
     })
     .unwrap();
     p.seed(&sim.joints());
+    (chain, sim, t, table, p)
+}
+
+/// [`press`] with the 30 mm ramp taking `ramp_s`.
+fn press_in(mode: ContactMode, ramp_s: f64) -> Press {
+    press_with(mode, ramp_s, None, f64::INFINITY)
+}
+
+/// [`press_in`], with a hold requested every cycle from `hold_at_s` on (as the control cycle
+/// does while a shutdown, a stale wrench or a lost lease lasts), and the commands' motion
+/// watched from `watch_from_s` on.
+fn press_with(mode: ContactMode, ramp_s: f64, hold_at_s: Option<f64>, watch_from_s: f64) -> Press {
+    let (chain, mut sim, mut t, table, mut p) = table_rig(mode);
     let mut r = Press {
         settled_n: 0.0,
         peak_n: 0.0,
@@ -304,29 +312,7 @@ fn norm3(w: &[f64; 6]) -> f64 {
 fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_resume() {
     // Pressed onto a table 10 mm below the tool, the target 30 mm down: the stage yields
     // ≈ 20 mm (the command rests on the table). Then the e-stop, a reset and a new epoch.
-    let chain = Chain::rv5as().unwrap();
-    let mut sim = SimCore::new(SimConfig::default()).unwrap();
-    let mut t = 1_000_000_000u64;
-    sim.tick(t);
-    let table = chain.fk_tool(&sim.joints()).translation.vector.z - 0.010;
-    sim.set_world(World {
-        table_z_m: Some(table),
-        boxes: vec![],
-    });
-    let mut p = Pipeline::new(
-        PipelineConfig {
-            filter: FilterKind::Smooth,
-            ..PipelineConfig::default()
-        },
-        chain.clone(),
-    )
-    .unwrap();
-    p.set_contact(&ContactConfig {
-        stiffness_n_m: [1000.0; 3],
-        ..ContactConfig::default()
-    })
-    .unwrap();
-    p.seed(&sim.joints());
+    let (chain, mut sim, mut t, table, mut p) = table_rig(ContactMode::Stiffness);
     let mut seq = 0;
     // One cycle: the operator's command every third cycle (if any), the step, the simulator.
     let mut cycle = |p: &mut Pipeline,
