@@ -25,8 +25,15 @@ use teleop_robot_site::melfa::sim::server::SIM_CYCLE_PRIORITY;
 use teleop_robot_site::melfa::sim::{SimConfig, SimCore};
 use teleop_tests::{ChildGuard, ScriptedOperator, free_port, session_to, workspace_binary};
 
+/// One test at a time: each runs a site, a controller and an operator in real time, and the
+/// stop-at-speed tests judge the MOVEs' timing-free shape, which a starved (non-real-time)
+/// control thread bends when four of them share two cores (seen in full runs: a step 1.5× the
+/// step at speed right after the stop request).
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn alarm_faults_the_site_and_reset_resumes_without_a_jump() {
+    let _serial = SERIAL.lock().await;
     let (site, ep) = teleop_tests::start_site().await.unwrap();
     let obs = session_to(&ep).await.unwrap();
     teleop_tests::wait_state(&obs, "cell1", SiteState::Idle)
@@ -412,6 +419,7 @@ where
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sigterm_at_speed_brakes_to_rest_before_end_against_the_simulator() {
+    let _serial = SERIAL.lock().await;
     let bin = workspace_binary("teleop-robot-site").unwrap();
     let ctl = FakeController::start(Answer::Sim(Box::new(
         SimCore::new(SimConfig::default()).unwrap(),
@@ -451,6 +459,7 @@ async fn sigterm_at_speed_brakes_to_rest_before_end_against_the_simulator() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn shutdown_at_speed_brakes_to_rest_before_end_against_a_recording_controller() {
+    let _serial = SERIAL.lock().await;
     // The start pose of the simulator (home), reported by a controller that only records.
     let home = SimCore::new(SimConfig::default()).unwrap().joints();
     let ctl = FakeController::start(Answer::Echo(home));
@@ -524,6 +533,7 @@ impl Drop for FtMonitor {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_stale_wrench_while_engaged_holds_with_wrench_stale() {
+    let _serial = SERIAL.lock().await;
     let home = SimCore::new(SimConfig::default()).unwrap().joints();
     let ctl = FakeController::start(Answer::Echo(home));
     let ft = FtMonitor::start();
