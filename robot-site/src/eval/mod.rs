@@ -799,6 +799,36 @@ pub fn run_eval_contact(
 mod tests {
     use super::*;
 
+    /// bandu seed 3 with its fixtures: at the last regrasp the arm stood 4.6 mm below where the
+    /// script's hand put it; with the old 5 mm re-aim threshold the hand went on with that
+    /// offset, the next approach ran onto the support at 86 mm/s and the run ended in the
+    /// collision alarm (world.rs, `REAIM_MIN_M`).
+    #[test]
+    fn an_offset_the_operator_sees_at_a_clutch_in_is_aimed_out_before_the_next_placement() {
+        let spec = RunSpec {
+            task: TaskName::Bandu,
+            seed: 3,
+            variant: Variant::new(FilterKind::Smooth, true),
+            max_s: None,
+            latency_ns: 0,
+            contact: Default::default(),
+            fixtures: true,
+        };
+        let (m, _) =
+            run_one_profile(&spec, Profile::Lan, &PipelineConfig::default()).expect("the run");
+        assert!(
+            m.peak_force_n.is_some_and(|f| f > 5.0),
+            "it touched: {:?}",
+            m.peak_force_n
+        );
+        assert_eq!(
+            (m.collision_alarms, m.faults),
+            (0, 0),
+            "peak {:?}",
+            m.peak_force_n
+        );
+    }
+
     #[test]
     fn a_fixture_appears_only_clear_of_a_stopped_tool() {
         let column = |from_s| Fixture {
