@@ -182,6 +182,22 @@ impl Reaim {
             None => self.done_m,
         }
     }
+
+    /// A clutch-in after a hold at task time `t_s`, the arm `o_m` from where the hand (with the
+    /// offset so far) puts it; `reach`: the next free-space reach `(t0_s, t1_s)`, if any. The
+    /// site anchors the target at the arm, so `o_m` is the whole offset now: it replaces one still
+    /// pending from an earlier clutch-in (adding that one too counted it twice: block-stacking-
+    /// irregular seed 2 went on 5.8 mm low, then 8 mm, and pressed a correction into a support
+    /// at 59 N), and what is taken out so far stays.
+    fn clutch_in(&mut self, t_s: f64, o_m: nalgebra::Vector3<f64>, reach: Option<(f64, f64)>) {
+        self.done_m = self.offset_at(t_s);
+        self.pending = None;
+        if let Some((t0_s, t1_s)) = reach
+            && o_m.norm() > REAIM_MIN_M
+        {
+            self.pending = Some((-o_m, t0_s, t1_s));
+        }
+    }
 }
 
 impl World {
@@ -291,12 +307,8 @@ impl World {
                         let reach = self.task.segments().iter().find(|g| {
                             g.t0_s >= t_s && g.kind == teleop_operator::tasks::SegmentKind::Reach
                         });
-                        if let Some(g) = reach
-                            && self.reaim.pending.is_none()
-                            && o.norm() > REAIM_MIN_M
-                        {
-                            self.reaim.pending = Some((-o, g.t0_s, g.t0_s + g.dur_s));
-                        }
+                        self.reaim
+                            .clutch_in(t_s, o, reach.map(|g| (g.t0_s, g.t0_s + g.dur_s)));
                     }
                 }
                 self.reaim.engaged = vr.engaged;
@@ -425,5 +437,39 @@ impl World {
             ),
             None => self.at(t + CLOCK_TIMEOUT_NS, Ev::ClockTimeout),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn z_mm(r: &mut Reaim, t_s: f64) -> f64 {
+        r.offset_at(t_s).z * 1e3
+    }
+
+    #[test]
+    fn the_newest_clutch_in_offset_replaces_one_still_pending() {
+        let mut r = Reaim::default();
+        // The arm 2.5 mm above the hand; the next reach is at 20–22 s.
+        r.clutch_in(10.0, Vector3::new(0.0, 0.0, 0.0025), Some((20.0, 22.0)));
+        assert_eq!(z_mm(&mut r, 19.0), 0.0);
+        // Before that reach, another clutch-in: the arm now 3.3 mm below the hand. The target
+        // is anchored at the arm again, so only this offset is left to take out.
+        r.clutch_in(15.0, Vector3::new(0.0, 0.0, -0.0033), Some((20.0, 22.0)));
+        let after = z_mm(&mut r, 23.0);
+        assert!((after - 3.3).abs() < 1e-9, "took out {after} mm, not 3.3");
+        // Half way through a reach a clutch-in finds the arm where the hand puts it: what was
+        // taken out stays, nothing more is.
+        r.clutch_in(30.0, Vector3::new(0.0, 0.0, 0.003), Some((40.0, 42.0)));
+        let half = z_mm(&mut r, 41.0);
+        assert!((half - 1.8).abs() < 1e-9, "{half}");
+        r.clutch_in(41.0, Vector3::zeros(), Some((50.0, 52.0)));
+        assert!((z_mm(&mut r, 60.0) - half).abs() < 1e-12);
+        // Below the threshold, or with no reach left, nothing is taken out.
+        r.clutch_in(61.0, Vector3::new(0.0, 0.0, 0.0015), Some((70.0, 72.0)));
+        r.clutch_in(62.0, Vector3::new(0.0, 0.0, 0.004), None);
+        assert!((z_mm(&mut r, 80.0) - half).abs() < 1e-12);
     }
 }
