@@ -183,13 +183,22 @@ impl Reaim {
         }
     }
 
-    /// A clutch-in after a hold at task time `t_s`, the arm `o_m` from where the hand (with the
-    /// offset so far) puts it; `reach`: the next free-space reach `(t0_s, t1_s)`, if any. The
-    /// site anchors the target at the arm, so `o_m` is the whole offset now: it replaces one still
-    /// pending from an earlier clutch-in (adding that one too counted it twice: block-stacking-
-    /// irregular seed 2 went on 5.8 mm low, then 8 mm, and pressed a correction into a support
-    /// at 59 N), and what is taken out so far stays.
-    fn clutch_in(&mut self, t_s: f64, o_m: nalgebra::Vector3<f64>, reach: Option<(f64, f64)>) {
+    /// A clutch-in after a hold at task time `t_s`: the arm at `arm_m`, the script's hand at
+    /// `script_m` (without this offset); `reach`: the next free-space reach `(t0_s, t1_s)`, if any.
+    /// The site anchors the target at the arm and moves it with the hand from there (target =
+    /// arm + hand − hand at the clutch-in), so from now on the target is `arm_m − script_m` off
+    /// the script whatever offset the hand carries: what brings it back is a *change* of the
+    /// hand's offset by the opposite, from its value now. That replaces a change still pending
+    /// from an earlier clutch-in (the new anchor has made it moot; applying it counted one offset
+    /// twice), and what was taken out so far stays.
+    fn clutch_in(
+        &mut self,
+        t_s: f64,
+        arm_m: &nalgebra::Vector3<f64>,
+        script_m: &nalgebra::Vector3<f64>,
+        reach: Option<(f64, f64)>,
+    ) {
+        let o_m = arm_m - script_m;
         self.done_m = self.offset_at(t_s);
         self.pending = None;
         if let Some((t0_s, t1_s)) = reach
@@ -300,15 +309,17 @@ impl World {
                 if vr.engaged && !self.reaim.engaged && self.reaim.saw_hold {
                     self.reaim.saw_hold = false;
                     if let Some(s) = site {
-                        // Where the arm is against where the hand (with what it took out so
-                        // far) thinks it is; out over the next reach, if there is one.
-                        let o =
-                            s.measured.translation.vector - (vr.pose.translation.vector + offset);
+                        // Where the arm is against where the script wants it; out over the
+                        // next reach, if there is one.
                         let reach = self.task.segments().iter().find(|g| {
                             g.t0_s >= t_s && g.kind == teleop_operator::tasks::SegmentKind::Reach
                         });
-                        self.reaim
-                            .clutch_in(t_s, o, reach.map(|g| (g.t0_s, g.t0_s + g.dur_s)));
+                        self.reaim.clutch_in(
+                            t_s,
+                            &s.measured.translation.vector,
+                            &vr.pose.translation.vector,
+                            reach.map(|g| (g.t0_s, g.t0_s + g.dur_s)),
+                        );
                     }
                 }
                 self.reaim.engaged = vr.engaged;
@@ -449,27 +460,54 @@ mod tests {
         r.offset_at(t_s).z * 1e3
     }
 
+    fn mm(z_m: f64) -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, z_m * 1e-3)
+    }
+
     #[test]
     fn the_newest_clutch_in_offset_replaces_one_still_pending() {
         let mut r = Reaim::default();
-        // The arm 2.5 mm above the hand; the next reach is at 20–22 s.
-        r.clutch_in(10.0, Vector3::new(0.0, 0.0, 0.0025), Some((20.0, 22.0)));
+        let script = Vector3::zeros();
+        // The arm 2.5 mm above the script's hand; the next reach is at 20–22 s.
+        r.clutch_in(10.0, &mm(2.5), &script, Some((20.0, 22.0)));
         assert_eq!(z_mm(&mut r, 19.0), 0.0);
-        // Before that reach, another clutch-in: the arm now 3.3 mm below the hand. The target
-        // is anchored at the arm again, so only this offset is left to take out.
-        r.clutch_in(15.0, Vector3::new(0.0, 0.0, -0.0033), Some((20.0, 22.0)));
+        // Before that reach, another clutch-in: the arm now 3.3 mm below. The target is anchored
+        // at the arm again, so only this offset is left to take out.
+        r.clutch_in(15.0, &mm(-3.3), &script, Some((20.0, 22.0)));
         let after = z_mm(&mut r, 23.0);
         assert!((after - 3.3).abs() < 1e-9, "took out {after} mm, not 3.3");
-        // Half way through a reach a clutch-in finds the arm where the hand puts it: what was
-        // taken out stays, nothing more is.
-        r.clutch_in(30.0, Vector3::new(0.0, 0.0, 0.003), Some((40.0, 42.0)));
-        let half = z_mm(&mut r, 41.0);
-        assert!((half - 1.8).abs() < 1e-9, "{half}");
-        r.clutch_in(41.0, Vector3::zeros(), Some((50.0, 52.0)));
-        assert!((z_mm(&mut r, 60.0) - half).abs() < 1e-12);
-        // Below the threshold, or with no reach left, nothing is taken out.
-        r.clutch_in(61.0, Vector3::new(0.0, 0.0, 0.0015), Some((70.0, 72.0)));
-        r.clutch_in(62.0, Vector3::new(0.0, 0.0, 0.004), None);
-        assert!((z_mm(&mut r, 80.0) - half).abs() < 1e-12);
+        // Below the threshold, or with no reach left, nothing more is taken out.
+        r.clutch_in(30.0, &mm(1.5), &script, Some((40.0, 42.0)));
+        r.clutch_in(31.0, &mm(4.0), &script, None);
+        assert!((z_mm(&mut r, 50.0) - after).abs() < 1e-12);
+    }
+
+    /// The site's anchoring (target = arm + hand − hand at the clutch-in) with an arm that
+    /// follows its target: one offset seen at a regrasp is taken out once, and later regrasps
+    /// that find the arm on the script add nothing (measured against the hand with its offset,
+    /// as before session 9's review, each of them took the same offset out again).
+    #[test]
+    fn re_aims_bring_the_target_back_to_the_script_and_never_add_up() {
+        let script = |t_s: f64| Vector3::new(0.01 * t_s, 0.002 * t_s, -0.001 * t_s);
+        let mut r = Reaim::default();
+        let mut anchor: Option<(Vector3<f64>, Vector3<f64>)> = None;
+        let target = |r: &mut Reaim, a: &Option<(Vector3<f64>, Vector3<f64>)>, t_s: f64| {
+            let (arm_c, hand_c) = a.expect("engaged");
+            arm_c + (script(t_s) + r.offset_at(t_s)) - hand_c
+        };
+        for (k, t_c) in [0.0, 10.0, 20.0, 30.0].into_iter().enumerate() {
+            // The arm where its target left it, the first time 4.6 mm low and 1 mm aside.
+            let arm = match anchor {
+                None => script(t_c) + Vector3::new(0.001, 0.0, -0.0046),
+                Some(_) => target(&mut r, &anchor, t_c),
+            };
+            r.clutch_in(t_c, &arm, &script(t_c), Some((t_c + 5.0, t_c + 7.0)));
+            anchor = Some((arm, script(t_c) + r.offset_at(t_c)));
+            let off = target(&mut r, &anchor, t_c + 8.0) - script(t_c + 8.0);
+            assert!(
+                off.norm() < 1e-9,
+                "after the reach of clutch-in {k}: {off:?} m off the script"
+            );
+        }
     }
 }
