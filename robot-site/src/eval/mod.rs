@@ -799,12 +799,12 @@ pub fn run_eval_contact(
 mod tests {
     use super::*;
 
-    /// bandu seed 3 with its fixtures: at the last regrasp the arm stood 4.6 mm below where the
-    /// script's hand put it; with the old 5 mm re-aim threshold the hand went on with that
-    /// offset, the next approach ran onto the support at 86 mm/s and the run ended in the
-    /// collision alarm (world.rs, `REAIM_MIN_M`).
+    /// bandu seed 3 with its fixtures: at its last regrasp the arm stood 4.6 mm below where the
+    /// script wants it; with the old 5 mm re-aim threshold the hand went on with that offset, the
+    /// next approach ran onto the support at 86 mm/s and the run ended in the collision alarm at
+    /// 133 N (world.rs, `REAIM_MIN_M`). Aimed out, that placement touches like the others.
     #[test]
-    fn an_offset_the_operator_sees_at_a_clutch_in_is_aimed_out_before_the_next_placement() {
+    fn a_regrasp_offset_the_operator_sees_is_aimed_out_before_the_next_placement() {
         let spec = RunSpec {
             task: TaskName::Bandu,
             seed: 3,
@@ -822,9 +822,14 @@ mod tests {
             m.peak_force_n
         );
         assert_eq!(
-            (m.collision_alarms, m.faults),
-            (0, 0),
+            (m.collision_alarms, m.faults, m.force_holds),
+            (0, 0, 0),
             "peak {:?}",
+            m.peak_force_n
+        );
+        assert!(
+            m.peak_force_n.is_some_and(|f| f < 60.0),
+            "{:?}",
             m.peak_force_n
         );
     }

@@ -142,14 +142,13 @@ pub struct World {
     pub counters: WorldCounters,
 }
 
-/// An offset of the arm from the hand the operator notices and re-aims for, m (our choice:
-/// below it the arm stopped where the hand was, as after a clutch-out). Session 9: 5 → 2 mm.
-/// Over the 124 clutch-ins of the fixtures eval (8 tasks × 5 seeds) the arm stood a median
-/// 1.7 mm and at the 90th percentile 4.7 mm from where the script's hand put it (the arm still
-/// settling when the clutch opened). A 5 mm threshold let that through whole: bandu seed 3 went
-/// on 4.6 mm low, its next approach ended on the support instead of 5 mm above it, and the run
-/// ended in the collision alarm. A person who sees the arm against the object it is about to set
-/// down corrects such an offset; 2 mm is our guess at what they see in the headset.
+/// An offset of the arm from where the script wants it that the operator notices and re-aims
+/// for, m (our choice). Session 9: 5 → 2 mm. At the 84 regrasps of the fixtures eval (8 tasks ×
+/// 5 seeds) the arm stood a median 2.0 mm, at the 90th percentile 5.2 mm, from there (the arm
+/// still settling when the clutch opened). At 5 mm bandu seed 3 went on 4.6 mm low, its next
+/// approach ended on the support instead of 5 mm above it, and the run ended in the collision
+/// alarm. A person who sees the arm against the object it is about to set down corrects such an
+/// offset; 2 mm is our guess at what they see in the headset.
 const REAIM_MIN_M: f64 = 0.002;
 
 /// The operator's re-aim after a hold (module documentation): the hand's offset from the script,
