@@ -417,6 +417,15 @@ where
             );
         }
     }
+    // … and in that window the arm goes no farther than it would have at the speed it had, plus
+    // the two steps a catch-up may bring (a brake that went on accelerating fails here).
+    let window = &after[..after.len().min(onset)];
+    let travel: f64 = window.iter().sum();
+    assert!(
+        travel <= (window.len() as f64 + 2.0) * at_speed,
+        "{travel:.2e} rad in the first {} steps, at speed {at_speed:.2e} per step: {after:?}",
+        window.len()
+    );
     // Judged against the larger of the two previous steps: when the control thread is late the
     // shaper may also stop for one cycle at the standing set-point rather than pass it (a held
     // step), and the next set-point resumes the decay; re-accelerating past the speed before the
