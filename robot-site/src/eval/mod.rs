@@ -64,7 +64,8 @@ pub enum EvalError {
     /// A filter variant name is unknown.
     #[error(
         "unknown filter variant {0:?}; expected none, paper, paper+safety, smooth, smooth-safety, \
-         or smooth~TUNE with TUNE one of s5, no-euro, no-deadband, no-gate, no-tracker, no-otg"
+         or smooth~TUNE with TUNE one of s5, s9, no-euro, no-deadband, no-gate, no-tracker, \
+         no-otg, no-notch"
     )]
     Variant(String),
     /// A link profile name is unknown.
@@ -133,11 +134,17 @@ pub enum SmoothTune {
     NoTracker,
     /// The OTG's jerk and acceleration limits lifted (1e6).
     NoOtg,
+    /// Session 9's defaults (before the tremor notch and the 6 Hz feed-forward).
+    Session9,
+    /// The tremor notch off (everything else as today).
+    NoNotch,
 }
 
 impl SmoothTune {
-    const NAMES: [(&'static str, SmoothTune); 6] = [
+    const NAMES: [(&'static str, SmoothTune); 8] = [
         ("s5", SmoothTune::Session5),
+        ("s9", SmoothTune::Session9),
+        ("no-notch", SmoothTune::NoNotch),
         ("no-euro", SmoothTune::NoEuro),
         ("no-deadband", SmoothTune::NoDeadband),
         ("no-gate", SmoothTune::NoGate),
@@ -159,6 +166,12 @@ impl SmoothTune {
         match self {
             SmoothTune::Current => {}
             SmoothTune::Session5 => c = SmoothConfig::session5(),
+            SmoothTune::Session9 => {
+                c = SmoothConfig::default();
+                c.tremor_notch_hz = 0.0;
+                c.ff_cutoff_hz = 4.0;
+            }
+            SmoothTune::NoNotch => c.tremor_notch_hz = 0.0,
             SmoothTune::NoEuro => {
                 c.euro_mincutoff_pos_hz = 1e4;
                 c.euro_mincutoff_rot_hz = 1e4;

@@ -251,6 +251,12 @@ pub struct SmoothConfig {
     pub euro_dcutoff_hz: f64,
     /// Cutoff of the low-pass on the feed-forward velocity, Hz.
     pub ff_cutoff_hz: f64,
+    /// Centre of the tremor notch on the target samples, Hz (0: none). Physiological tremor
+    /// (8–12 Hz) taken out before the One Euro, so it neither rides on the reference (where
+    /// the servo-lag lead amplifies it ≈ 4× at 10 Hz) nor on the feed-forward.
+    pub tremor_notch_hz: f64,
+    /// Quality factor of that notch (its −3 dB width is `tremor_notch_hz / tremor_notch_q`).
+    pub tremor_notch_q: f64,
     /// Longest extrapolation of the filtered target along the feed-forward velocity, s.
     pub extrapolate_max_s: f64,
     /// One Euro lag compensation: the target is also extrapolated by this fraction of the One
@@ -315,7 +321,9 @@ impl Default for SmoothConfig {
             euro_mincutoff_rot_hz: 1.0,
             euro_beta_rot_s_per_rad: 10.0,
             euro_dcutoff_hz: 2.0,
-            ff_cutoff_hz: 4.0,
+            ff_cutoff_hz: 6.0,
+            tremor_notch_hz: 10.0,
+            tremor_notch_q: 0.8,
             extrapolate_max_s: 0.03,
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
@@ -365,6 +373,8 @@ impl SmoothConfig {
             euro_beta_rot_s_per_rad: 10.0,
             euro_dcutoff_hz: 2.0,
             ff_cutoff_hz: 4.0,
+            tremor_notch_hz: 0.0,
+            tremor_notch_q: 0.8,
             extrapolate_max_s: 0.03,
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
@@ -410,6 +420,9 @@ impl SmoothConfig {
         )?;
         positive("smooth.euro_dcutoff_hz", self.euro_dcutoff_hz)?;
         positive("smooth.ff_cutoff_hz", self.ff_cutoff_hz)?;
+        in_range("smooth.tremor_notch_hz", self.tremor_notch_hz, 0.0, 40.0)?;
+        // Above 0.5: the notch's `G` is written for the underdamped case.
+        in_range("smooth.tremor_notch_q", self.tremor_notch_q, 0.51, 20.0)?;
         in_range("smooth.extrapolate_max_s", self.extrapolate_max_s, 0.0, 0.2)?;
         in_range("smooth.euro_lag_comp", self.euro_lag_comp, 0.0, 1.0)?;
         in_range(

@@ -60,11 +60,21 @@
 //!    right after a gap can still pass) is held back; if the new place persists for
 //!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
 //!    a tracking glitch and never reaches the arm.
+//! 1a. Tremor notch (issue 18, session 10): `x − G(ẋ)`, a second-order band-stop at
+//!    `tremor_notch_hz` (10 Hz, Q 0.8: −3 dB from ≈ 5.5 to 18 Hz; 3 Hz passes at 0.92) on the position and, as a
+//!    small rotation, on the orientation; see [`TremorNotch`]. Without it the 9–11 Hz tremor
+//!    that the One Euro lets through while the hand moves (its cut-off rises with speed) rode
+//!    on the reference, where the servo-lag lead (stage 8) multiplies it by `|1 + jωL|` ≈ 4 at
+//!    10 Hz, and on the feed-forward, flipping its still-speed fade: a 6 mm/s placement went
+//!    down in bursts and met the support at 13–15 mm/s. Measured (eval, 8 tasks × 5 seeds,
+//!    LAN, `smooth~no-notch` beside `smooth`): docs/CONTACT.md §5 "Session 10".
 //! 2. One Euro (Casiez 2012) on position (one cutoff from the speed norm) and on orientation in
 //!    the tangent space: `α(f_c) = 1/(1 + 1/(2π f_c Tₑ))`, `d̂ ← α(d_c)·(x − x̂)/Tₑ + (1−α(d_c))·d̂`,
 //!    `f_c = f_min + β‖d̂‖`, `x̂ ← x̂ + α(f_c)·(x − x̂)`. `Tₑ` is the spacing of the sender's stamps
 //!    (clamped to [1, 100] ms): only a spacing, never compared with site time.
-//! 3. Feed-forward velocity `v_ff`: finite difference of `x̂`, low-passed at `ff_cutoff_hz`.
+//! 3. Feed-forward velocity `v_ff`: finite difference of `x̂`, low-passed at `ff_cutoff_hz`
+//!    (6 Hz since session 10, 4 Hz before: with the tremor out ahead of it the low-pass no
+//!    longer has to reject it, and its delay is most of the filter's lag).
 //!
 //! # Stages, per controller cycle (rate f′, T = cycle)
 //! 4. Target extrapolated along `v_ff` by the time since the sample (≤ `extrapolate_max_s`), so
@@ -224,6 +234,47 @@ impl OneEuroRot {
     }
 }
 
+/// The tremor notch (band-stop, second order) in the form `y = x − G(ẋ)`: `x − G(ẋ)` is the
+/// notch `(s² + ω₀²)/(s² + (ω₀/Q)s + ω₀²)` when `G = (ω₀/Q)/(s² + (ω₀/Q)s + ω₀²)`, the
+/// band-pass divided by `s`. `G` is driven by the samples' rate of change `(xₖ − xₖ₋₁)/Tₑ`,
+/// which is exactly `ẋ` of the straight line between them, and discretised exactly for that
+/// held input over each spacing, so irregular stamps are handled without approximation and its
+/// state stays of the order of the hand's speed × 1/(Q ω₀) (the correction is a small offset:
+/// for orientations, a small rotation). Unity gain at DC, zero at the centre, group delay
+/// `1/(Q ω₀)` (20 ms at 10 Hz, Q 0.8) at low frequencies. Needs `Q > 0.5` (underdamped).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TremorNotch {
+    /// `G`'s output and its rate of change.
+    u: Vector3<f64>,
+    du: Vector3<f64>,
+}
+
+impl TremorNotch {
+    /// `G(ẋ)` at a sample whose rate of change since the previous one is `rate` (per s), taken
+    /// `te_s` after it: subtract it from the sample. Zero (and the state forgotten) with a
+    /// centre of 0.
+    pub fn band(&mut self, rate: &Vector3<f64>, te_s: f64, centre_hz: f64, q: f64) -> Vector3<f64> {
+        if centre_hz <= 0.0 || q <= 0.5 {
+            *self = TremorNotch::default();
+            return Vector3::zeros();
+        }
+        let w0 = std::f64::consts::TAU * centre_hz;
+        let c = w0 / q;
+        let sigma = 0.5 * c;
+        let wd = (w0 * w0 - sigma * sigma).sqrt();
+        let (sn, cs) = (wd * te_s).sin_cos();
+        let e = (-sigma * te_s).exp();
+        // Φ = e^{A Tₑ} of u'' + c u' + ω₀² u = c·r, and the response to the held input r.
+        let (p11, p12) = (e * (cs + sigma / wd * sn), e * sn / wd);
+        let (p21, p22) = (-e * w0 * w0 * sn / wd, e * (cs - sigma / wd * sn));
+        let (g1, g2) = (c / (w0 * w0) * (1.0 - p11), c * p12);
+        let u = self.u * p11 + self.du * p12 + rate * g1;
+        self.du = self.u * p21 + self.du * p22 + rate * g2;
+        self.u = u;
+        u
+    }
+}
+
 /// Jerk-limited tracking of a velocity target by a `(v, a)` state (one 3-D channel); returns
 /// the new velocity. See stage 7 of the module docs.
 #[inline]
@@ -313,6 +364,9 @@ pub struct SmoothFilter {
     target: Option<Isometry3<f64>>,
     v_ff: Vector3<f64>,
     w_ff: Vector3<f64>,
+    /// The tremor notches on the position and orientation samples (before the One Euro).
+    notch_p: TremorNotch,
+    notch_r: TremorNotch,
     /// The One Euro's ramp lag `1/(2π f_c)` at the last sample's cut-off (position, rotation), s.
     euro_lag_s: (f64, f64),
     cycles_since_sample: u32,
@@ -342,6 +396,8 @@ impl SmoothFilter {
             target: None,
             v_ff: Vector3::zeros(),
             w_ff: Vector3::zeros(),
+            notch_p: TremorNotch::default(),
+            notch_r: TremorNotch::default(),
             euro_lag_s: (0.0, 0.0),
             cycles_since_sample: 0,
             active: false,
@@ -437,18 +493,29 @@ impl MotionFilter for SmoothFilter {
         if !self.gate(target, gate_te_s, now_ns) {
             return;
         }
-        self.raw_last = Some(*target);
+        let prev_raw = self.raw_last.replace(*target);
         self.last_sample_t_ns = Some(sample_t_ns);
         let c = &self.cfg;
+        // Tremor notch (stage 1a), on the samples' rates of change since the previous one.
+        let (v_raw, w_raw) = match prev_raw {
+            Some(prev) => (
+                (target.translation.vector - prev.translation.vector) / te_s,
+                quat_to_rotvec(&(target.rotation * prev.rotation.inverse())) / te_s,
+            ),
+            None => (Vector3::zeros(), Vector3::zeros()),
+        };
+        let (hz, qf) = (c.tremor_notch_hz, c.tremor_notch_q);
+        let p_in = target.translation.vector - self.notch_p.band(&v_raw, te_s, hz, qf);
+        let q_in = rotvec_to_quat(&-self.notch_r.band(&w_raw, te_s, hz, qf)) * target.rotation;
         let p = self.euro_p.update(
-            &target.translation.vector,
+            &p_in,
             te_s,
             c.euro_mincutoff_pos_hz,
             c.euro_beta_pos_s_per_m,
             c.euro_dcutoff_hz,
         );
         let q = self.euro_r.update(
-            &target.rotation,
+            &q_in,
             te_s,
             c.euro_mincutoff_rot_hz,
             c.euro_beta_rot_s_per_rad,
@@ -596,5 +663,74 @@ impl MotionFilter for SmoothFilter {
 
     fn saturated(&self) -> bool {
         self.saturated
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs `x(t)` through the notch at 90 Hz with the sample spacing alternating 10.5 / 14 ms
+    /// (the operator's 90 Hz stamps seen on a 3.5 ms cycle); returns `(t, x, y)`.
+    fn run(seconds: f64, x: impl Fn(f64) -> Vector3<f64>) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
+        let mut n = TremorNotch::default();
+        let (mut t, mut prev, mut out) = (0.0, x(0.0), Vec::new());
+        let mut k = 0;
+        while t < seconds {
+            let te = if k % 2 == 0 { 0.0105 } else { 0.014 };
+            t += te;
+            k += 1;
+            let xi = x(t);
+            let y = xi - n.band(&((xi - prev) / te), te, 10.0, 0.8);
+            prev = xi;
+            out.push((t, xi, y));
+        }
+        out
+    }
+
+    #[test]
+    fn the_notch_takes_out_tremor_and_keeps_slow_motion() {
+        let sine = |f: f64| move |t: f64| Vector3::new(0.5, -0.2, 0.3) + Vector3::x() * (0.001 * (std::f64::consts::TAU * f * t).sin());
+        let amplitude = |f: f64| {
+            run(4.0, sine(f))
+                .iter()
+                .filter(|(t, ..)| *t > 2.0)
+                .map(|(_, _, y)| (y.x - 0.5).abs())
+                .fold(0.0, f64::max)
+        };
+        // 9–11 Hz (the tremor band of the eval's hands) at most a quarter, 10 Hz a tenth.
+        assert!(amplitude(10.0) < 0.1e-3, "{}", amplitude(10.0));
+        for f in [9.0, 11.0] {
+            assert!(amplitude(f) < 0.25e-3, "{f} Hz: {}", amplitude(f));
+        }
+        // Voluntary motion (1 Hz) passes within 5 %.
+        assert!((amplitude(1.0) - 1e-3).abs() < 0.05e-3, "{}", amplitude(1.0));
+    }
+
+    #[test]
+    fn the_notch_never_offsets_a_pose_far_from_the_origin_when_the_spacing_changes() {
+        // A pose half a metre out, still, then a 6 mm/s ramp: a notch run on the position
+        // itself with per-sample coefficients was off by ≈ 10 mm here (the state carries the
+        // position); on the rate it is off by the ramp's delay `v/(Q ω₀)` and nothing else.
+        let x0 = Vector3::new(0.5, -0.2, 0.3);
+        let still = run(1.0, |_| x0);
+        assert!(still.iter().all(|(_, x, y)| (x - y).norm() < 1e-12));
+        let v = 0.006;
+        let ramp = run(3.0, |t| x0 + Vector3::z() * (v * t));
+        let delay_s = 1.0 / (0.8 * std::f64::consts::TAU * 10.0);
+        for (t, x, y) in ramp.iter().filter(|(t, ..)| *t > 1.0) {
+            let lag = x.z - y.z;
+            assert!((lag - v * delay_s).abs() < 0.02e-3, "t {t}: lag {lag} m");
+            assert!((x.xy() - y.xy()).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn the_notch_is_off_at_a_centre_of_zero() {
+        let mut n = TremorNotch::default();
+        let r = Vector3::new(0.1, 0.0, 0.0);
+        assert!(n.band(&r, 0.011, 10.0, 0.8).norm() > 0.0);
+        assert_eq!(n.band(&r, 0.011, 0.0, 0.8), Vector3::zeros());
+        assert_eq!(n, TremorNotch::default());
     }
 }

@@ -1012,12 +1012,22 @@ fn run_smooth_at(
     rate_hz: f64,
     target: impl Fn(f64) -> [f64; 3],
 ) -> (Vec<(f64, Vector3<f64>)>, u64) {
-    let period_ns = (1e9 / rate_hz) as u64;
     let mut cfg = PipelineConfig::default();
     if !lead {
         cfg.smooth.servo_lag_pos_s = 0.0;
         cfg.smooth.servo_lag_rot_s = 0.0;
     }
+    run_smooth_with(cfg, seconds, rate_hz, target)
+}
+
+/// [`run_smooth_at`] with a whole pipeline configuration.
+fn run_smooth_with(
+    cfg: PipelineConfig,
+    seconds: f64,
+    rate_hz: f64,
+    target: impl Fn(f64) -> [f64; 3],
+) -> (Vec<(f64, Vector3<f64>)>, u64) {
+    let period_ns = (1e9 / rate_hz) as u64;
     let mut p = Pipeline::new(cfg, chain()).unwrap();
     p.seed(&HOME);
     let mut meas = HOME;
@@ -1091,6 +1101,37 @@ fn smooth_suppresses_tremor() {
     assert!(
         sx < 0.2e-3 && sz < 0.2e-3,
         "commanded peak-to-peak {sx} / {sz} m for 2 mm input"
+    );
+}
+
+/// The fastest commanded speed over 3-cycle windows after `from_s`, m/s.
+fn peak_speed_after(log: &[(f64, Vector3<f64>)], from_s: f64) -> f64 {
+    log.windows(4)
+        .filter(|w| w[0].0 >= from_s)
+        .map(|w| (w[3].1 - w[0].1).norm() / (w[3].0 - w[0].0))
+        .fold(0.0, f64::max)
+}
+
+/// A careful placement: the hand goes down at 6 mm/s with a 9 Hz, 0.6 mm tremor on it (the
+/// eval's slow final descent). Without the notch the tremor rode on the feed-forward (±5 mm/s
+/// at 4 Hz), flipped its still-speed fade on and off and sent the command down in bursts at
+/// 2–3× the hand's speed; what meets a surface at that speed sets the contact force
+/// (docs/CONTACT.md §5, session 10).
+#[test]
+fn smooth_takes_a_slow_trembling_descent_steadily() {
+    let w = 2.0 * std::f64::consts::PI * 9.0;
+    let hand = |t: f64| [0.0, 0.0, -0.006 * t + 0.0006 * (w * t).sin()];
+    let peak = |cfg: PipelineConfig| peak_speed_after(&run_smooth_with(cfg, 3.0, 90.0, hand).0, 0.8);
+    let shipped = peak(PipelineConfig::default());
+    let mut no_notch = PipelineConfig::default();
+    no_notch.smooth.tremor_notch_hz = 0.0;
+    no_notch.smooth.ff_cutoff_hz = 4.0;
+    let before = peak(no_notch);
+    // Measured: 23 mm/s with the notch, 40 mm/s without (the command still steps a little:
+    // the deadband and the still-speed fade act on what is left of the sway).
+    assert!(
+        shipped < 0.03 && shipped < 0.7 * before,
+        "peak commanded speed {shipped} m/s (no notch, 4 Hz feed-forward: {before})"
     );
 }
 
