@@ -60,9 +60,10 @@
 //!    right after a gap can still pass) is held back; if the new place persists for
 //!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
 //!    a tracking glitch and never reaches the arm.
-//! 1a. Tremor notch (issue 18, session 10): `x − G(ẋ)`, a second-order band-stop at
-//!    `tremor_notch_hz` (10 Hz, Q 0.8: −3 dB from ≈ 5.5 to 18 Hz; 3 Hz passes at 0.92) on the position and, as a
-//!    small rotation, on the orientation; see [`TremorNotch`]. Without it the 9–11 Hz tremor
+//!    *1a. Tremor notch* (issue 18, session 10), after the gate: `x − G(ẋ)`, a second-order
+//!    band-stop at `tremor_notch_hz` (10 Hz, Q 0.8: −3 dB from ≈ 5.5 to 18 Hz; 3 Hz passes
+//!    at 0.92) on the position and, as a small rotation, on the orientation; see
+//!    [`TremorNotch`]. Without it the 9–11 Hz tremor
 //!    that the One Euro lets through while the hand moves (its cut-off rises with speed) rode
 //!    on the reference, where the servo-lag lead (stage 8) multiplies it by `|1 + jωL|` ≈ 4 at
 //!    10 Hz, and on the feed-forward, flipping its still-speed fade: a 6 mm/s placement went
@@ -672,7 +673,10 @@ mod tests {
 
     /// Runs `x(t)` through the notch at 90 Hz with the sample spacing alternating 10.5 / 14 ms
     /// (the operator's 90 Hz stamps seen on a 3.5 ms cycle); returns `(t, x, y)`.
-    fn run(seconds: f64, x: impl Fn(f64) -> Vector3<f64>) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
+    fn run(
+        seconds: f64,
+        x: impl Fn(f64) -> Vector3<f64>,
+    ) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
         let mut n = TremorNotch::default();
         let (mut t, mut prev, mut out) = (0.0, x(0.0), Vec::new());
         let mut k = 0;
@@ -690,7 +694,12 @@ mod tests {
 
     #[test]
     fn the_notch_takes_out_tremor_and_keeps_slow_motion() {
-        let sine = |f: f64| move |t: f64| Vector3::new(0.5, -0.2, 0.3) + Vector3::x() * (0.001 * (std::f64::consts::TAU * f * t).sin());
+        let sine = |f: f64| {
+            move |t: f64| {
+                Vector3::new(0.5, -0.2, 0.3)
+                    + Vector3::x() * (0.001 * (std::f64::consts::TAU * f * t).sin())
+            }
+        };
         let amplitude = |f: f64| {
             run(4.0, sine(f))
                 .iter()
@@ -704,7 +713,11 @@ mod tests {
             assert!(amplitude(f) < 0.25e-3, "{f} Hz: {}", amplitude(f));
         }
         // Voluntary motion (1 Hz) passes within 5 %.
-        assert!((amplitude(1.0) - 1e-3).abs() < 0.05e-3, "{}", amplitude(1.0));
+        assert!(
+            (amplitude(1.0) - 1e-3).abs() < 0.05e-3,
+            "{}",
+            amplitude(1.0)
+        );
     }
 
     #[test]

@@ -1121,7 +1121,8 @@ fn peak_speed_after(log: &[(f64, Vector3<f64>)], from_s: f64) -> f64 {
 fn smooth_takes_a_slow_trembling_descent_steadily() {
     let w = 2.0 * std::f64::consts::PI * 9.0;
     let hand = |t: f64| [0.0, 0.0, -0.006 * t + 0.0006 * (w * t).sin()];
-    let peak = |cfg: PipelineConfig| peak_speed_after(&run_smooth_with(cfg, 3.0, 90.0, hand).0, 0.8);
+    let peak =
+        |cfg: PipelineConfig| peak_speed_after(&run_smooth_with(cfg, 3.0, 90.0, hand).0, 0.8);
     let shipped = peak(PipelineConfig::default());
     let mut no_notch = PipelineConfig::default();
     no_notch.smooth.tremor_notch_hz = 0.0;
