@@ -115,8 +115,10 @@ pub struct Variant {
 }
 
 /// `smooth` parameter sets for before/after and per-stage comparisons in one run (issue 16
-/// item 4): `smooth~s5` is the filter as session 5 shipped it; the `no-*` sets take one stage
-/// of today's filter out of the lag (its share is the lag they remove).
+/// item 4): `smooth~s5` is the filter as session 5 shipped it, `smooth~s9` as session 9 did
+/// (no tremor notch, 4 Hz feed-forward); the `no-*` sets take one stage of today's filter out
+/// (`no-notch`: the tremor notch; its share of the lag or of the contact force is what they
+/// change).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SmoothTune {
     /// Today's defaults ([`SmoothConfig::default`]).
@@ -167,7 +169,6 @@ impl SmoothTune {
             SmoothTune::Current => {}
             SmoothTune::Session5 => c = SmoothConfig::session5(),
             SmoothTune::Session9 => {
-                c = SmoothConfig::default();
                 c.tremor_notch_hz = 0.0;
                 c.ff_cutoff_hz = 4.0;
             }

@@ -2,8 +2,8 @@
 //! proportional-then-saturated velocity law, configuration-aware speed limit and jerk-limited
 //! online trajectory generation at the controller rate.
 //!
-//! Owns: [`OneEuro3`] / [`OneEuroRot`], the glitch gate, and the internal Cartesian reference
-//! `(p, v, a)` / `(q, ω, α)` that is commanded every cycle.
+//! Owns: [`OneEuro3`] / [`OneEuroRot`], [`TremorNotch`], the glitch gate, and the internal
+//! Cartesian reference `(p, v, a)` / `(q, ω, α)` that is commanded every cycle.
 //! Must never: feed the measured pose back into the velocity law, allocate, log or read a clock.
 //!
 //! # What "current" is
@@ -242,7 +242,9 @@ impl OneEuroRot {
 /// held input over each spacing, so irregular stamps are handled without approximation and its
 /// state stays of the order of the hand's speed × 1/(Q ω₀) (the correction is a small offset:
 /// for orientations, a small rotation). Unity gain at DC, zero at the centre, group delay
-/// `1/(Q ω₀)` (20 ms at 10 Hz, Q 0.8) at low frequencies. Needs `Q > 0.5` (underdamped).
+/// `1/(Q ω₀)` (20 ms at 10 Hz, Q 0.8) at low frequencies. Needs `Q > 0.5` (underdamped). The
+/// zero at the centre is the continuous filter's: on 90 Hz samples about 4–6 % of a 10 Hz
+/// tremor remains (the straight line between samples is not the sine).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TremorNotch {
     /// `G`'s output and its rate of change.
@@ -255,14 +257,15 @@ impl TremorNotch {
     /// `te_s` after it: subtract it from the sample. Zero (and the state forgotten) with a
     /// centre of 0.
     pub fn band(&mut self, rate: &Vector3<f64>, te_s: f64, centre_hz: f64, q: f64) -> Vector3<f64> {
-        if centre_hz <= 0.0 || q <= 0.5 {
-            *self = TremorNotch::default();
-            return Vector3::zeros();
-        }
         let w0 = std::f64::consts::TAU * centre_hz;
         let c = w0 / q;
         let sigma = 0.5 * c;
         let wd = (w0 * w0 - sigma * sigma).sqrt();
+        // Written so that NaN parameters also land here (config validation refuses them).
+        if !(centre_hz > 0.0 && q > 0.5 && wd > 0.0 && te_s.is_finite()) {
+            *self = TremorNotch::default();
+            return Vector3::zeros();
+        }
         let (sn, cs) = (wd * te_s).sin_cos();
         let e = (-sigma * te_s).exp();
         // Φ = e^{A Tₑ} of u'' + c u' + ω₀² u = c·r, and the response to the held input r.
@@ -671,8 +674,8 @@ impl MotionFilter for SmoothFilter {
 mod tests {
     use super::*;
 
-    /// Runs `x(t)` through the notch at 90 Hz with the sample spacing alternating 10.5 / 14 ms
-    /// (the operator's 90 Hz stamps seen on a 3.5 ms cycle); returns `(t, x, y)`.
+    /// Runs `x(t)` through the notch with the sample spacing alternating 10.5 / 14 ms (≈ 82 Hz,
+    /// as irregular as stamps get); returns `(t, x, y)`.
     fn run(
         seconds: f64,
         x: impl Fn(f64) -> Vector3<f64>,

@@ -1113,26 +1113,34 @@ fn peak_speed_after(log: &[(f64, Vector3<f64>)], from_s: f64) -> f64 {
 }
 
 /// A careful placement: the hand goes down at 6 mm/s with a 9 Hz, 0.6 mm tremor on it (the
-/// eval's slow final descent). Without the notch the tremor rode on the feed-forward (±5 mm/s
-/// at 4 Hz), flipped its still-speed fade on and off and sent the command down in bursts at
-/// 2–3× the hand's speed; what meets a surface at that speed sets the contact force
-/// (docs/CONTACT.md §5, session 10).
+/// eval's slow final descent). Without the tremor notch the tremor rode on the reference (the
+/// servo-lag lead multiplies it by ≈ 4 at 10 Hz) and on the feed-forward (flipping its
+/// still-speed fade), and the command went down in bursts at several times the hand's speed;
+/// what meets a surface at that speed sets the contact force (docs/CONTACT.md §5, session 10).
 #[test]
 fn smooth_takes_a_slow_trembling_descent_steadily() {
     let w = 2.0 * std::f64::consts::PI * 9.0;
     let hand = |t: f64| [0.0, 0.0, -0.006 * t + 0.0006 * (w * t).sin()];
-    let peak =
-        |cfg: PipelineConfig| peak_speed_after(&run_smooth_with(cfg, 3.0, 90.0, hand).0, 0.8);
-    let shipped = peak(PipelineConfig::default());
+    // The peak commanded speed over 3-cycle windows, and the RMS of the commanded vertical
+    // speed about the hand's 6 mm/s, after the start.
+    let run = |cfg: PipelineConfig| {
+        let log = run_smooth_with(cfg, 3.0, 90.0, hand).0;
+        let dev: Vec<f64> = log
+            .windows(4)
+            .filter(|w| w[0].0 >= 0.8)
+            .map(|w| (w[3].1 - w[0].1).z / (w[3].0 - w[0].0) + 0.006)
+            .collect();
+        let rms = (dev.iter().map(|d| d * d).sum::<f64>() / dev.len().max(1) as f64).sqrt();
+        (peak_speed_after(&log, 0.8), rms)
+    };
+    let shipped = run(PipelineConfig::default());
     let mut no_notch = PipelineConfig::default();
     no_notch.smooth.tremor_notch_hz = 0.0;
-    no_notch.smooth.ff_cutoff_hz = 4.0;
-    let before = peak(no_notch);
-    // Measured: 23 mm/s with the notch, 40 mm/s without (the command still steps a little:
-    // the deadband and the still-speed fade act on what is left of the sway).
+    let without = run(no_notch);
+    // Measured: peak 21 mm/s, RMS 7.7 mm/s with the notch; 40 and 17.1 without it.
     assert!(
-        shipped < 0.03 && shipped < 0.7 * before,
-        "peak commanded speed {shipped} m/s (no notch, 4 Hz feed-forward: {before})"
+        shipped.0 < 0.025 && shipped.0 < 0.6 * without.0 && shipped.1 < 0.6 * without.1,
+        "peak, RMS commanded speed {shipped:?} m/s (without the notch: {without:?})"
     );
 }
 
