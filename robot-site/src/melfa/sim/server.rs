@@ -953,9 +953,12 @@ mod tests {
         pc.send_to(&[0u8; 7], sim.local_addr()).unwrap();
         let mut replies = Vec::new();
         let mut buf = [0u8; 512];
-        wait_for("every datagram consumed or overwritten", || {
+        // The malformed datagram was sent last: wait for it too (asserting on it at once raced
+        // with the receive thread: seen once in CI, `malformed` still 0).
+        wait_for("every datagram consumed, overwritten or refused", || {
             let c = sim.counters();
-            (c.replies_sent + c.overwritten == u64::from(N)).then_some(())
+            (c.replies_sent + c.overwritten == u64::from(N) && sim.stats().malformed >= 1)
+                .then_some(())
         });
         while let Ok(n) = pc.recv(&mut buf) {
             replies.push(packet::decode(&buf[..n]).unwrap().c_count);
