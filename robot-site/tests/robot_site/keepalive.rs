@@ -230,7 +230,16 @@ fn the_keep_alive_does_not_keep_a_lapsed_leases_epoch_driving() {
             assert_eq!(out.q_cmd, q, "moved after stopping, at {} ms", t / MS);
         }
     }
-    assert!(states.contains(&SiteState::Holding), "{states:?}");
+    // The hold took effect at the lapse: holding (braking), or at once stopped when the arm was
+    // already at rest (it has been still for 650 ms: session 10's filter settles exactly there,
+    // session 9's still crept and held for one cycle).
+    assert!(
+        matches!(
+            states.first(),
+            Some(SiteState::Holding | SiteState::Stopped)
+        ),
+        "{states:?}"
+    );
     assert!(stopped_at.is_some(), "never stopped");
     // The keep-alive kept sending the engaged epoch after the lease came back (it clutches out
     // only 250 ms into the stall) and every one of those commands was refused as ended.
