@@ -36,6 +36,7 @@ use super::cycle::{ControlCycle, ControllerPort};
 use crate::kinematics::Joints;
 use crate::melfa::driver::DriverHandle;
 use crate::melfa::mono_now_ns;
+use crate::melfa::realtime::{RtPolicy, enter_realtime};
 use crate::pipeline::intake::{CmdAge, Reject};
 use crate::pipeline::supervisor::{EdgeLimit, FaultReason, HoldReason, PipelineEvent};
 use crate::pipeline::{Pipeline, PipelineCounters};
@@ -385,12 +386,18 @@ impl WallClock {
 
 impl Control {
     /// Starts the thread. The pipeline is seeded from the driver's first encoder reading.
+    /// `realtime` is the scheduling the thread asks for (`(policy, SCHED_FIFO priority)`): the
+    /// site asks for one step below the driver's, so the cycle keeper always wins, but the
+    /// step is not starved by the rest of the process either (a shutdown's burst of tokio and
+    /// Zenoh work made it late right at a stop request: the driver then coasted a cycle and
+    /// caught up within its shaper's bound).
     pub fn start(
         pipeline: Pipeline,
         driver: DriverHandle,
         cycle_ns: u64,
         recorder: Option<RecordSink>,
         clock: WallClock,
+        realtime: (RtPolicy, i32),
     ) -> std::io::Result<Self> {
         let shared = Arc::new(ControlShared::new());
         let s = shared.clone();
@@ -398,6 +405,8 @@ impl Control {
         let thread = std::thread::Builder::new()
             .name("site-control".into())
             .spawn(move || {
+                // A refusal warns once and carries on with normal scheduling.
+                let _ = enter_realtime("site-control", realtime.0, realtime.1);
                 let mut l = Loop {
                     cycle: ControlCycle::new(pipeline, &q0, cycle_ns, recorder),
                     port: driver,

@@ -117,8 +117,14 @@ pub async fn start(
         };
     let mut dcfg = DriverConfig::new(robot).with_cycle(cfg.cycle());
     // The cycle-keeping thread asks for SCHED_FIFO + mlockall per `controller.realtime`
-    // (DESIGN §6.4); the control thread stays normal: the driver coasts when it is late.
+    // (DESIGN §6.4); the control thread asks for the same policy one priority below it (the
+    // driver still coasts when the step is late, but the step is no longer starved by the
+    // process's own bursts, e.g. at a shutdown).
     dcfg.realtime = cfg.controller.realtime;
+    let control_rt = (
+        cfg.controller.realtime,
+        dcfg.rt_priority.saturating_sub(1).max(1),
+    );
     dcfg.hand_io = HandIo {
         bit_top: cfg.controller.hand_bit_top,
         ..HandIo::default()
@@ -165,6 +171,7 @@ pub async fn start(
         cycle_ns,
         recorder.as_ref().map(|r| r.sink()),
         wall_clock,
+        control_rt,
     )
     .map_err(SiteError::Thread)?;
 

@@ -389,8 +389,9 @@ where
     // pipeline's jerk-limited brake has ramped in (`brake_ramp_s`, plus the cycles until the
     // request is seen), never above the speed at the request.
     //
-    // While it ramps in, the site's control thread (not real-time) may miss a cycle on a busy
-    // machine: the driver's shaper then coasts one cycle and catches the next set-point up within
+    // While it ramps in, the site's control thread may miss a cycle on a busy machine (seen
+    // while it ran with normal scheduling, before session 10; it now asks for SCHED_FIFO one
+    // step below the driver, and where that is refused it is as before): the driver's shaper then coasts one cycle and catches the next set-point up within
     // its own per-joint acceleration bound (`DriverConfig::max_acc_rad_s2`, 2 × the URDF's), which
     // makes one or two steps up to ≈ 1.7 × the step at speed (seen in CI and in 5 of 6 runs beside
     // two busy loops; 0 of 12 alone). That is the shaper doing its job, so in that window each
