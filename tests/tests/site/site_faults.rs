@@ -639,3 +639,58 @@ async fn a_stale_wrench_while_engaged_holds_with_wrench_stale() {
     renew.abort();
     site.shutdown().await.unwrap();
 }
+
+/// `(policy, rt_priority)` of this process's thread named `name`, from /proc/self/task/*/stat
+/// (fields 40 and 41; the name field, in parentheses, may hold spaces).
+fn thread_sched(name: &str) -> Option<(u32, u32)> {
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let dir = task.ok()?.path();
+        let comm = std::fs::read_to_string(dir.join("comm")).ok()?;
+        if comm.trim() != name {
+            continue;
+        }
+        let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+        let rest = &stat[stat.rfind(')')? + 2..];
+        // `rest` starts at field 3 (state): field n is index n − 3.
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        return Some((f.get(38)?.parse().ok()?, f.get(37)?.parse().ok()?));
+    }
+    None
+}
+
+/// The control thread asks for SCHED_FIFO one priority below the driver's under
+/// `controller.realtime = "auto"` (session 10: with normal scheduling, a shutdown's own work made
+/// the step late right at the brake's start). Where this process may not have SCHED_FIFO (a
+/// probe thread is refused), it runs normally instead.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_control_thread_runs_real_time_one_below_the_driver_where_allowed() {
+    let _serial = SERIAL.lock().await;
+    let allowed = std::thread::spawn(|| enter_realtime("probe", RtPolicy::Auto, 1).fifo)
+        .join()
+        .unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut cfg = teleop_tests::site_defaults().unwrap();
+    cfg.zenoh.listen = vec![ep];
+    cfg.zenoh.multicast = false;
+    let site = teleop_robot_site::site::start(&cfg, Default::default())
+        .await
+        .unwrap();
+    // The thread asks as its first step: give it a moment to have started.
+    let t0 = Instant::now();
+    let (control, driver) = loop {
+        let control = thread_sched("site-control").expect("a site-control thread");
+        let driver = thread_sched("melfa-rt").expect("the driver's thread");
+        if !allowed || control.0 != 0 || t0.elapsed() > Duration::from_secs(2) {
+            break (control, driver);
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    site.shutdown().await.unwrap();
+    const SCHED_FIFO: u32 = 1;
+    if allowed {
+        assert_eq!(driver.0, SCHED_FIFO, "driver {driver:?}");
+        assert_eq!(control, (SCHED_FIFO, driver.1 - 1), "driver {driver:?}");
+    } else {
+        assert_eq!(control.0, 0, "normal scheduling when refused: {control:?}");
+    }
+}
