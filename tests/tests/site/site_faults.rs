@@ -665,7 +665,10 @@ fn thread_sched(name: &str) -> Option<(u32, u32)> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_control_thread_runs_real_time_one_below_the_driver_where_allowed() {
     let _serial = SERIAL.lock().await;
-    let allowed = std::thread::spawn(|| enter_realtime("probe", RtPolicy::Auto, 1).fifo)
+    let allowed = std::thread::Builder::new()
+        .name("rt-probe".into())
+        .spawn(|| enter_realtime("rt-probe", RtPolicy::Auto, 1).fifo)
+        .unwrap()
         .join()
         .unwrap();
     let ep = format!("tcp/127.0.0.1:{}", free_port());
