@@ -9,6 +9,7 @@
 //! the operator in the key, so a router ACL can grant each identity its own lease key only
 //! (docs/SECURITY.md).
 
+use crate::camera::CameraName;
 use crate::ids::{CellId, OperatorId, check_id};
 
 /// Top-level prefix of every Teleop key.
@@ -165,6 +166,31 @@ impl Keys {
     pub fn alive_operator_all(&self) -> String {
         format!("{}/alive/operator/*", self.prefix)
     }
+    /// `teleop/{cell}/site/camera/{name}`: camera `name`'s H.264 access units.
+    pub fn camera(&self, name: &CameraName) -> String {
+        self.site(&format!("camera/{}", name.as_str()))
+    }
+    /// `teleop/{cell}/site/camera/*`: every camera's access units.
+    pub fn camera_all(&self) -> String {
+        self.site("camera/*")
+    }
+    /// `teleop/{cell}/site/camera/{name}/keyframe`: the queryable that forces an IDR.
+    pub fn camera_keyframe(&self, name: &CameraName) -> String {
+        format!("{}/keyframe", self.camera(name))
+    }
+    /// The camera name in a `…/site/camera/{name}` key of this cell; `None` for any other key.
+    pub fn camera_of(&self, key: &str) -> Option<CameraName> {
+        let name = key.strip_prefix(self.site("camera/").as_str())?;
+        CameraName::new(name).ok()
+    }
+    /// `teleop/{cell}/operator/{op}/camera_drawn`: `CameraDrawn`, operator → site.
+    pub fn camera_drawn(&self, op: &OperatorId) -> String {
+        format!("{}/operator/{}/camera_drawn", self.prefix, op.as_str())
+    }
+    /// `teleop/{cell}/operator/*/camera_drawn`: the site's subscription to every draw report.
+    pub fn camera_drawn_all(&self) -> String {
+        format!("{}/operator/*/camera_drawn", self.prefix)
+    }
     /// `teleop/{cell}/site/*`: everything the site publishes.
     pub fn site_all(&self) -> String {
         self.site("*")
@@ -174,13 +200,13 @@ impl Keys {
         format!("{}/**", self.prefix)
     }
 
-    /// The operator id in a `…/operator/{op}/cmd` (or `…/clock`) key, or in an
+    /// The operator id in a `…/operator/{op}/cmd` (or `…/clock`, `…/camera_drawn`) key, or in an
     /// `…/alive/operator/{op}` token; `None` if the key is not of this cell or the id is invalid.
     pub fn operator_of(&self, key: &str) -> Option<OperatorId> {
         let rest = key.strip_prefix(&self.prefix)?.strip_prefix('/')?;
         let id = if let Some(r) = rest.strip_prefix("operator/") {
             let (id, leaf) = r.split_once('/')?;
-            if leaf != "cmd" && leaf != "clock" {
+            if leaf != "cmd" && leaf != "clock" && leaf != "camera_drawn" {
                 return None;
             }
             id

@@ -5,6 +5,7 @@
 //! validation, the pose math both agents share and the NTP-style clock arithmetic. It must never
 //! do I/O: no sockets, no files, no async runtime, no Zenoh. Everything else depends on it.
 //!
+//! - [`camera`]: camera names, the frame attachment, draw reports, the delay stage names.
 //! - [`ids`]: validated [`CellId`] / [`OperatorId`] newtypes.
 //! - [`keys`]: key-expression builders for every key of DESIGN §4 ([`Keys`]).
 //! - [`messages`]: the serde types of DESIGN §5, field names exactly as in the contract.
@@ -24,6 +25,7 @@
 
 #![warn(missing_docs)]
 
+pub mod camera;
 pub mod codec;
 pub mod ids;
 pub mod keys;

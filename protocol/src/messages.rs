@@ -305,6 +305,14 @@ pub struct SiteStatus {
     /// The contact mode (extension, DESIGN §6.3a): `off` or `stiffness`; absent from older sites.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contact: Option<String>,
+    /// One entry per configured camera (extension; empty when the site has none).
+    #[serde(default)]
+    pub cameras: Vec<crate::camera::CameraStatus>,
+    /// The camera delay ledger per camera name: p50/p99 of each stage from capture to a
+    /// viewer's draw, over the last seconds of draw reports (extension); absent when no viewer
+    /// reported a draw.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_ms: Option<std::collections::BTreeMap<String, LedgerMs>>,
 }
 
 /// The latency ledger in [`SiteStatus`]: per stage, in order from the hand to the arm

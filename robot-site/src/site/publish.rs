@@ -98,6 +98,8 @@ pub fn status(p: StatusParts<'_>) -> SiteStatus {
         limit: snap.and_then(|s| s.limit).map(|l| l.code().to_owned()),
         ledger_ms: p.ledger,
         contact: Some(p.info.contact.as_str().to_owned()),
+        cameras: Vec::new(),
+        camera_ms: None,
     }
 }
 
