@@ -87,6 +87,8 @@ pub struct RawConfig {
     pub foxglove: teleop_viz::FoxgloveConfig,
     /// `[web]`: the browser page (`bind`, `--web`), off unless set.
     pub web: crate::web::WebConfig,
+    /// `[camera]`: the site's cameras for the page and rosbridge (`jpeg_hz`, `max_frame_bytes`).
+    pub camera: crate::camera::CameraConfig,
 }
 
 /// `[operator]`.
@@ -347,6 +349,8 @@ pub struct Config {
     pub foxglove: Option<std::net::SocketAddr>,
     /// The browser page, if enabled (`[web]`, `--web`).
     pub web: Option<crate::web::WebSettings>,
+    /// The cameras, if enabled (`[camera]`).
+    pub camera: Option<crate::camera::CameraSettings>,
     /// What was validated (for `print-config`).
     pub raw: RawConfig,
 }
@@ -569,6 +573,10 @@ impl Config {
             .web
             .settings()
             .map_err(|(key, message)| invalid(key, message))?;
+        let camera = raw
+            .camera
+            .settings()
+            .map_err(|(key, message)| invalid(key, message))?;
         if web.is_some() && rosbridge.is_none() {
             return Err(invalid(
                 "web.bind",
@@ -581,6 +589,7 @@ impl Config {
             zenoh,
             rosbridge,
             web,
+            camera,
             input,
             rate_hz,
             link,
@@ -631,6 +640,26 @@ mod tests {
                 .unwrap()
                 .web
                 .is_none()
+        );
+    }
+
+    #[test]
+    fn camera_section_is_validated_and_rejects_unknown_keys() {
+        let raw = RawConfig::from_toml("[camera]\njpeg_hz = 5\n", Path::new("op.toml")).unwrap();
+        let c = Config::from_raw(raw).unwrap();
+        assert_eq!(c.camera.unwrap().jpeg_period_ns, 200_000_000);
+        let e = RawConfig::from_toml("[camera]\njpeg_hzz = 5\n", Path::new("op.toml")).unwrap_err();
+        assert!(e.to_string().contains("jpeg_hzz"), "{e}");
+        let raw = RawConfig::from_toml("[camera]\njpeg_hz = 0\n", Path::new("op.toml")).unwrap();
+        let e = Config::from_raw(raw).unwrap_err().to_string();
+        assert!(e.starts_with("camera.jpeg_hz"), "{e}");
+        assert_eq!(
+            Config::from_raw(RawConfig::default())
+                .unwrap()
+                .camera
+                .unwrap()
+                .max_frame_bytes,
+            1 << 20
         );
     }
 

@@ -7,7 +7,9 @@
 //! - [`replay`]: recording and replay of raw VR input.
 //! - [`predict`]: the predictive ghost (`/teleop/predicted_pose`), a pure model of the site.
 //! - [`web`]: the browser page (`--web`): static assets and rosbridge on one origin.
+//! - [`camera`]: the site's cameras to the page's viewers, rosbridge JPEG, draw reports.
 
+pub mod camera;
 pub mod check;
 pub mod config;
 pub mod foxglove;

@@ -54,6 +54,9 @@ pub enum RunError {
     /// The browser page could not start (`--web`).
     #[error(transparent)]
     Web(#[from] crate::web::WebError),
+    /// The cameras could not start.
+    #[error(transparent)]
+    Camera(#[from] crate::camera::CameraError),
     /// The main loop panicked or was cancelled.
     #[error("operator main loop ended abnormally: {0}")]
     Join(String),
@@ -67,6 +70,7 @@ pub struct OperatorHandle {
     main: JoinHandle<()>,
     live: Option<crate::foxglove::OperatorLive>,
     web: Option<crate::web::WebServer>,
+    cameras: Option<crate::camera::CameraService>,
 }
 
 impl std::fmt::Debug for OperatorHandle {
@@ -92,6 +96,11 @@ impl OperatorHandle {
     /// The live Foxglove view, if enabled (`--foxglove`).
     pub fn foxglove(&self) -> Option<&crate::foxglove::OperatorLive> {
         self.live.as_ref()
+    }
+
+    /// The camera side (`[camera]`, on by default): its hub and counters.
+    pub fn cameras(&self) -> Option<&crate::camera::CameraService> {
+        self.cameras.as_ref()
     }
 
     /// The link state shown to Unity.
@@ -126,6 +135,7 @@ impl OperatorHandle {
         }
         drop(self.live);
         drop(self.web);
+        drop(self.cameras);
         joined.map_err(|e| RunError::Join(e.to_string()))
     }
 }
@@ -147,6 +157,7 @@ pub async fn start(
     let (tx, rx) = mpsc::channel(1024);
     let mut bridge = None;
     let mut web = None;
+    let cameras;
     let link = if let Some(settings) = &config.rosbridge {
         // The fetcher needs the link's session and keys; build it from the session directly
         // so the server can start before the link's subscriptions (which feed the server).
@@ -154,8 +165,10 @@ pub async fn start(
         let server = BridgeServer::start(settings.clone(), Arc::new(fetch), tx).await?;
         let b = server.bridge();
         bridge = Some(server);
+        cameras = start_cameras(&session, config, Some((b.clone(), config.link.style))).await?;
         if let Some(w) = &config.web {
-            web = Some(crate::web::WebServer::start(w, b.clone()).await?);
+            let hub = cameras.as_ref().map(crate::camera::CameraService::hub);
+            web = Some(crate::web::WebServer::start_with_cameras(w, b.clone(), hub).await?);
         }
         Link::start(
             session,
@@ -170,6 +183,7 @@ pub async fn start(
         if config.web.is_some() {
             return Err(crate::web::WebError::NoBridge.into());
         }
+        cameras = start_cameras(&session, config, None).await?;
         Link::start(session, &config.cell, &config.operator, &config.link, None).await?
     };
     let link = Arc::new(link);
@@ -195,7 +209,27 @@ pub async fn start(
         main,
         live,
         web,
+        cameras,
     })
+}
+
+async fn start_cameras(
+    session: &Session,
+    config: &Config,
+    bridge: Option<(crate::rosbridge::Bridge, crate::rosbridge::HeaderStyle)>,
+) -> Result<Option<crate::camera::CameraService>, RunError> {
+    let Some(settings) = &config.camera else {
+        return Ok(None);
+    };
+    let s = crate::camera::CameraService::start(
+        session.clone(),
+        &config.cell,
+        &config.operator,
+        settings.clone(),
+        bridge,
+    )
+    .await?;
+    Ok(Some(s))
 }
 
 /// Opens the session from `config`, runs until `shutdown` completes (or the input source is

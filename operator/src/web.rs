@@ -6,6 +6,11 @@
 //! `--web-tls CERT KEY` the same port speaks TLS, so a headset off localhost gets a secure
 //! context (WebXR needs one) and the page's `wss://…/rosbridge` uses the same certificate.
 //!
+//! The cameras ride on the same origin too: `GET /cameras` lists them (JSON,
+//! [`crate::camera::CameraInfo`]) and `/camera/{name}` is the WebSocket of one camera's frames,
+//! its clock sync and draw reports ([`crate::camera::wire`]), under the same Origin check as
+//! `/rosbridge`.
+//!
 //! The server only reads files below the assets directory: a request path is accepted only when
 //! every segment is made of `[A-Za-z0-9._-]` and none is `..` or starts with a dot. Nothing is
 //! fetched at run time (no CDN): the page's third-party JavaScript is bundled from npm at build
@@ -28,10 +33,17 @@ use tokio_tungstenite::WebSocketStream;
 use tokio_tungstenite::tungstenite::handshake::derive_accept_key;
 use tokio_tungstenite::tungstenite::protocol::Role;
 
+use teleop_protocol::camera::CameraName;
+
+use crate::camera::CameraHub;
 use crate::rosbridge::Bridge;
 
 /// The path of the rosbridge WebSocket on the page's origin.
 pub const ROSBRIDGE_PATH: &str = "/rosbridge";
+/// The camera list (`GET`, JSON).
+pub const CAMERAS_PATH: &str = "/cameras";
+/// The prefix of a camera's WebSocket, `/camera/{name}`.
+pub const CAMERA_PREFIX: &str = "/camera/";
 /// Largest request head read, bytes.
 pub const MAX_HEAD_BYTES: usize = 16 * 1024;
 /// A request head must arrive within this long (also the keep-alive idle timeout).
@@ -214,8 +226,18 @@ pub fn check_tls(cert: &Path, key: &Path) -> Result<(), WebError> {
 }
 
 impl WebServer {
-    /// Checks the built page, binds, and serves it with `bridge` on [`ROSBRIDGE_PATH`].
+    /// Checks the built page, binds, and serves it with `bridge` on [`ROSBRIDGE_PATH`] (no
+    /// cameras).
     pub async fn start(settings: &WebSettings, bridge: Bridge) -> Result<Self, WebError> {
+        Self::start_with_cameras(settings, bridge, None).await
+    }
+
+    /// As [`WebServer::start`], with `cameras` on [`CAMERAS_PATH`] and `/camera/{name}`.
+    pub async fn start_with_cameras(
+        settings: &WebSettings,
+        bridge: Bridge,
+        cameras: Option<CameraHub>,
+    ) -> Result<Self, WebError> {
         check_assets(&settings.assets_dir)?;
         let tls = match &settings.tls {
             Some((c, k)) => Some(tls_acceptor(c, k)?),
@@ -235,7 +257,7 @@ impl WebServer {
         tracing::info!(%addr, "web page on {scheme}://{addr}/ (rosbridge on {ROSBRIDGE_PATH})");
         let has_tls = tls.is_some();
         let assets: Arc<Path> = Arc::from(settings.assets_dir.as_path());
-        let task = tokio::spawn(accept_loop(listener, assets, bridge, tls));
+        let task = tokio::spawn(accept_loop(listener, assets, bridge, cameras, tls));
         Ok(Self {
             addr,
             tls: has_tls,
@@ -253,6 +275,7 @@ async fn accept_loop(
     listener: TcpListener,
     assets: Arc<Path>,
     bridge: Bridge,
+    cameras: Option<CameraHub>,
     tls: Option<tokio_rustls::TlsAcceptor>,
 ) {
     // Dropping the set (when this task is aborted) closes every connection.
@@ -269,17 +292,18 @@ async fn accept_loop(
                     }
                 };
                 let _ = stream.set_nodelay(true);
-                let (assets, bridge, tls) = (assets.clone(), bridge.clone(), tls.clone());
+                let (assets, tls) = (assets.clone(), tls.clone());
+                let ends = Ends { bridge: bridge.clone(), cameras: cameras.clone() };
                 conns.spawn(async move {
                     match tls {
                         Some(acceptor) => {
                             match tokio::time::timeout(HEAD_TIMEOUT, acceptor.accept(stream)).await {
-                                Ok(Ok(s)) => serve_conn(s, peer, &assets, &bridge).await,
+                                Ok(Ok(s)) => serve_conn(s, peer, &assets, &ends).await,
                                 Ok(Err(e)) => tracing::debug!(%peer, error = %e, "web TLS handshake failed"),
                                 Err(_) => tracing::debug!(%peer, "web TLS handshake timed out"),
                             }
                         }
-                        None => serve_conn(stream, peer, &assets, &bridge).await,
+                        None => serve_conn(stream, peer, &assets, &ends).await,
                     }
                 });
             }
@@ -442,14 +466,35 @@ async fn respond<S: AsyncWrite + Unpin>(
     s.flush().await
 }
 
-async fn serve_conn<S>(mut s: S, peer: SocketAddr, assets: &Path, bridge: &Bridge)
+/// What the page's WebSockets lead to.
+struct Ends {
+    bridge: Bridge,
+    cameras: Option<CameraHub>,
+}
+
+/// A WebSocket upgrade asked for: its `Sec-WebSocket-Key` and where it goes.
+enum Upgrade {
+    Rosbridge(String),
+    Camera(String, CameraName),
+}
+
+/// The camera list's JSON body.
+fn cameras_body(cameras: Option<&CameraHub>) -> Vec<u8> {
+    let list = cameras.map(CameraHub::cameras).unwrap_or_default();
+    serde_json::to_vec(&serde_json::json!({ "cameras": list })).unwrap_or_default()
+}
+
+async fn serve_conn<S>(mut s: S, peer: SocketAddr, assets: &Path, ends: &Ends)
 where
     S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
-    let Some(key) = serve_http(&mut s, peer, assets).await else {
+    let Some(upgrade) = serve_http(&mut s, peer, assets, ends.cameras.as_ref()).await else {
         // A clean close (TLS: close_notify, so a client can tell it from a truncation).
         let _ = s.shutdown().await;
         return;
+    };
+    let key = match &upgrade {
+        Upgrade::Rosbridge(k) | Upgrade::Camera(k, _) => k,
     };
     let accept = derive_accept_key(key.as_bytes());
     let reply = format!(
@@ -464,12 +509,24 @@ where
         Some(crate::rosbridge::server::ws_config()),
     )
     .await;
-    bridge.serve_upgraded(ws, peer).await;
+    match upgrade {
+        Upgrade::Rosbridge(_) => ends.bridge.serve_upgraded(ws, peer).await,
+        Upgrade::Camera(_, name) => {
+            if let Some(c) = &ends.cameras {
+                c.serve_viewer(ws, name, peer).await;
+            }
+        }
+    }
 }
 
 /// Serves HTTP requests until the connection should close (`None`) or a WebSocket upgrade of
-/// [`ROSBRIDGE_PATH`] is asked for (its `Sec-WebSocket-Key`).
-async fn serve_http<S>(mut s: &mut S, peer: SocketAddr, assets: &Path) -> Option<String>
+/// [`ROSBRIDGE_PATH`] or of a camera's `/camera/{name}` is asked for.
+async fn serve_http<S>(
+    mut s: &mut S,
+    peer: SocketAddr,
+    assets: &Path,
+    cameras: Option<&CameraHub>,
+) -> Option<Upgrade>
 where
     S: AsyncRead + AsyncWrite + Unpin,
 {
@@ -497,13 +554,28 @@ where
             }
         };
         buf.drain(..head.len);
-        if head.path == ROSBRIDGE_PATH {
+        let camera = match head.path.strip_prefix(CAMERA_PREFIX) {
+            Some(n) => match (CameraName::new(n), cameras) {
+                (Ok(name), Some(_)) => Some(name),
+                _ => {
+                    refuse(&mut s, "404 Not Found", b"no such camera\n").await;
+                    return None;
+                }
+            },
+            None => None,
+        };
+        if head.path == ROSBRIDGE_PATH || camera.is_some() {
+            let what = if camera.is_some() {
+                "camera"
+            } else {
+                "rosbridge"
+            };
             if head.cross_origin {
-                tracing::warn!(%peer, "rosbridge upgrade from another origin refused");
+                tracing::warn!(%peer, "{what} upgrade from another origin refused");
                 refuse(
                     &mut s,
                     "403 Forbidden",
-                    b"rosbridge only for this origin's page\n",
+                    b"this WebSocket is only for this origin's page\n",
                 )
                 .await;
                 return None;
@@ -512,7 +584,7 @@ where
                 refuse(
                     &mut s,
                     "426 Upgrade Required",
-                    b"rosbridge is a WebSocket\n",
+                    format!("{what} is a WebSocket\n").as_bytes(),
                 )
                 .await;
                 return None;
@@ -522,13 +594,32 @@ where
                 refuse(&mut s, "400 Bad Request", b"bad request\n").await;
                 return None;
             }
-            return Some(key);
+            return Some(match camera {
+                Some(name) => Upgrade::Camera(key, name),
+                None => Upgrade::Rosbridge(key),
+            });
         }
         let head_only = head.method == "HEAD";
         let close = head.close || head.has_body;
         if head.has_body || !(head_only || head.method == "GET") {
             refuse(&mut s, "405 Method Not Allowed", b"GET only\n").await;
             return None;
+        }
+        if head.path == CAMERAS_PATH {
+            let body = cameras_body(cameras);
+            let sent = respond(
+                &mut s,
+                "200 OK",
+                "application/json",
+                &body,
+                head_only,
+                close,
+            )
+            .await;
+            if sent.is_err() || close {
+                return None;
+            }
+            continue;
         }
         let file = asset_path(assets, &head.path);
         let body = match &file {

@@ -7,6 +7,9 @@
 // clutch), /teleop/gripper and /teleop/estop (docs/UNITY.md). The agent does the rest (delta
 // since clutch-in, scale, lease gating, keep-alive, watchdogs).
 //
+// The site's cameras (video.js): a 2D canvas beside the 3D view, a movable screen in VR, fed by
+// the agent's `/camera/{name}` WebSocket and decoded with WebCodecs.
+//
 // `?xr=emulate` installs Meta's WebXR emulator (iwer) before anything looks at navigator.xr:
 // the tests drive the emulated headset and controllers through `window.teleopXR`.
 
@@ -14,6 +17,7 @@ import * as THREE from 'three';
 import URDFLoader from 'urdf-loader';
 import { Ros, Topic, Param } from 'roslib';
 import { XRDevice, metaQuest3 } from 'iwer';
+import { startVideo } from './video.js';
 
 const params = new URLSearchParams(location.search);
 const emulated = params.get('xr') === 'emulate';
@@ -168,6 +172,8 @@ scene.add(sun);
 const grid = new THREE.GridHelper(4, 40, 0x666666, 0x3a3f46);
 scene.add(grid);
 
+const video = startVideo({ scene, $, state });
+
 const root = new THREE.Group();
 root.rotation.x = -Math.PI / 2;
 scene.add(root);
@@ -225,13 +231,15 @@ camera.position.set(1.1, 0.8, 1.0);
 camera.lookAt(0.3, 0.4, 0);
 
 function resize() {
-  const w = window.innerWidth;
-  const h = window.innerHeight;
+  // The 3D view's own box: the page gives the camera panel the right part when there is one.
+  const w = canvas.clientWidth || window.innerWidth;
+  const h = canvas.clientHeight || window.innerHeight;
   renderer.setSize(w, h, false);
   camera.aspect = w / Math.max(h, 1);
   camera.updateProjectionMatrix();
 }
 window.addEventListener('resize', resize);
+new ResizeObserver(resize).observe(canvas);
 resize();
 
 // ---------------------------------------------------------------------------------------------
@@ -348,8 +356,10 @@ vrButton.addEventListener('click', async () => {
   state.mode = 'vr';
   root.position.set(0.5, 0, -0.8);
   root.rotation.set(-Math.PI / 2, 0, Math.PI / 2);
+  video.enterVr();
   session.addEventListener('end', () => {
     xrSession = null;
+    video.exitVr();
     state.mode = 'desktop';
     setVrClutch(false);
     root.position.set(0, 0, 0);
@@ -378,6 +388,7 @@ function xrInput(frame) {
   const refSpace = renderer.xr.getReferenceSpace();
   if (!frame || !refSpace) return;
   state.xr.frames += 1;
+  video.xrInput(frame, refSpace);
   for (const source of frame.session.inputSources) {
     if (source.handedness !== 'right' || !source.gripSpace || !source.gamepad) continue;
     state.xr.right += 1;
@@ -434,6 +445,7 @@ function hud(now) {
   $('force').textContent = state.force === undefined ? '–' : `${fmt(state.force, 1)} N`;
   $('clutch').textContent = state.clutch ? 'in' : 'out';
   $('mode').textContent = state.mode;
+  video.hud(now);
   if (state.joints) {
     for (const td of document.querySelectorAll('[data-joint]')) {
       td.textContent = fmt(state.joints[td.dataset.joint], 4);
@@ -460,6 +472,7 @@ renderer.setAnimationLoop((t, frame) => {
   const now = performance.now();
   hud(now);
   if ((!frame || emulated) && now < nextRenderAt) return;
+  video.beforeRender();
   renderer.render(scene, camera);
   const took = performance.now() - now;
   state.timing.maxFrameMs = Math.max(state.timing.maxFrameMs, took);

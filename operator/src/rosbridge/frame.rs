@@ -72,6 +72,11 @@ pub enum OutboundKind {
     CommandedPose,
     /// `geometry_msgs/PoseStamped`: the predicted pose (`crate::predict`).
     PredictedPose,
+    /// `sensor_msgs/CompressedImage`: a camera's JPEG pictures, `/camera/{name}/image/compressed`
+    /// (`crate::camera::ros`).
+    CameraImage,
+    /// `std_msgs/Float64`: a camera picture's age, `/camera/{name}/age_ms`.
+    CameraAgeMs,
 }
 
 impl OutboundKind {
@@ -84,7 +89,23 @@ impl OutboundKind {
                 "geometry_msgs/PoseStamped"
             }
             Self::Status => "std_msgs/String",
+            Self::CameraImage => "sensor_msgs/CompressedImage",
+            Self::CameraAgeMs => "std_msgs/Float64",
         }
+    }
+}
+
+/// The camera topics every operator serves, whatever its topic table: `/camera/{name}/image/
+/// compressed` and `/camera/{name}/age_ms` for any valid camera name (the site's cameras are
+/// learnt at run time).
+pub fn camera_topic(topic: &str) -> Option<OutboundKind> {
+    let rest = topic.strip_prefix("/camera/")?;
+    let (name, leaf) = rest.split_once('/')?;
+    teleop_protocol::camera::CameraName::new(name).ok()?;
+    match leaf {
+        "image/compressed" => Some(OutboundKind::CameraImage),
+        "age_ms" => Some(OutboundKind::CameraAgeMs),
+        _ => None,
     }
 }
 
@@ -111,6 +132,7 @@ impl TopicTable {
             .iter()
             .find(|(t, _)| t == topic)
             .map(|(_, k)| *k)
+            .or_else(|| camera_topic(topic))
     }
     /// The topic name of an outbound kind, if configured.
     pub fn outbound_topic(&self, kind: OutboundKind) -> Option<&str> {
@@ -820,6 +842,36 @@ mod tests {
         assert!(handle_frame(&mut s, &t, ok1).is_empty());
         let bad = br#"{"op":"advertise","topic":"/teleop/engage","type":"std_msgs/String"}"#;
         assert_eq!(replies(&handle_frame(&mut s, &t, bad))[0]["level"], "error");
+    }
+
+    #[test]
+    fn camera_topics_are_served_for_valid_names_only() {
+        let t = table();
+        let mut s = ClientState::new();
+        let a = handle_frame(&mut s, &t, br#"{"op":"subscribe","topic":"/camera/sim/image/compressed","type":"sensor_msgs/msg/CompressedImage"}"#);
+        assert_eq!(
+            a,
+            vec![Action::Subscribe {
+                topic: "/camera/sim/image/compressed".into(),
+                throttle_ms: 0,
+                queue_length: 0
+            }]
+        );
+        let a = handle_frame(
+            &mut s,
+            &t,
+            br#"{"op":"subscribe","topic":"/camera/sim/age_ms"}"#,
+        );
+        assert!(matches!(a[..], [Action::Subscribe { .. }]), "{a:?}");
+        for bad in [
+            br#"{"op":"subscribe","topic":"/camera/Sim/image/compressed"}"#.as_slice(),
+            br#"{"op":"subscribe","topic":"/camera/sim/image/raw"}"#,
+            br#"{"op":"subscribe","topic":"/camera/sim/image/compressed","type":"sensor_msgs/Image"}"#,
+        ] {
+            let a = handle_frame(&mut s, &t, bad);
+            assert!(matches!(a[..], [Action::Reply(_)]), "{a:?}");
+        }
+        assert_eq!(s.errors, 3);
     }
 
     #[test]
