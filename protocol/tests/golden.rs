@@ -90,8 +90,12 @@ fn site_status() {
             "counters":{"accepted":1,"stale":2,"invalid":3,"unauthorized":4,"duplicate":5,
                         "watchdog_holds":6,"missed_replies":7,"faults":8,
                         "unsynced":9,"epoch_not_at_origin":10,"recorder_dropped":11},
-            "clock_synced":true,"force_monitoring":true,"limit":"reach"}"#,
+            "clock_synced":true,"force_monitoring":true,"limit":"reach",
+            "cameras":[{"name":"sim","fps":30.0,"kbps":1480.5,"drops":2,"frame_age_ms":12.5,
+                        "error":null}]}"#,
     );
+    assert_eq!(s.cameras[0].name, "sim");
+    assert_eq!(s.cameras[0].drops, 2);
     assert_eq!(s.state, SiteState::Holding);
     assert_eq!(s.filter, FilterKind::Smooth);
     assert_eq!(s.counters.faults, 8);
@@ -109,6 +113,7 @@ fn site_status() {
     .unwrap();
     assert!(!old.clock_synced && !old.force_monitoring && old.limit.is_none());
     assert!(old.controller.cycle_ms_measured.is_none());
+    assert!(old.cameras.is_empty() && old.camera_ms.is_none());
     let v: serde_json::Value = serde_json::from_slice(&encode(&s).unwrap()).unwrap();
     assert_eq!(
         keys_of(&v["counters"]),

@@ -37,6 +37,8 @@ pub enum Topic {
     RobotDescription,
     /// `/site/ledger`: one latency-ledger entry per command (issue 16, recorded only).
     Ledger,
+    /// `/site/camera_ledger`: one camera draw report judged on the site clock (recorded only).
+    CameraLedger,
 }
 
 /// One channel: what Foxglove is told about it.
@@ -71,7 +73,7 @@ const fn ch(
 }
 
 /// Every channel, in [`Topic`] order. Message encoding `json`, schema encoding `jsonschema`.
-pub static ALL: [ChannelSpec; 13] = [
+pub static ALL: [ChannelSpec; 14] = [
     ch(
         Topic::Target,
         "/site/target",
@@ -152,6 +154,12 @@ pub static ALL: [ChannelSpec; 13] = [
         "/site/ledger",
         "teleop.LedgerEntry",
         schemas::LEDGER_ENTRY,
+    ),
+    ch(
+        Topic::CameraLedger,
+        "/site/camera_ledger",
+        "teleop.CameraLedgerEntry",
+        crate::camera::CAMERA_LEDGER_ENTRY,
     ),
 ];
 

@@ -9,6 +9,7 @@
 //!
 //! No operator, plotting or thread-pool code: the cell-PC deploy build links this crate.
 
+pub mod camera;
 pub mod channels;
 pub mod derive;
 pub mod schemas;
@@ -18,7 +19,7 @@ use std::net::SocketAddr;
 
 pub use channels::{ChannelSpec, Topic};
 pub use derive::TfTree;
-pub use server::{Hub, LiveServer, LiveStats};
+pub use server::{ExtraChannel, Hub, LiveServer, LiveStats};
 
 /// `[foxglove]`: the live Foxglove WebSocket view, off unless `bind` is set.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -92,10 +92,34 @@ enum Out {
     Binary(Vec<u8>),
 }
 
+/// A channel a hub serves: one of the fixed table, or one added at start-up (a camera's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Chan {
+    Fixed(Topic),
+    Extra(usize),
+}
+
+/// A channel beyond the fixed table, added when the hub is made (one per camera and kind):
+/// its topic name is built at run time.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ExtraChannel {
+    /// Topic name, e.g. `/camera/sim`.
+    pub topic: String,
+    /// Schema name.
+    pub schema_name: &'static str,
+    /// JSON schema text.
+    pub schema: &'static [u8],
+    /// Latched: a new subscriber gets the last message at once.
+    pub latched: bool,
+}
+
+/// Channel id of the first extra channel (the fixed ones are 1…[`crate::channels::ALL`]`.len()`).
+const EXTRA_CHANNEL_BASE: u32 = 1000;
+
 #[derive(Debug)]
 struct Viewer {
     id: u64,
-    subs: Vec<(u32, Topic)>,
+    subs: Vec<(u32, Chan)>,
     tx: mpsc::Sender<Out>,
     queued: u64,
     dropped: u64,
@@ -130,6 +154,7 @@ struct Counters {
 pub struct Hub {
     name: String,
     topics: Vec<Topic>,
+    extra: Vec<ExtraChannel>,
     viewers: Mutex<Vec<Viewer>>,
     latched: Mutex<Vec<Latched>>,
     stats: Counters,
@@ -137,16 +162,19 @@ pub struct Hub {
     queue_frames: usize,
 }
 
-/// A latched channel's last message: topic, log time, JSON.
-type Latched = (Topic, u64, Arc<[u8]>);
+/// A latched channel's last message: channel, log time, JSON.
+type Latched = (Chan, u64, Arc<[u8]>);
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // Plain data; a panic elsewhere mid-update leaves nothing half-done that matters here.
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn channel_id(t: Topic) -> u32 {
-    t as u32 + 1
+fn channel_id(c: Chan) -> u32 {
+    match c {
+        Chan::Fixed(t) => t as u32 + 1,
+        Chan::Extra(i) => EXTRA_CHANNEL_BASE + i as u32,
+    }
 }
 
 fn message_frame(sub: u32, t_ns: u64, data: &[u8]) -> Vec<u8> {
@@ -162,9 +190,21 @@ impl Hub {
     /// A hub named `name` (shown by Foxglove) serving `topics`, each viewer queue holding
     /// `queue_frames` frames.
     pub fn new(name: &str, topics: &[Topic], queue_frames: usize) -> Hub {
+        Self::with_extra(name, topics, Vec::new(), queue_frames)
+    }
+
+    /// [`Hub::new`] serving also `extra` channels; publish on them with
+    /// [`Hub::publish_extra`] by their index in `extra`.
+    pub fn with_extra(
+        name: &str,
+        topics: &[Topic],
+        extra: Vec<ExtraChannel>,
+        queue_frames: usize,
+    ) -> Hub {
         Hub {
             name: name.to_owned(),
             topics: topics.to_vec(),
+            extra,
             viewers: Mutex::new(Vec::new()),
             latched: Mutex::new(Vec::new()),
             stats: Counters::default(),
@@ -175,9 +215,23 @@ impl Hub {
 
     /// True if some viewer subscribes to `topic` (a producer may skip building it otherwise).
     pub fn wants(&self, topic: Topic) -> bool {
+        self.wants_chan(Chan::Fixed(topic))
+    }
+
+    /// True if some viewer subscribes to extra channel `index`.
+    pub fn wants_extra(&self, index: usize) -> bool {
+        self.wants_chan(Chan::Extra(index))
+    }
+
+    fn wants_chan(&self, c: Chan) -> bool {
         lock(&self.viewers)
             .iter()
-            .any(|v| v.subs.iter().any(|(_, t)| *t == topic))
+            .any(|v| v.subs.iter().any(|(_, t)| *t == c))
+    }
+
+    /// The extra channels, in index order.
+    pub fn extra_channels(&self) -> &[ExtraChannel] {
+        &self.extra
     }
 
     /// Sends `data` (the channel's JSON) logged at `t_ns` to every viewer subscribed to
@@ -187,7 +241,19 @@ impl Hub {
         if !self.topics.contains(&topic) {
             return;
         }
-        if topic.spec().latched {
+        self.publish_chan(Chan::Fixed(topic), topic.spec().latched, t_ns, data);
+    }
+
+    /// [`Hub::publish`] on extra channel `index`; an index this hub does not have is ignored.
+    pub fn publish_extra(&self, index: usize, t_ns: u64, data: &[u8]) {
+        let Some(c) = self.extra.get(index) else {
+            return;
+        };
+        self.publish_chan(Chan::Extra(index), c.latched, t_ns, data);
+    }
+
+    fn publish_chan(&self, topic: Chan, latched: bool, t_ns: u64, data: &[u8]) {
+        if latched {
             let mut l = lock(&self.latched);
             l.retain(|(t, _, _)| *t != topic);
             l.push((topic, t_ns, Arc::from(data)));
@@ -238,14 +304,24 @@ impl Hub {
     }
 
     fn advertise(&self) -> String {
-        let channels: Vec<_> = self
-            .topics
-            .iter()
-            .map(|t| {
-                let c = t.spec();
-                json!({"id": channel_id(*t), "topic": c.name, "encoding": MESSAGE_ENCODING,
-                       "schemaName": c.schema_name,
-                       "schema": String::from_utf8_lossy(c.schema),
+        let fixed = self.topics.iter().map(|t| {
+            let c = t.spec();
+            (Chan::Fixed(*t), c.name, c.schema_name, c.schema)
+        });
+        let extra = self.extra.iter().enumerate().map(|(i, c)| {
+            (
+                Chan::Extra(i),
+                c.topic.as_str(),
+                c.schema_name,
+                c.schema,
+            )
+        });
+        let channels: Vec<_> = fixed
+            .chain(extra)
+            .map(|(id, topic, schema_name, schema)| {
+                json!({"id": channel_id(id), "topic": topic, "encoding": MESSAGE_ENCODING,
+                       "schemaName": schema_name,
+                       "schema": String::from_utf8_lossy(schema),
                        "schemaEncoding": SCHEMA_ENCODING})
             })
             .collect();
@@ -310,8 +386,9 @@ impl Hub {
             let topic = self
                 .topics
                 .iter()
-                .copied()
-                .find(|t| channel_id(*t) == s.channel_id);
+                .map(|t| Chan::Fixed(*t))
+                .chain((0..self.extra.len()).map(Chan::Extra))
+                .find(|c| channel_id(*c) == s.channel_id);
             match topic {
                 None => problems.push(format!("no channel {}", s.channel_id)),
                 Some(_) if v.subs.iter().any(|(sid, _)| *sid == s.id) => {
@@ -519,7 +596,7 @@ mod tests {
         let hub = Hub::new("t", &[Topic::JointStates, Topic::RobotDescription], 4);
         let (a, mut rx_a) = hub.add_viewer().unwrap();
         let (b, mut rx_b) = hub.add_viewer().unwrap();
-        let ch = channel_id(Topic::JointStates);
+        let ch = channel_id(Chan::Fixed(Topic::JointStates));
         let sub = format!(r#"{{"op":"subscribe","subscriptions":[{{"id":7,"channelId":{ch}}}]}}"#);
         hub.on_request(a, &sub);
         hub.on_request(b, &sub);
@@ -554,7 +631,7 @@ mod tests {
         hub.publish(Topic::RobotDescription, 5, br#"{"data":"<robot/>"}"#);
         let (a, mut rx) = hub.add_viewer().unwrap();
         let _ = frames(&mut rx);
-        let ch = channel_id(Topic::RobotDescription);
+        let ch = channel_id(Chan::Fixed(Topic::RobotDescription));
         hub.on_request(
             a,
             &format!(r#"{{"op":"subscribe","subscriptions":[{{"id":1,"channelId":{ch}}}]}}"#),
@@ -584,5 +661,44 @@ mod tests {
         hub.publish(Topic::RobotDescription, 6, b"{}");
         assert!(frames(&mut rx).is_empty());
         assert!(!hub.wants(Topic::RobotDescription));
+    }
+
+    #[test]
+    fn extra_channels_are_advertised_published_and_latched() {
+        let extra = vec![
+            ExtraChannel {
+                topic: "/camera/sim".into(),
+                schema_name: "foxglove.CompressedVideo",
+                schema: b"{}",
+                latched: false,
+            },
+            ExtraChannel {
+                topic: "/camera/sim/calibration".into(),
+                schema_name: "foxglove.CameraCalibration",
+                schema: b"{}",
+                latched: true,
+            },
+        ];
+        let hub = Hub::with_extra("t", &[Topic::Status], extra, 16);
+        hub.publish_extra(1, 3, b"{\"K\":[]}");
+        let (a, mut rx) = hub.add_viewer().unwrap();
+        let got = frames(&mut rx);
+        let Some(Out::Text(adv)) = got.get(1) else {
+            panic!("no advertise: {got:?}")
+        };
+        assert!(adv.contains("/camera/sim/calibration") && adv.contains("\"id\":1001"));
+        hub.on_request(
+            a,
+            r#"{"op":"subscribe","subscriptions":[{"id":4,"channelId":1000},{"id":5,"channelId":1001}]}"#,
+        );
+        // The latched calibration arrives on subscribing; the video only once published.
+        let got = frames(&mut rx);
+        assert!(matches!(&got[..], [Out::Binary(f)] if f[1..5] == 5u32.to_le_bytes()));
+        assert!(hub.wants_extra(0));
+        hub.publish_extra(0, 9, b"{}");
+        hub.publish_extra(7, 9, b"{}");
+        let got = frames(&mut rx);
+        assert!(matches!(&got[..], [Out::Binary(f)] if f[1..5] == 4u32.to_le_bytes()));
+        assert_eq!(hub.stats().bad_requests, 0);
     }
 }
