@@ -7,7 +7,11 @@
 //! every time stamp is passed in. The site and the operator build their camera threads on it.
 //!
 //! - [`frame`]: [`frame::RgbFrame`], the one picture type every module exchanges.
+//! - [`render`]: [`render::Renderer`], the software renderer of the simulated cell.
+//! - [`scene`]: [`scene::Scene`] and the camera model (intrinsics, optical-frame pose, projection).
 
 #![warn(missing_docs)]
 
 pub mod frame;
+pub mod render;
+pub mod scene;
