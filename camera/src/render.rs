@@ -309,7 +309,7 @@ fn rasterize(
     let x_max = (width - 1) as f64;
     let y_first = v0.y.min(v1.y).min(v2.y).max(0.0).ceil();
     let y_last = v0.y.max(v1.y).max(v2.y).min((height - 1) as f64).floor();
-    if !(y_first <= y_last) {
+    if y_first > y_last {
         return;
     }
     for y in y_first as usize..=y_last as usize {
@@ -326,7 +326,7 @@ fn rasterize(
             }
         }
         let (x_first, x_last) = (lo.ceil(), hi.floor());
-        if !(x_first <= x_last) {
+        if x_first > x_last {
             continue;
         }
         let (dx, dy) = (x_first - v0.x, yf - v0.y);
@@ -471,8 +471,13 @@ impl Renderer {
             out.height = self.k.height;
             out.data.resize(3 * w * h, 0);
         }
-        for px in out.data.chunks_exact_mut(3) {
+        // One row by pixels, the others copied from it.
+        let (first, rest) = out.data.split_at_mut(3 * w);
+        for px in first.chunks_exact_mut(3) {
             px.copy_from_slice(&scene.background_rgb);
+        }
+        for row in rest.chunks_exact_mut(3 * w) {
+            row.copy_from_slice(first);
         }
         self.buf.inv_depth.fill(0.0);
         self.buf.slot.fill(0);
@@ -737,7 +742,10 @@ fn blur(
     area: Dirty,
     r: usize,
 ) {
-    let norm = (2 * r + 1) as u32;
+    // Dividing by the window's 2r + 1 pixels as a multiply and shift (a division per pixel
+    // was most of the cost of a wide shadow): sums stay below 2^16, so this is exact enough.
+    let scale = (1u32 << 16).div_ceil((2 * r + 1) as u32);
+    let mean = |sum: u32| ((sum * scale) >> 16) as u8;
     for y in area.y0..=area.y1 {
         let row = y * w;
         let (Some(src), Some(dst)) = (shadow.get(row..row + w), tmp.get_mut(row..row + w)) else {
@@ -747,7 +755,7 @@ fn blur(
             .map(|x| u32::from(src[x]))
             .sum();
         for x in area.x0..=area.x1 {
-            dst[x] = (sum / norm) as u8;
+            dst[x] = mean(sum);
             if x + r < area.x1 {
                 sum += u32::from(src[x + r + 1]);
             }
@@ -773,7 +781,7 @@ fn blur(
         if let Some(dst) = shadow.get_mut(y * w + area.x0..=y * w + area.x1) {
             dst.iter_mut()
                 .zip(sums.iter())
-                .for_each(|(d, s)| *d = (s / norm) as u8);
+                .for_each(|(d, s)| *d = mean(*s));
         }
         if y + r < area.y1 {
             if let Some(entering) = row_of(y + r + 1) {
@@ -1141,6 +1149,19 @@ mod tests {
             f64::from(dark[0]) < 0.7 * f64::from(lit[0]),
             "{dark:?} vs {lit:?}"
         );
+        // The box itself is not darkened by its own shadow: it looks as it does with no table.
+        let (alone, _) = draw(
+            k,
+            cam,
+            &scene(vec![cube([0.0, 0.0, 0.1], 0.1, RED)], [0.0, 0.0, -1.0]),
+        );
+        for p in [[0.0, -0.05, 0.1], [0.0, 0.0, 0.15], [0.03, -0.05, 0.07]] {
+            assert_eq!(
+                pixel_at(&hover, &k, &cam, p),
+                pixel_at(&alone, &k, &cam, p),
+                "{p:?}"
+            );
+        }
         // Far from the footprint the table is untouched.
         assert_eq!(pixel_at(&hover, &k, &cam, [0.0, -0.3, 0.0]), lit);
         assert_eq!(pixel_at(&hover, &k, &cam, [0.4, 0.0, 0.0]), lit);
