@@ -4,7 +4,9 @@
 //! Owns: the tessellation of the primitive shapes (built once, unit-sized, scaled per item),
 //! triangle rasterization with a z-buffer and near-plane clipping, Lambert shading (ambient +
 //! diffuse, Gouraud across curved surfaces), and the contact cue: a soft shadow of every item
-//! cast straight down onto each visible [`Shape::Plane`], darker the closer the item is.
+//! cast straight down (along the plane's normal) onto each [`Shape::Plane`] the camera sees
+//! from above, darker the closer the item is, blurred so that it still shows as a dark rim
+//! around an item resting on the plane.
 //! Must never: allocate in steady state (every buffer is kept between frames), spawn threads,
 //! read a clock, use `unsafe`, or panic on a bad item — an item with a non-finite pose or a
 //! size that is not positive and finite is skipped and counted in [`RenderReport`].
@@ -745,7 +747,7 @@ fn blur(
     // Dividing by the window's 2r + 1 pixels as a multiply and shift (a division per pixel
     // was most of the cost of a wide shadow): sums stay below 2^16, so this is exact enough.
     let scale = (1u32 << 16).div_ceil((2 * r + 1) as u32);
-    let mean = |sum: u32| ((sum * scale) >> 16) as u8;
+    let mean = |sum: u32| ((sum * scale) >> 16).min(255) as u8;
     for y in area.y0..=area.y1 {
         let row = y * w;
         let (Some(src), Some(dst)) = (shadow.get(row..row + w), tmp.get_mut(row..row + w)) else {
@@ -1122,8 +1124,8 @@ mod tests {
         }
     }
 
-    /// A 320×240 camera in front of and above the table's centre, and the table pixel under
-    /// a 10 cm box centred at (0, 0) whose bottom is at `gap_m`, that the box does not hide.
+    /// A 320×240 camera in front of and above the table's centre, and a table point inside
+    /// the footprint of a 10 cm box centred over (0, 0) that the box, hovering, does not hide.
     fn shadow_setup() -> (Intrinsics, CameraPose, [f64; 3]) {
         let k = Intrinsics::from_fov(320, 240, 60.0).unwrap();
         (k, camera([0.0, -1.0, 1.0], [0.0; 3]), [0.0, -0.035, 0.0])

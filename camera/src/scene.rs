@@ -52,7 +52,7 @@ pub enum CameraError {
     /// A position or angle is NaN or infinite.
     #[error("camera {what} {value:?} is not finite")]
     NotFinite {
-        /// Which value: "position", "rpy", "target" or "up".
+        /// Which value: "position", "rpy", "rotation", "target" or "up".
         what: &'static str,
         /// The offending value.
         value: [f64; 3],
