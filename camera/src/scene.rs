@@ -413,6 +413,11 @@ impl CameraPose {
         rpy_from_rotation(&self.r_base_cam)
     }
 
+    /// The rotation base ← camera as a quaternion `[x, y, z, w]` (for `foxglove.FrameTransform`).
+    pub fn q_xyzw(&self) -> [f64; 4] {
+        Iso::from_rotation_matrix(self.p_base_m, &self.r_base_cam).q_xyzw
+    }
+
     /// A base-frame point in the camera's optical frame.
     pub fn to_camera(&self, p_base_m: [f64; 3]) -> [f64; 3] {
         mul_t(&self.r_base_cam, sub(p_base_m, self.p_base_m))
@@ -663,6 +668,15 @@ mod tests {
             assert!(close(ua, k.cx, 1e-6), "{eye:?}: up leaned to u = {ua}");
             // The camera's own x axis is horizontal: no roll about the view.
             assert!(close(cam.r_base_cam[2][0], 0.0, 1e-12));
+            let q = Iso {
+                p_base_m: xyz,
+                q_xyzw: cam.q_xyzw(),
+            };
+            assert!(mat_close(
+                &q.rotation_matrix().unwrap(),
+                &cam.r_base_cam,
+                1e-12
+            ));
         }
         // Looking along base +x with z up: base +y (left) is on the left of the picture.
         let (xyz, rpy) = look_at([0.0; 3], [1.0, 0.0, 0.0], up).unwrap();
