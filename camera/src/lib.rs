@@ -9,6 +9,8 @@
 //! clock. The site and the operator build their camera threads on it.
 //!
 //! - [`frame`]: [`frame::RgbFrame`], the one picture type every module exchanges.
+//! - [`render`]: [`render::Renderer`], the software renderer of the simulated cell.
+//! - [`scene`]: [`scene::Scene`] and the camera model (intrinsics, optical-frame pose, projection).
 
 #![warn(missing_docs)]
 
@@ -25,3 +27,5 @@ pub mod jpeg;
 pub mod pattern;
 /// The UVC camera source `v4l2:/dev/videoN`.
 pub mod v4l2;
+pub mod render;
+pub mod scene;
