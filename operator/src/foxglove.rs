@@ -8,6 +8,13 @@
 //! come; the `robot_description` queryable → `/robot_description` (latched; asked until the
 //! site answers). Topics, schemas and encoders are `teleop_viz`'s, the recorder's.
 //!
+//! Cameras: `/camera/{name}` (`foxglove.CompressedVideo`, `frame_id` `camera_{name}`, stamped
+//! with the capture time) for each camera named when the view starts (the site's `site/config`,
+//! asked then), fed by the operator's camera hub ([`OperatorLive::camera_sink`]) with the frames
+//! it forwards, and only while a Foxglove viewer subscribes; a new subscription asks the site
+//! for a keyframe. Calibration and the camera's `/tf` frame come from the site's own view and
+//! recording.
+//!
 //! Owns: its Zenoh subscribers, the description task and the server.
 //! Must never: block a Zenoh callback (the hub never waits), forward a payload that does not
 //! decode as its message (counted in [`OperatorLive::invalid`]), or affect the teleop link.
@@ -17,11 +24,18 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::time::Duration;
 
+use std::sync::atomic::AtomicBool;
+
+use teleop_protocol::camera::{CameraAttachment, CameraName};
 use teleop_protocol::messages::{EePose, JointState, SiteEvent, SiteStatus, Wrench};
 use teleop_protocol::{CellId, Keys, decode};
+use teleop_viz::camera::{self, CameraTopics};
 use teleop_viz::channels::{OPERATOR_LIVE, Topic};
 use teleop_viz::server::{LiveError, QUEUE_FRAMES};
-use teleop_viz::{Hub, LiveServer, LiveStats, TfTree, derive};
+use teleop_viz::{ExtraChannel, Hub, LiveServer, LiveStats, TfTree, derive};
+use tokio_tungstenite::tungstenite::Bytes;
+
+use crate::camera::FrameSink;
 use zenoh::Session;
 use zenoh::pubsub::Subscriber;
 
@@ -149,10 +163,33 @@ impl Feed {
     }
 }
 
+/// The camera channels of the view: name, extra channel index, frame id, whether a viewer
+/// subscribed at the last frame.
+struct CameraFeed {
+    hub: Arc<Hub>,
+    cameras: Vec<(CameraName, usize, String, AtomicBool)>,
+}
+
+impl FrameSink for CameraFeed {
+    fn on_frame(&self, name: &CameraName, a: &CameraAttachment, au: &Bytes) -> bool {
+        let Some((_, index, frame_id, wanted)) = self.cameras.iter().find(|c| &c.0 == name) else {
+            return false;
+        };
+        let wants = self.hub.wants_extra(*index);
+        let was = wanted.swap(wants, Ordering::Relaxed);
+        if wants {
+            let m = camera::compressed_video(a.t_ns, frame_id, a.seq, a.keyframe, au);
+            self.hub.publish_extra(*index, a.t_ns, &m);
+        }
+        wants && !was
+    }
+}
+
 /// The running view. Dropping it stops the server and undeclares the subscribers.
 pub struct OperatorLive {
     server: LiveServer,
     feed: Arc<Feed>,
+    cameras: Arc<CameraFeed>,
     _subs: Vec<Subscriber<()>>,
     description: tokio::task::JoinHandle<()>,
 }
@@ -166,13 +203,49 @@ impl std::fmt::Debug for OperatorLive {
 }
 
 impl OperatorLive {
-    /// Subscribes to `cell`'s feedback on `session` and serves it on `bind`.
+    /// Subscribes to `cell`'s feedback on `session` and serves it on `bind` (no cameras).
     pub async fn start(
         session: Session,
         cell: &CellId,
         bind: SocketAddr,
     ) -> Result<Self, OperatorLiveError> {
-        let hub = Arc::new(Hub::new("teleop-operator", OPERATOR_LIVE, QUEUE_FRAMES));
+        Self::start_with_cameras(session, cell, bind, &[]).await
+    }
+
+    /// [`OperatorLive::start`] with a `/camera/{name}` channel for each of `cameras`, fed
+    /// through [`OperatorLive::camera_sink`].
+    pub async fn start_with_cameras(
+        session: Session,
+        cell: &CellId,
+        bind: SocketAddr,
+        cameras: &[CameraName],
+    ) -> Result<Self, OperatorLiveError> {
+        let extra: Vec<ExtraChannel> = cameras
+            .iter()
+            .map(|n| ExtraChannel {
+                topic: CameraTopics::of(n.as_str()).video,
+                schema_name: camera::VIDEO_SCHEMA_NAME,
+                schema: camera::COMPRESSED_VIDEO,
+                latched: false,
+            })
+            .collect();
+        let hub = Arc::new(Hub::with_extra(
+            "teleop-operator",
+            OPERATOR_LIVE,
+            extra,
+            QUEUE_FRAMES,
+        ));
+        let camera_feed = Arc::new(CameraFeed {
+            hub: hub.clone(),
+            cameras: cameras
+                .iter()
+                .enumerate()
+                .map(|(i, n)| {
+                    let frame_id = CameraTopics::of(n.as_str()).frame_id;
+                    (n.clone(), i, frame_id, AtomicBool::new(false))
+                })
+                .collect(),
+        });
         let feed = Arc::new(Feed {
             hub: hub.clone(),
             tree: OnceLock::new(),
@@ -221,9 +294,20 @@ impl OperatorLive {
         Ok(Self {
             server,
             feed,
+            cameras: camera_feed,
             _subs: subs,
             description,
         })
+    }
+
+    /// What the operator's camera hub feeds ([`crate::camera::CameraHub::add_sink`]).
+    pub fn camera_sink(&self) -> Arc<dyn FrameSink> {
+        self.cameras.clone()
+    }
+
+    /// The cameras served, by name.
+    pub fn cameras(&self) -> Vec<CameraName> {
+        self.cameras.cameras.iter().map(|c| c.0.clone()).collect()
     }
 
     /// The bound address.

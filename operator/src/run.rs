@@ -150,7 +150,25 @@ pub async fn start(
 ) -> Result<OperatorHandle, RunError> {
     let live = match config.foxglove {
         Some(addr) => {
-            Some(crate::foxglove::OperatorLive::start(session.clone(), &config.cell, addr).await?)
+            // Its camera channels are made at start: the site's cameras now, if it answers.
+            let cameras = if config.camera.is_some() {
+                crate::camera::service::site_camera_names(
+                    &session,
+                    &config.cell,
+                    Duration::from_secs(2),
+                )
+                .await
+            } else {
+                Vec::new()
+            };
+            let live = crate::foxglove::OperatorLive::start_with_cameras(
+                session.clone(),
+                &config.cell,
+                addr,
+                &cameras,
+            )
+            .await?;
+            Some(live)
         }
         None => None,
     };
@@ -187,6 +205,9 @@ pub async fn start(
         Link::start(session, &config.cell, &config.operator, &config.link, None).await?
     };
     let link = Arc::new(link);
+    if let (Some(l), Some(c)) = (&live, &cameras) {
+        c.hub().add_sink(l.camera_sink());
+    }
     let input = if source.is_some() {
         // Synthetic input is already the virtual end-effector copy in the base frame.
         InputSettings {

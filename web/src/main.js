@@ -463,7 +463,8 @@ function hud(now) {
 }
 
 // On a desktop a slow (software) renderer must not starve the pose stream on the same thread:
-// a frame that took r ms is followed by at least r ms without rendering. In a headset every XR
+// a frame that took r ms is followed by at least r ms without rendering (2 r while a camera
+// picture is shown: its decoder's output and draw run on this thread too). In a headset every XR
 // frame is rendered (the compositor paces it); the emulated headset (tests, software WebGL) is
 // throttled like the desktop, its input still sampled every frame.
 let nextRenderAt = 0;
@@ -476,5 +477,5 @@ renderer.setAnimationLoop((t, frame) => {
   renderer.render(scene, camera);
   const took = performance.now() - now;
   state.timing.maxFrameMs = Math.max(state.timing.maxFrameMs, took);
-  nextRenderAt = now + 2 * took;
+  nextRenderAt = now + (video.active() ? 3 : 2) * took;
 });

@@ -9,7 +9,8 @@
 // Messages (operator/src/camera/wire.rs): binary = u32 big-endian header length N, N bytes of
 // JSON header {seq, t_ns, keyframe, width, height, codec, codec_string, t_received_ns}, then
 // the access unit. Text = JSON with a `type`: clock / clock_done / offset (an NTP-style clock
-// sync: the agent learns this page's clock offset and tells it back), drawn, hello.
+// sync: the agent learns this page's clock offset and tells it back), drawn, keyframe (the
+// decoder fell behind or failed: the agent asks the site for an IDR), hello.
 //
 // The shown age is capture → now: (page now + offset to the operator clock) − t_ns, which
 // assumes the site and operator clocks agree (the site's own ledger judges the draw reports
@@ -23,7 +24,8 @@ const CAMERAS_POLL_MS = 2000;
 const CLOCK_EVERY_MS = 2000;
 const CLOCK_BURST = 8;
 const DRAW_LOG = 300; // draws remembered for the tests (window.teleop.video.draws)
-const MAX_DECODE_QUEUE = 10; // past this the page skips to the next IDR
+const MAX_DECODE_QUEUE = 5; // past this the page skips to the next IDR (and asks for one)
+const KEYFRAME_ASK_MS = 1000; // the page asks for an IDR at most this often
 
 const pageNow = () => performance.timeOrigin + performance.now();
 
@@ -57,6 +59,7 @@ export function startVideo({ scene, $, state }) {
   let codec = null;
   let needKey = true;
   let clockTimer = null;
+  let keyframeAskedAt = -Infinity;
   const pending = new Map(); // chunk timestamp (seq) → header
 
   // ---- VR screen: a plane textured with the canvas, picked up by the left squeeze.
@@ -72,6 +75,17 @@ export function startVideo({ scene, $, state }) {
   const gripM = new THREE.Matrix4();
   const screenM = new THREE.Matrix4();
   const tmpScale = new THREE.Vector3();
+
+  // The decoder waits for an IDR: ask the agent for one (it rate-limits per camera too).
+  function askKeyframe() {
+    const now = performance.now();
+    if (now - keyframeAskedAt < KEYFRAME_ASK_MS) return;
+    if (ws && ws.readyState === WebSocket.OPEN) {
+      keyframeAskedAt = now;
+      v.keyframeAsks = (v.keyframeAsks || 0) + 1;
+      ws.send(JSON.stringify({ type: 'keyframe' }));
+    }
+  }
 
   function resetDecoder() {
     if (decoder && decoder.state !== 'closed') {
@@ -142,20 +156,28 @@ export function startVideo({ scene, $, state }) {
     if (!decoder || decoder.state === 'closed' || codec !== h.codec_string) {
       if (!h.keyframe) {
         v.skipped += 1;
+        askKeyframe();
         return;
       }
       resetDecoder();
-      decoder = new VideoDecoder({ output: onOutput, error: onDecodeError });
-      decoder.configure({ codec: h.codec_string, optimizeForLatency: true });
+      try {
+        decoder = new VideoDecoder({ output: onOutput, error: onDecodeError });
+        decoder.configure({ codec: h.codec_string, optimizeForLatency: true });
+      } catch (e) {
+        onDecodeError(e);
+        return;
+      }
       codec = h.codec_string;
     }
     if (needKey && !h.keyframe) {
       v.skipped += 1;
+      askKeyframe();
       return;
     }
     if (decoder.decodeQueueSize > MAX_DECODE_QUEUE && !h.keyframe) {
       needKey = true;
       v.skipped += 1;
+      askKeyframe();
       return;
     }
     needKey = false;
@@ -194,6 +216,12 @@ export function startVideo({ scene, $, state }) {
   }
 
   function connect(name) {
+    if (typeof VideoDecoder !== 'function') {
+      // WebCodecs exists only in a secure context (https, or http on localhost).
+      v.camera = name;
+      ageEl.textContent = 'video needs WebCodecs: open the page over https (--web-tls)';
+      return;
+    }
     if (ws) {
       ws.onclose = null;
       ws.close();
@@ -270,7 +298,7 @@ export function startVideo({ scene, $, state }) {
     // Called with the HUD (10 Hz): age and the stale banner.
     hud(now) {
       v.vrScreen = screen.visible;
-      if (!v.camera) return;
+      if (!v.camera || typeof VideoDecoder !== 'function') return;
       const since = v.lastDrawnAt ? now - v.lastDrawnAt : Infinity;
       const isStale = since > STALE_MS;
       stale.hidden = !isStale;
@@ -317,6 +345,10 @@ export function startVideo({ scene, $, state }) {
           screenM.decompose(screen.position, screen.quaternion, tmpScale);
         }
       }
+    },
+    // Whether a camera stream is open (the page then spares it some of the main thread).
+    active() {
+      return v.connected;
     },
     // Before each render: upload the canvas only when a new picture was drawn.
     beforeRender() {

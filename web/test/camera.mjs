@@ -148,6 +148,8 @@ try {
     decodeErrors: window.teleop.video.decodeErrors,
     offset_ms: window.teleop.video.offsetMs,
     rtt_ms: window.teleop.video.rttMs,
+    keyframeAsks: window.teleop.video.keyframeAsks || 0,
+    maxRenderMs: window.teleop.timing.maxFrameMs,
     panelShown: !document.getElementById('video').hidden,
     selectorShown: !document.getElementById('camera-select').hidden,
   }));
@@ -203,7 +205,8 @@ try {
     drawnSince: window.teleop.video.drawn - n,
   }), before);
   if (!checks.vr.screen || checks.vr.drawnSince <= 0) throw new Error(`VR: ${JSON.stringify(checks.vr)}`);
-  await page.click('#enter-vr');
+  // The emulated headset's overlay covers the page now: the button is clicked from inside.
+  await page.evaluate(() => document.getElementById('enter-vr').click());
   await waitFor(page, () => window.teleop.mode === 'desktop', 'the end of the VR session');
 
   // The camera stops: the banner shows.
@@ -216,6 +219,8 @@ try {
   );
   checks.stale_text = await page.evaluate(() => document.getElementById('video-stale').textContent);
   checks.final = await page.evaluate(() => ({
+    keyframeAsks: window.teleop.video.keyframeAsks || 0,
+    maxRenderMs: window.teleop.timing.maxFrameMs,
     drawn: window.teleop.video.drawn,
     received: window.teleop.video.received,
     skipped: window.teleop.video.skipped,

@@ -291,6 +291,11 @@ impl Ingest {
         Ok(self.streams.entry(name.clone()).or_default())
     }
 
+    /// The stream of `name`, if seen, to change.
+    pub fn seen_mut(&mut self, name: &CameraName) -> Option<&mut Stream> {
+        self.streams.get_mut(name)
+    }
+
     /// The stream of `name`, if seen.
     pub fn stream(&self, name: &CameraName) -> Option<&Stream> {
         self.streams.get(name)

@@ -24,7 +24,7 @@ pub mod ws;
 
 use serde::{Deserialize, Serialize};
 
-pub use service::{CameraError, CameraHub, CameraInfo, CameraService, CameraStats};
+pub use service::{CameraError, CameraHub, CameraInfo, CameraService, CameraStats, FrameSink};
 
 /// `[camera]` in the operator's TOML.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,7 +39,8 @@ pub struct CameraConfig {
     /// JPEG quality, 1–100 (default 80).
     pub jpeg_quality: u8,
     /// Frames queued for one browser viewer before its frames are dropped up to the next IDR
-    /// (default 30: a second at 30 fps).
+    /// (default 15: half a second at 30 fps; a longer queue only makes a slow viewer's picture
+    /// older).
     pub viewer_queue_frames: usize,
     /// Keyframe requests per camera per second at most (default 2).
     pub keyframe_requests_hz: f64,
@@ -52,7 +53,7 @@ impl Default for CameraConfig {
             max_frame_bytes: 1 << 20,
             jpeg_hz: 10.0,
             jpeg_quality: 80,
-            viewer_queue_frames: 30,
+            viewer_queue_frames: 15,
             keyframe_requests_hz: 2.0,
         }
     }
@@ -86,7 +87,7 @@ impl Default for CameraSettings {
                 max_frame_bytes: 1 << 20,
                 jpeg_period_ns: 100_000_000,
                 jpeg_quality: 80,
-                viewer_queue_frames: 30,
+                viewer_queue_frames: 15,
                 viewer_queue_bytes: 4 << 20,
                 keyframe_interval_ns: 500_000_000,
             })

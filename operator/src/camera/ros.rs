@@ -7,8 +7,8 @@
 //!
 //! Threads: one decoder per camera (`cam-dec-{name}`), fed every access unit from an IDR on
 //! through a bounded channel (a full channel drops up to the next IDR and asks for one); each
-//! decoded picture that the rate gate ([`JpegGate`]) passes goes to a newest-wins slot that the
-//! one JPEG thread (`camera-jpeg`) encodes and publishes. Nothing here runs on the input path or
+//! decoded picture (I420) that the rate gate ([`JpegGate`]) passes goes to a newest-wins slot
+//! that the one JPEG thread (`camera-jpeg`) converts to RGB, encodes and publishes. Nothing here runs on the input path or
 //! on the tokio reactor; [`RosCameras::on_frame`] only does a `try_send`.
 //!
 //! Owns: the decoder and JPEG threads, their slots, the JPEG rate gate, their counters.
@@ -23,7 +23,7 @@ use std::thread::JoinHandle;
 
 use base64::Engine as _;
 use serde_json::{Value, json};
-use teleop_camera::frame::RgbFrame;
+use teleop_camera::convert::I420Frame;
 use teleop_protocol::camera::{CameraAttachment, CameraName};
 use teleop_protocol::time::unix_now_ns;
 use tokio_tungstenite::tungstenite::Bytes;
@@ -120,7 +120,7 @@ enum Job {
 
 /// A decoded picture waiting for the JPEG thread.
 struct Picture {
-    rgb: RgbFrame,
+    yuv: I420Frame,
     seq: u64,
     t_ns: u64,
 }
@@ -334,13 +334,13 @@ fn decode_loop(s: &Shared, name: &CameraName, rx: &Receiver<Job>) {
                 }
             },
         };
-        match d.decode(&au) {
-            Ok(Some(rgb)) => {
+        match d.decode_i420(&au) {
+            Ok(Some(yuv)) => {
                 c.decoded.fetch_add(1, Ordering::Relaxed);
                 if gate.pass(mono_ns()) {
                     let mut slots = lock(&s.slots);
                     if slots
-                        .insert(name.clone(), Picture { rgb, seq, t_ns })
+                        .insert(name.clone(), Picture { yuv, seq, t_ns })
                         .is_some()
                     {
                         c.replaced.fetch_add(1, Ordering::Relaxed);
@@ -379,7 +379,10 @@ fn jpeg_loop(s: &Shared) {
                 slots = s.wake.wait(slots).unwrap_or_else(|p| p.into_inner());
             }
         };
-        let jpeg = match teleop_camera::jpeg::encode(&pic.rgb, s.quality) {
+        let jpeg = match teleop_camera::convert::i420_to_rgb(&pic.yuv)
+            .map_err(|e| e.to_string())
+            .and_then(|rgb| teleop_camera::jpeg::encode(&rgb, s.quality).map_err(|e| e.to_string()))
+        {
             Ok(j) => j,
             Err(e) => {
                 let n = c.encode_errors.fetch_add(1, Ordering::Relaxed) + 1;

@@ -117,6 +117,8 @@ pub(crate) struct ViewerState {
     pub(crate) refused: u64,
     /// Draw reports accepted.
     pub(crate) drawn: u64,
+    /// Keyframes the page asked for.
+    pub(crate) keyframe_wishes: u64,
 }
 
 /// One viewer: its state and the writer's wake-up.
@@ -184,6 +186,8 @@ pub struct ViewerSnapshot {
     pub refused: u64,
     /// Draw reports accepted.
     pub drawn: u64,
+    /// Keyframes the page asked for (its decoder fell behind or failed).
+    pub keyframe_wishes: u64,
 }
 
 /// Counters of the operator's camera side.
@@ -237,6 +241,14 @@ struct Counters {
     drawn_failed: AtomicU64,
 }
 
+/// Something more fed each forwardable frame (the operator's Foxglove view). Called outside
+/// the hub's lock, on the Zenoh callback: it must not block. Returns whether it needs an IDR now
+/// (e.g. a viewer of its own just subscribed).
+pub trait FrameSink: Send + Sync {
+    /// One frame of `name`, decodable from the last IDR on; `au` is the access unit.
+    fn on_frame(&self, name: &CameraName, a: &CameraAttachment, au: &Bytes) -> bool;
+}
+
 struct Inner {
     settings: CameraSettings,
     state: Mutex<HubState>,
@@ -244,6 +256,7 @@ struct Inner {
     drawn: mpsc::Sender<CameraDrawn>,
     counters: Counters,
     ros: OnceLock<RosCameras>,
+    sinks: Mutex<Vec<Arc<dyn FrameSink>>>,
 }
 
 /// The hub: what the Zenoh subscriber feeds and the viewers' sockets read. Cheap to clone.
@@ -283,6 +296,7 @@ impl CameraHub {
                 drawn: dtx,
                 counters: Counters::default(),
                 ros: OnceLock::new(),
+                sinks: Mutex::new(Vec::new()),
             }),
         };
         (
@@ -368,15 +382,23 @@ impl CameraHub {
                 viewer_wish |= p.want_keyframe;
             }
             if viewer_wish {
-                let s = st.ingest.stream_mut(&name);
-                wish |= s.is_ok_and(|s| s.want_keyframe(now, settings.keyframe_interval_ns));
+                let s = st.ingest.seen_mut(&name);
+                wish |= s.is_some_and(|s| s.want_keyframe(now, settings.keyframe_interval_ns));
             }
             frame = Some((au_bytes, msg));
         }
         drop(st);
-        if let (Some(ros), Some((au, msg))) = (self.inner.ros.get(), frame) {
-            if ros.on_frame(&name, &a, au, msg.t_received_ns) {
-                wish |= self.want_keyframe(&name);
+        if let Some((au, msg)) = frame {
+            if let Some(ros) = self.inner.ros.get() {
+                if ros.on_frame(&name, &a, au.clone(), msg.t_received_ns) {
+                    wish |= self.want_keyframe(&name);
+                }
+            }
+            let sinks = lock(&self.inner.sinks).clone();
+            for s in sinks {
+                if s.on_frame(&name, &a, &au) {
+                    wish |= self.want_keyframe(&name);
+                }
             }
         }
         if wish {
@@ -384,17 +406,22 @@ impl CameraHub {
         }
     }
 
+    /// Feeds `sink` every forwardable frame from now on.
+    pub fn add_sink(&self, sink: Arc<dyn FrameSink>) {
+        lock(&self.inner.sinks).push(sink);
+    }
+
     /// Someone needs an IDR of `name`: asks the site now if the camera's rate limit allows
-    /// (else on a later frame). Returns whether a query was queued now.
+    /// (else on a later frame). Returns whether a query was queued now. A camera not seen yet
+    /// is not asked (its first frame, if not an IDR, asks by itself).
     pub fn want_keyframe(&self, name: &CameraName) -> bool {
         let now = mono_ns();
         let interval = self.inner.settings.keyframe_interval_ns;
         let ask = {
             let mut st = self.state();
-            match st.ingest.stream_mut(name) {
-                Ok(s) => s.want_keyframe(now, interval),
-                Err(_) => false,
-            }
+            st.ingest
+                .seen_mut(name)
+                .is_some_and(|s| s.want_keyframe(now, interval))
         };
         if ask {
             self.send_keyframe_wish(name);
@@ -422,6 +449,7 @@ impl CameraHub {
                 sent: SentLog::new(SENT_LOG),
                 refused: 0,
                 drawn: 0,
+                keyframe_wishes: 0,
             }),
             wake: Notify::new(),
         });
@@ -518,6 +546,7 @@ impl CameraHub {
                         offset_ms: s.clock.estimate().map(|e| e.offset_ms),
                         refused: s.refused + s.clock.refused,
                         drawn: s.drawn,
+                        keyframe_wishes: s.keyframe_wishes,
                     }
                 })
                 .collect(),
@@ -564,6 +593,29 @@ pub fn configured_names(config: &Value) -> Vec<CameraName> {
     names.sort();
     names.dedup();
     names
+}
+
+/// The camera names of cell `cell`'s `site/config`, asked once; empty when the site does not
+/// answer within `timeout` (the operator's Foxglove view builds its camera channels from them).
+pub async fn site_camera_names(
+    session: &Session,
+    cell: &CellId,
+    timeout: Duration,
+) -> Vec<CameraName> {
+    let key = Keys::new(cell).config();
+    let Ok(replies) = session.get(&key).timeout(timeout).await else {
+        return Vec::new();
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        if let Some(v) = reply
+            .result()
+            .ok()
+            .and_then(|s| serde_json::from_slice::<Value>(&s.payload().to_bytes()).ok())
+        {
+            return configured_names(&v);
+        }
+    }
+    Vec::new()
 }
 
 /// The running camera side: the hub, its Zenoh subscriber and tasks, the JPEG threads.

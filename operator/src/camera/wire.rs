@@ -24,6 +24,8 @@
 //! - page → agent `{"type":"drawn","seq","t_drawn_page_ms"}`: frame `seq` was drawn at that
 //!   time on the page clock (ms since the Unix epoch); the agent publishes it as `CameraDrawn`
 //!   on the operator clock.
+//! - page → agent `{"type":"keyframe"}`: the page's decoder needs an IDR (it fell behind, or
+//!   failed); the agent asks the site, within the camera's keyframe rate limit.
 //! - agent → page `{"type":"hello","camera","cameras":[…]}` when the socket opens.
 //!
 //! Owns: building and parsing these messages. Must never: panic on what a page sends, or parse
@@ -110,6 +112,8 @@ pub enum PageMessage {
         /// When the page received the reply, page clock, ms.
         t3_ms: f64,
     },
+    /// The page's decoder needs an IDR.
+    Keyframe,
     /// A frame was drawn.
     Drawn {
         /// Its `seq`.
@@ -199,6 +203,10 @@ mod tests {
         assert_eq!(
             parse_page_message(r#"{"type":"clock_done","id":4,"t3_ms":5.5}"#),
             Ok(PageMessage::ClockDone { id: 4, t3_ms: 5.5 })
+        );
+        assert_eq!(
+            parse_page_message(r#"{"type":"keyframe"}"#),
+            Ok(PageMessage::Keyframe)
         );
         assert_eq!(
             parse_page_message(r#"{"type":"drawn","seq":9,"t_drawn_page_ms":7}"#),

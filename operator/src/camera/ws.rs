@@ -135,6 +135,10 @@ impl CameraHub {
                     v.push_control(Control::Text(wire::offset_message(e.offset_ms, e.rtt_ms)));
                 }
             }
+            PageMessage::Keyframe => {
+                v.state().keyframe_wishes += 1;
+                self.want_keyframe(&v.camera);
+            }
             PageMessage::Drawn {
                 seq,
                 t_drawn_page_ms,
