@@ -205,19 +205,29 @@ async fn chromium_draws_the_camera_and_measures_glass_to_glass() {
         raw.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], free_port())));
     })
     .await;
+    // One IDR, at the start, before any viewer: every later one is asked for.
+    let mut camera = FakeCamera::start(&site, 640, 480, 30, 3600.0);
     let drawn: Arc<Mutex<Vec<CameraDrawn>>> = Arc::default();
-    let d = drawn.clone();
+    // The keyframe queries the camera had answered when the first draw report came.
+    let queries_at_first_picture = Arc::new(AtomicU64::new(u64::MAX));
+    let (d, q, at_first) = (
+        drawn.clone(),
+        camera.queries.clone(),
+        queries_at_first_picture.clone(),
+    );
     let _drawn_sub = site
         .declare_subscriber(format!("teleop/{CELL}/operator/viewer/camera_drawn"))
         .callback(move |s| {
             if let Ok(r) = serde_json::from_slice::<CameraDrawn>(&s.payload().to_bytes()) {
-                d.lock().unwrap().push(r);
+                let mut d = d.lock().unwrap();
+                if d.is_empty() {
+                    at_first.store(q.load(Ordering::SeqCst), Ordering::SeqCst);
+                }
+                d.push(r);
             }
         })
         .await
         .unwrap();
-    // One IDR, at the start, before any viewer: every later one is asked for.
-    let mut camera = FakeCamera::start(&site, 640, 480, 30, 3600.0);
     let url = format!("http://{}", op.web_addr().unwrap());
 
     // At normal priority: no site's control loop shares the machine here (the page test of the
@@ -246,7 +256,6 @@ async fn chromium_draws_the_camera_and_measures_glass_to_glass() {
         .unwrap();
     let mut result = None;
     let mut steps = Vec::new();
-    let mut queries_at_first_picture = 0;
     while let Some(line) = tokio::time::timeout(Duration::from_secs(180), rx.recv())
         .await
         .expect("camera.mjs stopped talking for 180 s")
@@ -260,7 +269,7 @@ async fn chromium_draws_the_camera_and_measures_glass_to_glass() {
         eprintln!("camera.mjs: {line}");
         let step = v["step"].as_str().unwrap().to_owned();
         match step.as_str() {
-            "drawn" => queries_at_first_picture = camera.queries.load(Ordering::SeqCst),
+            "drawn" => {}
             "stop_camera" => camera.stop(),
             other => panic!("unknown step {other}"),
         }
@@ -290,8 +299,9 @@ async fn chromium_draws_the_camera_and_measures_glass_to_glass() {
     );
     // The page's first picture came from a keyframe its viewer asked for (the camera makes none
     // by itself after its first frame).
+    let queries_at_first_picture = queries_at_first_picture.load(Ordering::SeqCst);
     assert!(
-        queries_at_first_picture >= 1,
+        (1..u64::MAX).contains(&queries_at_first_picture),
         "no keyframe query before the first picture"
     );
 
