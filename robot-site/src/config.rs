@@ -52,6 +52,17 @@ pub enum ConfigError {
         /// The serializer's message.
         message: String,
     },
+    /// A key the subcommand cannot use (it sets that value itself, or has nothing it applies
+    /// to): refused by name rather than ignored.
+    #[error("config: {key} is not used by `{by}`: {why}; remove it from the file for `{by}`")]
+    NotUsed {
+        /// Dotted key.
+        key: String,
+        /// The subcommand.
+        by: &'static str,
+        /// What that subcommand does instead.
+        why: &'static str,
+    },
     /// The pipeline section is invalid.
     #[error("config: pipeline: {0}")]
     Pipeline(#[from] crate::pipeline::config::ConfigError),
@@ -400,8 +411,9 @@ impl SiteConfig {
         Self::from_raw_with(raw, &Overrides::default())
     }
 
-    /// The effective configuration of every entry path (`run`, `check`, `print-config`): the
-    /// file (or the defaults), then every override, then one validation of the result.
+    /// The effective configuration of every entry path (`run`, `check`, `print-config`, and
+    /// `demo` and `eval`, which then refuse by name what they cannot use): the file (or the
+    /// defaults), then every override, then one validation of the result.
     pub fn effective(file: Option<&Path>, overrides: &Overrides) -> Result<Self, ConfigError> {
         let raw = match file {
             Some(p) => RawSiteConfig::load(p)?,
@@ -612,12 +624,75 @@ impl SiteConfig {
         })
     }
 
+    /// The dotted keys (`zenoh.listen`, `pipeline.smooth.k_pos_per_s`, `record`, …) whose
+    /// values differ from the defaults, sorted. A key written with its default value is not
+    /// listed: it changes nothing.
+    pub fn keys_set(&self) -> Result<Vec<String>, ConfigError> {
+        let table = |c: &SiteConfig| {
+            toml::Value::try_from(c.to_raw()?).map_err(|e| ConfigError::Print {
+                section: "the file",
+                message: e.to_string(),
+            })
+        };
+        let mut keys = Vec::new();
+        differing_keys("", &table(self)?, &table(&Self::defaults()?)?, &mut keys);
+        keys.sort();
+        Ok(keys)
+    }
+
+    /// Refuses, by name, the first key set in this configuration ([`SiteConfig::keys_set`]) for
+    /// which `unused` gives a reason: a subcommand that honours only part of the file says so
+    /// instead of running without the rest. The reason says what `by` does instead.
+    pub fn refuse_unused(
+        &self,
+        by: &'static str,
+        unused: impl Fn(&str) -> Option<&'static str>,
+    ) -> Result<(), ConfigError> {
+        for key in self.keys_set()? {
+            if let Some(why) = unused(&key) {
+                return Err(ConfigError::NotUsed { key, by, why });
+            }
+        }
+        Ok(())
+    }
+
     /// [`SiteConfig::to_raw`] as TOML text.
     pub fn to_toml(&self) -> Result<String, ConfigError> {
         toml::to_string(&self.to_raw()?).map_err(|e| ConfigError::Print {
             section: "the file",
             message: e.to_string(),
         })
+    }
+}
+
+/// Whether dotted `key` is `section` or lies inside it (`zenoh.listen` in `zenoh`).
+pub fn key_in(key: &str, section: &str) -> bool {
+    key.strip_prefix(section)
+        .is_some_and(|rest| rest.is_empty() || rest.starts_with('.'))
+}
+
+/// Appends to `out` the dotted keys where `a` and `b` differ: tables are compared key by key,
+/// anything else (arrays included) as a whole.
+fn differing_keys(prefix: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+    let join = |k: &str| {
+        if prefix.is_empty() {
+            k.to_owned()
+        } else {
+            format!("{prefix}.{k}")
+        }
+    };
+    match (a, b) {
+        (toml::Value::Table(ta), toml::Value::Table(tb)) => {
+            for (k, va) in ta {
+                match tb.get(k) {
+                    Some(vb) => differing_keys(&join(k), va, vb, out),
+                    None => out.push(join(k)),
+                }
+            }
+            out.extend(tb.keys().filter(|k| !ta.contains_key(*k)).map(|k| join(k)));
+        }
+        _ if a != b => out.push(prefix.to_owned()),
+        _ => {}
     }
 }
 
@@ -743,6 +818,50 @@ mod tests {
             let e = SiteConfig::parse(bad, "t").unwrap_err().to_string();
             assert!(e.contains(key), "{e} should name {key}");
         }
+    }
+
+    #[test]
+    fn keys_set_names_what_differs_from_the_defaults() {
+        assert!(
+            SiteConfig::defaults()
+                .unwrap()
+                .keys_set()
+                .unwrap()
+                .is_empty()
+        );
+        // A default value written out changes nothing and is not listed.
+        let c = SiteConfig::parse(
+            "cell = \"cell1\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:7999\"]\n\
+             [pipeline]\nfilter = \"smooth\"\n[pipeline.smooth]\nk_pos_per_s = 9.0\n\
+             [sim.world]\ntable_z_m = 0.0\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            c.keys_set().unwrap(),
+            [
+                "pipeline.smooth.k_pos_per_s",
+                "sim.world.table_z_m",
+                "zenoh.listen"
+            ]
+        );
+        let e = c
+            .refuse_unused("eval", |k| {
+                (!key_in(k, "pipeline")).then_some("it runs in-process")
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sim.world.table_z_m is not used by `eval`"),
+            "{e}"
+        );
+        assert!(
+            e.ends_with("it runs in-process; remove it from the file for `eval`"),
+            "{e}"
+        );
+        assert!(c.refuse_unused("x", |_| None).is_ok());
+        assert!(key_in("zenoh.listen", "zenoh") && key_in("record", "record"));
+        assert!(!key_in("recording", "record") && !key_in("zenoh", "zenoh.listen"));
     }
 
     #[test]

@@ -10,16 +10,13 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use teleop_operator::config::{Config as OperatorConfig, RawConfig as RawOperatorConfig};
-use teleop_operator::tasks::{Task, TaskName, VrSample, VrSource};
-use teleop_protocol::messages::FilterKind;
-
-use crate::config::{Overrides, SiteConfig};
+use crate::config::{ConfigError, Overrides, SiteConfig, key_in};
 use crate::kinematics::Chain;
-use crate::melfa::realtime::RtPolicy;
 use crate::melfa::sim::SimConfig;
 use crate::metrics::report::TaskMetrics;
 use crate::site::LinkReport;
+use teleop_operator::config::{Config as OperatorConfig, RawConfig as RawOperatorConfig};
+use teleop_operator::tasks::{Task, TaskName, VrSample, VrSource};
 
 /// Demo failures.
 #[derive(Debug, thiserror::Error)]
@@ -31,6 +28,9 @@ pub enum DemoError {
     /// Operator.
     #[error("operator: {0}")]
     Operator(String),
+    /// The site's configuration, or a key of it the demo sets itself.
+    #[error("{0}")]
+    Config(#[from] ConfigError),
     /// Metrics.
     #[error("metrics: {0}")]
     Metrics(#[from] crate::metrics::MetricsError),
@@ -67,14 +67,14 @@ pub struct DemoSpec {
     pub tasks: Vec<TaskName>,
     /// Synthetic-operator seed.
     pub seed: u64,
-    /// Filter.
-    pub filter: FilterKind,
+    /// The site's effective configuration ([`demo_config`]: the `--config` file or the
+    /// defaults, `--filter` and `--realtime` applied, validated once). The demo sets its Zenoh
+    /// endpoints and the recording itself; [`run_demo`] refuses a configuration that sets them.
+    pub site: SiteConfig,
     /// Output directory.
     pub out_dir: PathBuf,
     /// Cut each task after this many seconds.
     pub max_s: Option<f64>,
-    /// `--realtime` over the default `controller.realtime` (auto); tests pass `Off`.
-    pub realtime: Option<RtPolicy>,
     /// `--export FORMAT`: the recordings also become a dataset in `out_dir/<format>/`.
     pub export: Option<crate::export::Format>,
     /// `--fixtures`: the task's fixtures become the simulator's world (else it is empty).
@@ -95,6 +95,40 @@ pub struct DemoRun {
     pub link: Option<LinkReport>,
 }
 
+/// The demo's site configuration: the file (or the defaults) with `overrides` applied, validated
+/// once ([`SiteConfig::effective`]), then refused by name if it sets what the demo sets itself
+/// ([`check_demo_config`]).
+pub fn demo_config(
+    file: Option<&Path>,
+    overrides: &Overrides,
+    fixtures: bool,
+) -> Result<SiteConfig, ConfigError> {
+    let cfg = SiteConfig::effective(file, overrides)?;
+    check_demo_config(&cfg, fixtures)?;
+    Ok(cfg)
+}
+
+/// Every key of the site's configuration reaches the demo's site, except those the demo sets
+/// itself: `[zenoh]` (the site listens on a free loopback port, the synthetic operator connects
+/// to it), `record` (one recording per task in the output directory), `controller.kind` (the
+/// embedded simulator) and, with `--fixtures`, `[sim.world]` (the task's fixtures). A file that
+/// sets one of those is refused, naming the key.
+pub fn check_demo_config(cfg: &SiteConfig, fixtures: bool) -> Result<(), ConfigError> {
+    cfg.refuse_unused("demo", |k| {
+        if key_in(k, "zenoh") {
+            Some("the demo runs its own Zenoh session on a free loopback port")
+        } else if key_in(k, "record") {
+            Some("the demo records each task to OUT/<task>_<filter>.mcap")
+        } else if key_in(k, "controller.kind") {
+            Some("the demo drives the embedded simulator")
+        } else if fixtures && key_in(k, "sim.world") {
+            Some("with --fixtures the simulator's world is the task's fixtures")
+        } else {
+            None
+        }
+    })
+}
+
 fn free_port() -> std::io::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
@@ -107,6 +141,7 @@ pub async fn run_demo(
     out: &mut (impl Write + Send),
     progress: &mut (impl Write + Send),
 ) -> Result<Vec<DemoRun>, DemoError> {
+    check_demo_config(&spec.site, spec.fixtures)?;
     std::fs::create_dir_all(&spec.out_dir)?;
     let mut all = Vec::new();
     let mut files = Vec::new();
@@ -184,18 +219,13 @@ async fn run_task(
     progress: &mut (impl Write + Send),
 ) -> Result<(DemoRun, Vec<PathBuf>), DemoError> {
     let port = free_port()?;
-    let stem = format!("{}_{}", task.as_str(), spec.filter.as_str());
+    let filter = spec.site.pipeline.filter;
+    let stem = format!("{}_{}", task.as_str(), filter.as_str());
     let rec = spec.out_dir.join(format!("{stem}.mcap"));
-    // The defaults with `--realtime` applied the one way every override is (DESIGN §8).
-    let overrides = Overrides {
-        realtime: spec.realtime,
-        ..Overrides::default()
-    };
-    let mut cfg =
-        SiteConfig::effective(None, &overrides).map_err(|e| DemoError::Operator(e.to_string()))?;
+    // What the demo sets itself (`check_demo_config` refused a configuration that sets it).
+    let mut cfg = spec.site.clone();
     cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
     cfg.zenoh.multicast = false;
-    cfg.pipeline.filter = spec.filter;
     cfg.record = Some(rec.clone());
     let mut meta = BTreeMap::new();
     meta.insert("task".to_owned(), task.as_str().to_owned());
@@ -248,7 +278,7 @@ async fn run_task(
          {endpoint}, recording {}",
         task.as_str(),
         spec.seed,
-        spec.filter.as_str(),
+        filter.as_str(),
         duration,
         cfg.controller.realtime.as_str(),
         rec.display()

@@ -93,9 +93,9 @@ fn main() {
             let _busy: Vec<ChildGuard> = (0..spinners).map(|_| spinner()).collect();
             let run = Command::new(&bin)
                 .args([
+                    "demo",
                     "--realtime",
                     policy,
-                    "demo",
                     "--max-s",
                     &seconds.to_string(),
                 ])

@@ -1,6 +1,7 @@
 //! The operator crate's integration tests, one binary (each test binary links Zenoh; a binary per
 //! file filled CI's disk). A module per former test file; `scripts/test` runs one module at a time.
 
+mod cli;
 mod config_props;
 mod fuzz_regressions;
 mod rosbridge_ws;

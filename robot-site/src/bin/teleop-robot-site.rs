@@ -8,7 +8,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::cli;
-use teleop_robot_site::config::{Overrides, SiteConfig, ZenohMode};
+use teleop_robot_site::config::{Overrides, SiteConfig, ZenohMode, parse_realtime};
+use teleop_robot_site::melfa::realtime::RtPolicy;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -16,6 +17,9 @@ use teleop_robot_site::config::{Overrides, SiteConfig, ZenohMode};
     version,
     about = "Teleop cell-PC agent: drives a MELFA arm (or the embedded simulator) from operators on Zenoh"
 )]
+// Each subcommand takes only its own options; the options of `run` before any subcommand (or
+// none at all) mean `run`: `teleop-robot-site --sim --listen EP` runs the site.
+#[command(args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -23,48 +27,49 @@ struct Cli {
     run: RunArgs,
 }
 
+/// `run`, `check` and `print-config`: the site's configuration and the flags over it.
 #[derive(clap::Args, Debug, Clone, Default)]
 struct RunArgs {
     /// TOML configuration file.
-    #[arg(long, global = true)]
+    #[arg(long)]
     config: Option<PathBuf>,
     /// Robot cell id (key expressions `teleop/{cell}/…`).
-    #[arg(long, global = true)]
+    #[arg(long)]
     cell: Option<String>,
     /// Real MELFA controller address (Mxt UDP), e.g. 192.168.0.20:10000.
-    #[arg(long, global = true, conflicts_with = "sim")]
+    #[arg(long, conflicts_with = "sim")]
     robot: Option<std::net::SocketAddr>,
     /// Use the embedded controller simulator (the default without --robot).
-    #[arg(long, global = true)]
+    #[arg(long)]
     sim: bool,
     /// Motion filter.
-    #[arg(long, global = true)]
+    #[arg(long)]
     filter: Option<FilterKind>,
     /// Record every channel to this MCAP file.
-    #[arg(long, global = true)]
+    #[arg(long)]
     record: Option<PathBuf>,
     /// Zenoh listen endpoint (repeatable), e.g. tcp/0.0.0.0:7447.
-    #[arg(long, global = true)]
+    #[arg(long)]
     listen: Vec<String>,
     /// Zenoh connect endpoint (repeatable).
-    #[arg(long, global = true)]
+    #[arg(long)]
     connect: Vec<String>,
     /// Zenoh session mode.
-    #[arg(long, global = true)]
+    #[arg(long)]
     mode: Option<ZenohMode>,
     /// SCHED_FIFO + mlockall on the cycle-keeping threads: auto (default), on or off
     /// (`controller.realtime`).
-    #[arg(long, global = true, overrides_with = "realtime", value_parser = teleop_robot_site::config::parse_realtime)]
-    realtime: Option<teleop_robot_site::melfa::realtime::RtPolicy>,
+    #[arg(long, overrides_with = "realtime", value_parser = parse_realtime)]
+    realtime: Option<RtPolicy>,
     /// Live Foxglove WebSocket view on this address, e.g. 127.0.0.1:8765 (`foxglove.bind`).
-    #[arg(long, global = true)]
+    #[arg(long)]
     foxglove: Option<std::net::SocketAddr>,
 }
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Run the site (the default).
-    Run,
+    Run(RunArgs),
     /// Standalone controller simulator speaking the Mxt UDP protocol.
     Sim {
         /// Mxt UDP bind address.
@@ -82,10 +87,25 @@ enum Cmd {
         /// Only this PC IP is served (the controller program's Open "ENET:…").
         #[arg(long)]
         allow: Option<std::net::IpAddr>,
+        /// SCHED_FIFO + mlockall on the simulator's cycle thread: auto (default), on or off.
+        #[arg(long, overrides_with = "realtime", value_parser = parse_realtime)]
+        realtime: Option<RtPolicy>,
     },
     /// Site + simulator + synthetic operator over Zenoh on loopback; prints the paper's table.
     #[cfg(feature = "lab")]
     Demo {
+        /// The site's TOML configuration. The demo sets `[zenoh]`, `record` and
+        /// `controller.kind` itself (and `[sim.world]` with --fixtures): a file that sets them
+        /// is refused.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Motion filter (over the file's `pipeline.filter`; default smooth).
+        #[arg(long)]
+        filter: Option<FilterKind>,
+        /// SCHED_FIFO + mlockall on the cycle-keeping threads: auto (default), on or off
+        /// (`controller.realtime`).
+        #[arg(long, overrides_with = "realtime", value_parser = parse_realtime)]
+        realtime: Option<RtPolicy>,
         /// Task name or `all`.
         #[arg(long, default_value = "peg-in-hole")]
         task: String,
@@ -101,24 +121,30 @@ enum Cmd {
         /// Also export the recordings as a dataset: `lerobot` or `lerobot-v2.1` (in OUT/<format>).
         #[arg(long)]
         export: Option<teleop_robot_site::export::Format>,
-        /// Put the task's fixtures in the simulator's world (contact tasks make contact; the
-        /// synthetic operator meets them at approach speed, so runs may end in force holds and
-        /// collision alarms: docs/CONTACT.md). Off: an empty world.
+        /// Put each task's fixtures (stacks, hole bottoms, plates, on the table) in the
+        /// simulator's world as the task reaches them, so contact tasks touch them and
+        /// `[contact]` acts (docs/CONTACT.md). Off: an empty world.
         #[arg(long)]
         fixtures: bool,
     },
     /// Offline lockstep evaluation, faster than real time.
     #[cfg(feature = "lab")]
     Eval {
-        /// Comma-separated task names or `all`.
+        /// The site's TOML configuration: its `[pipeline]` is the base of every variant and its
+        /// `[contact]` that of every run; any other key it sets is refused. Without --filters,
+        /// the file's own filter (and safety switch) is the one variant run.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Comma-separated tasks or `all`.
         #[arg(long, default_value = "all")]
         tasks: String,
         /// Seeds per task.
         #[arg(long, default_value_t = 5)]
         seeds: u64,
-        /// Comma-separated: none, paper, paper+safety, smooth.
-        #[arg(long, default_value = "none,paper,paper+safety,smooth")]
-        filters: String,
+        /// Comma-separated variants: none, paper, paper+safety, smooth, smooth-safety,
+        /// smooth~TUNE [default: none,paper,paper+safety,smooth; with --config, the file's].
+        #[arg(long)]
+        filters: Option<String>,
         /// Print JSON instead of tables.
         #[arg(long)]
         json: bool,
@@ -131,12 +157,13 @@ enum Cmd {
         /// Operator link profile: lan (1 ± 0.2 ms), wan (50 ± 20 ms), wifi (lossy, bursts).
         #[arg(long, default_value = "lan")]
         profile: String,
-        /// `[contact] mode` of every run: stiffness (default) or off (docs/CONTACT.md).
-        #[arg(long, default_value = "stiffness")]
-        contact: String,
-        /// Run in the tasks' worlds (their fixtures) instead of an empty one (docs/CONTACT.md:
-        /// with fixtures, the synthetic operator's approaches end in force holds and collision
-        /// alarms today, so the default stays the empty world).
+        /// `[contact] mode` of every run: stiffness or off (docs/CONTACT.md) [default: the
+        /// file's `contact.mode`, else stiffness].
+        #[arg(long)]
+        contact: Option<String>,
+        /// Run each task with its fixtures (stacks, hole bottoms, plates, on the table) in the
+        /// simulator's world as the task reaches them, so contact tasks touch them
+        /// (docs/CONTACT.md). Off: an empty world.
         #[arg(long)]
         fixtures: bool,
     },
@@ -177,12 +204,14 @@ enum Cmd {
     /// Print the effective configuration (the file's tables and keys, every flag applied) as
     /// JSON, or with --toml as a config file that loads back to the same configuration.
     PrintConfig {
+        #[command(flatten)]
+        run: RunArgs,
         /// Print TOML (a complete `--config` file) instead of JSON.
         #[arg(long)]
         toml: bool,
     },
     /// Preflight checklist.
-    Check,
+    Check(RunArgs),
     /// A deploy build (without the `lab` feature) has no demo, eval, metrics or export: say so.
     #[cfg(not(feature = "lab"))]
     #[command(external_subcommand)]
@@ -230,14 +259,14 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    match cli.cmd.unwrap_or(Cmd::Run) {
-        Cmd::Run => {
-            let cfg = load(&cli.run)?;
+    match cli.cmd.unwrap_or(Cmd::Run(cli.run)) {
+        Cmd::Run(run) => {
+            let cfg = load(&run)?;
             rt.block_on(teleop_robot_site::site::run(cfg, cli::shutdown_signal()))?;
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::PrintConfig { toml } => {
-            let cfg = load(&cli.run)?;
+        Cmd::PrintConfig { run, toml } => {
+            let cfg = load(&run)?;
             // `write!`, not `print!`: a closed pipe (`| head`) is an error, not a panic.
             let mut out = std::io::stdout().lock();
             if toml {
@@ -258,13 +287,11 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             drift_ppm,
             r3,
             allow,
+            realtime,
         } => {
             // The simulator's cycle thread keeps the controller's clock: real-time by default
             // where the process may (DESIGN §6.4), like the driver.
-            let realtime = cli
-                .run
-                .realtime
-                .unwrap_or(teleop_robot_site::melfa::realtime::RtPolicy::Auto);
+            let realtime = realtime.unwrap_or(RtPolicy::Auto);
             cli::run_sim(bind, cycle_ms, drift_ppm, r3, allow, realtime)?;
             Ok(ExitCode::SUCCESS)
         }
@@ -297,6 +324,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         #[cfg(feature = "lab")]
         Cmd::Eval {
+            config,
             tasks,
             seeds,
             filters,
@@ -307,24 +335,25 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             contact,
             fixtures,
         } => {
+            let plan = teleop_robot_site::eval::EvalPlan::from_args(
+                config.as_deref(),
+                filters.as_deref(),
+                contact.as_deref(),
+            )?;
             let tasks = teleop_robot_site::eval::parse_tasks(&tasks)?;
-            let contact = teleop_robot_site::pipeline::ContactConfig {
-                mode: teleop_robot_site::eval::parse_contact_mode(&contact)?,
-                ..teleop_robot_site::pipeline::ContactConfig::default()
-            };
             let profile = teleop_robot_site::eval::parse_profile(&profile)?;
-            let variants = teleop_robot_site::eval::parse_variants(&filters)?;
             let mut out = std::io::stdout().lock();
             let mut progress = std::io::stderr().lock();
             teleop_robot_site::eval::run_eval_contact(
                 &tasks,
                 seeds,
-                &variants,
+                &plan.variants,
                 max_s,
                 json,
                 threads,
                 profile,
-                &contact,
+                &plan.base,
+                &plan.contact,
                 fixtures,
                 &mut out,
                 &mut progress,
@@ -333,6 +362,9 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         #[cfg(feature = "lab")]
         Cmd::Demo {
+            config,
+            filter,
+            realtime,
             task,
             out,
             seed,
@@ -340,14 +372,22 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             export,
             fixtures,
         } => {
+            let overrides = Overrides {
+                filter,
+                realtime,
+                ..Overrides::default()
+            };
             let spec = teleop_robot_site::demo::DemoSpec {
                 tasks: teleop_robot_site::demo::parse_task_arg(&task)
                     .map_err(anyhow::Error::msg)?,
                 seed,
-                filter: cli.run.filter.unwrap_or(FilterKind::Smooth),
+                site: teleop_robot_site::demo::demo_config(
+                    config.as_deref(),
+                    &overrides,
+                    fixtures,
+                )?,
                 out_dir: out,
                 max_s,
-                realtime: cli.run.realtime,
                 export,
                 fixtures,
             };
@@ -371,13 +411,12 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             anyhow::bail!("unrecognized subcommand '{name}' (see --help)");
         }
-        Cmd::Check => {
-            let origin = cli
-                .run
+        Cmd::Check(run) => {
+            let origin = run
                 .config
                 .as_ref()
                 .map_or_else(|| "defaults".to_owned(), |p| p.display().to_string());
-            let cfg = match load(&cli.run) {
+            let cfg = match load(&run) {
                 Ok(c) => c,
                 Err(e) => {
                     println!("FAIL  config: {}", cli::error_chain(e.as_ref()));

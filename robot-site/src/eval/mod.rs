@@ -101,6 +101,9 @@ pub enum EvalError {
     /// The worker pool could not be started.
     #[error("eval worker pool: {0}")]
     Pool(#[from] rayon::ThreadPoolBuildError),
+    /// The `--config` file, or a key of it eval cannot use.
+    #[error("{0}")]
+    Config(#[from] crate::config::ConfigError),
 }
 
 /// A filter with the safety layer on or off.
@@ -290,6 +293,80 @@ pub fn parse_tasks(s: &str) -> Result<Vec<TaskName>, EvalError> {
         .collect()
 }
 
+/// `eval --filters` when neither it nor `--config` is given.
+pub const DEFAULT_FILTERS: &str = "none,paper,paper+safety,smooth";
+
+/// What an `eval` runs, from its command line: the pipeline every variant starts from, the
+/// site's `[contact]`, and the variants.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// The `[pipeline]` each variant starts from (each sets `filter` and `safety.enabled`).
+    pub base: PipelineConfig,
+    /// `[contact]` of every run.
+    pub contact: ContactConfig,
+    /// The variants, in order.
+    pub variants: Vec<Variant>,
+}
+
+impl EvalPlan {
+    /// `--config FILE`, `--filters` and `--contact` as given. The file is the site's
+    /// configuration, parsed and validated like `run`'s ([`SiteConfig::effective`]); eval uses
+    /// its `[pipeline]` and `[contact]` and refuses, by name, any other key the file sets
+    /// ([`check_eval_config`]). Without `--filters`, a file's own configuration is the one
+    /// variant run (its filter and safety switch); without either, [`DEFAULT_FILTERS`].
+    /// `--contact` sets the mode over the file's `[contact]`.
+    ///
+    /// [`SiteConfig::effective`]: crate::config::SiteConfig::effective
+    pub fn from_args(
+        config: Option<&std::path::Path>,
+        filters: Option<&str>,
+        contact: Option<&str>,
+    ) -> Result<Self, EvalError> {
+        let site = match config {
+            Some(path) => {
+                let cfg = crate::config::SiteConfig::effective(
+                    Some(path),
+                    &crate::config::Overrides::default(),
+                )?;
+                check_eval_config(&cfg)?;
+                Some(cfg)
+            }
+            None => None,
+        };
+        let (base, mut contact_cfg) = match &site {
+            Some(c) => (c.pipeline.clone(), c.contact.clone()),
+            None => (PipelineConfig::default(), ContactConfig::default()),
+        };
+        if let Some(m) = contact {
+            contact_cfg.mode = parse_contact_mode(m)?;
+        }
+        let variants = match (filters, &site) {
+            (Some(f), _) => parse_variants(f)?,
+            (None, Some(c)) => vec![Variant::new(c.pipeline.filter, c.pipeline.safety.enabled)],
+            (None, None) => parse_variants(DEFAULT_FILTERS)?,
+        };
+        Ok(EvalPlan {
+            base,
+            contact: contact_cfg,
+            variants,
+        })
+    }
+}
+
+/// Eval runs the pipeline, the driver's side and the simulator in-process on the CR800-D cycle
+/// (3.5 ms), in an empty world or the tasks' fixtures: of the site's configuration it uses
+/// `[pipeline]` and `[contact]`. Any other key set in the file is refused by name.
+pub fn check_eval_config(cfg: &crate::config::SiteConfig) -> Result<(), EvalError> {
+    use crate::config::key_in;
+    cfg.refuse_unused("eval", |k| {
+        (!(key_in(k, "pipeline") || key_in(k, "contact"))).then_some(
+            "eval runs the pipeline and the simulator in-process, in lockstep on the 3.5 ms \
+             cycle, and takes only [pipeline] and [contact] from the file",
+        )
+    })?;
+    Ok(())
+}
+
 /// One run's parameters.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
@@ -306,9 +383,9 @@ pub struct RunSpec {
     pub latency_ns: u64,
     /// The site's `[contact]` (default: stiffness mode).
     pub contact: ContactConfig,
-    /// The simulator touches the task's fixtures (`true`) or an empty world (`false`, what
-    /// `eval` and `demo` run unless `--fixtures`: with fixtures the synthetic operator's
-    /// approaches end in force holds and collision alarms today, docs/CONTACT.md).
+    /// The simulator's world holds the table and the task's fixtures as the task reaches them
+    /// (`true`, `--fixtures`: contact tasks touch them, docs/CONTACT.md) or is empty (`false`,
+    /// what `eval` and `demo` run without `--fixtures`).
     pub fixtures: bool,
 }
 
@@ -716,6 +793,7 @@ pub fn run_eval_threads(
         json,
         threads,
         profile,
+        &PipelineConfig::default(),
         &ContactConfig::default(),
         false,
         out,
@@ -724,7 +802,8 @@ pub fn run_eval_threads(
 }
 
 /// [`run_eval`] on `threads` workers: 0 = one per core, 1 = sequential on the calling thread,
-/// with `[contact]` = `contact`, in the tasks' worlds (`fixtures`) or an empty one. Runs are independent and collected in (variant, task, seed)
+/// each variant applied to `base`, with `[contact]` = `contact`, in the tasks' worlds
+/// (`fixtures`) or an empty one. Runs are independent and collected in (variant, task, seed)
 /// order, so the returned metrics and everything written are the same for any `threads`;
 /// progress lines are written, in that order, once all runs are done.
 #[allow(clippy::too_many_arguments)]
@@ -736,6 +815,7 @@ pub fn run_eval_contact(
     json: bool,
     threads: usize,
     profile: Profile,
+    base: &PipelineConfig,
     contact: &ContactConfig,
     fixtures: bool,
     out: &mut impl Write,
@@ -743,7 +823,6 @@ pub fn run_eval_contact(
 ) -> Result<Vec<TaskMetrics>, EvalError> {
     use rayon::prelude::*;
 
-    let base = PipelineConfig::default();
     let mut specs = Vec::new();
     for v in variants {
         for &task in tasks {
@@ -761,7 +840,7 @@ pub fn run_eval_contact(
         }
     }
     let one = |spec: &RunSpec| -> Result<TaskMetrics, EvalError> {
-        let (mut m, _) = run_one_profile(spec, profile, &base)?;
+        let (mut m, _) = run_one_profile(spec, profile, base)?;
         m.filter = spec.variant.label();
         Ok(m)
     };

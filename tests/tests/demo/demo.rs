@@ -7,8 +7,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
 use teleop_operator::tasks::TaskName;
-use teleop_protocol::messages::FilterKind;
-use teleop_robot_site::melfa::realtime::RtPolicy;
 use teleop_tests::ChildGuard;
 
 /// One demo at a time in this binary.
@@ -21,10 +19,9 @@ async fn short_demo_records_a_file_that_metrics_and_python_mcap_read() {
     let spec = teleop_robot_site::demo::DemoSpec {
         tasks: vec![TaskName::PegInHole],
         seed: 1,
-        filter: FilterKind::Smooth,
+        site: crate::auto_realtime(),
         out_dir: dir.path().to_owned(),
         max_s: Some(6.0),
-        realtime: Some(RtPolicy::Auto),
         export: None,
         fixtures: false,
     };
@@ -90,10 +87,9 @@ async fn the_demo_keeps_the_controller_link_with_a_core_spinning() {
     let spec = teleop_robot_site::demo::DemoSpec {
         tasks: vec![TaskName::PegInHole],
         seed: 2,
-        filter: FilterKind::Smooth,
+        site: crate::auto_realtime(),
         out_dir: dir.path().to_owned(),
         max_s: Some(8.0),
-        realtime: Some(RtPolicy::Auto),
         export: None,
         fixtures: false,
     };

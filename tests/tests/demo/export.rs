@@ -11,9 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use teleop_operator::tasks::TaskName;
-use teleop_protocol::messages::FilterKind;
 use teleop_robot_site::export::{ExportOptions, Format, Split, run_export};
-use teleop_robot_site::melfa::realtime::RtPolicy;
 
 fn check(dir: &Path, mcaps: &[&Path]) -> serde_json::Value {
     let mut args = vec![dir.to_str().unwrap()];
@@ -56,10 +54,9 @@ async fn two_demo_recordings_become_a_dataset_an_independent_reader_accepts() {
     let spec = teleop_robot_site::demo::DemoSpec {
         tasks: vec![TaskName::PegInHole, TaskName::Handover],
         seed: 2,
-        filter: FilterKind::Smooth,
+        site: crate::auto_realtime(),
         out_dir: dir.path().to_owned(),
         max_s: Some(5.0),
-        realtime: Some(RtPolicy::Auto),
         export: Some(Format::LeRobot),
         fixtures: false,
     };

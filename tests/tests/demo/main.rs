@@ -6,3 +6,14 @@
 mod demo;
 mod eval_demo;
 mod export;
+
+/// The demo's site configuration: the defaults with `--realtime auto`, validated the way the
+/// binary's `demo` does it.
+#[allow(clippy::expect_used)] // tests: a panic is a failure report
+fn auto_realtime() -> teleop_robot_site::config::SiteConfig {
+    let overrides = teleop_robot_site::config::Overrides {
+        realtime: Some(teleop_robot_site::melfa::realtime::RtPolicy::Auto),
+        ..Default::default()
+    };
+    teleop_robot_site::demo::demo_config(None, &overrides, false).expect("the defaults validate")
+}
