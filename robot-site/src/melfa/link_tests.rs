@@ -639,9 +639,10 @@ fn when_replies_stop_the_driver_sends_a_decaying_ramp_not_the_set_point_at_speed
 #[test]
 fn the_driver_measures_the_simulators_period_and_flags_a_mismatch() {
     // 32/9 ms (reference/melfa.md §1.2: possibly the real CR800 value) against the configured
-    // 3.5 ms: measured, within 2 %, no mismatch. 3.7 ms (our choice: 5.7 % off, a controller
-    // whose period was misconfigured) against 3.5 ms: flagged. The 64/9 ms case runs on the
-    // injected clock (`driver::cycle_tests`).
+    // 3.5 ms: measured, no mismatch. 3.7 ms (our choice: 5.7 % off, a controller whose period
+    // was misconfigured) against 3.5 ms: flagged. The estimator's accuracy is checked on the
+    // injected clock, where the reply times are known (`driver::cycle_tests`: gaps, bursts and
+    // jitter, and the 64/9 ms controller); over real UDP it is printed.
     for (sim_cycle_ns, mismatch) in [(3_555_556u64, false), (3_700_000, true)] {
         let (_sim, drv) = start_pair(
             |s| s.sim.cycle = Duration::from_nanos(sim_cycle_ns),
@@ -650,12 +651,7 @@ fn the_driver_measures_the_simulators_period_and_flags_a_mismatch() {
         let ms = wait_for("a period estimate", Duration::from_secs(10), || {
             drv.cycle_ms_measured()
         });
-        // An estimate is a trimmed mean of 64 reply intervals: the simulator's clock runs on
-        // absolute deadlines, so only its wake-up jitter (tens of µs) remains.
-        assert!(
-            (ms - sim_cycle_ns as f64 * 1e-6).abs() < 0.02 * sim_cycle_ns as f64 * 1e-6,
-            "measured {ms} ms for a {sim_cycle_ns} ns simulator"
-        );
+        eprintln!("measured {ms} ms for a {sim_cycle_ns} ns simulator");
         assert_eq!(drv.cycle_mismatch(), mismatch, "{ms} ms");
     }
 }

@@ -6,7 +6,7 @@ use teleop_protocol::messages::{Delta, DeltaCommand, FilterKind, SiteState};
 use teleop_protocol::{Valid, Validate};
 
 use super::intake::CmdAge;
-use super::{ContactConfig, ContactMode, HoldReason, Pipeline, PipelineConfig};
+use super::{Clamps, ContactConfig, ContactMode, HoldReason, Pipeline, PipelineConfig};
 use crate::kinematics::Chain;
 use crate::melfa::packet::{self, Command, DataType, PACKET_LEN, Packet, Payload};
 use crate::melfa::sim::{SimConfig, SimCore, World, codes};
@@ -356,7 +356,6 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     // joint: the e-stop's brake never steps further than that joint was moving when it came.
     let mut steady = [0.0f64; 6];
     let (mut sq_sum, mut sq_n) = (0.0f64, 0u32);
-    let mut d_at_estop = [0.0f64; 6];
     for k in 0..n(4.0) {
         let ts = k as f64 * DT_NS as f64 * 1e-9;
         let q_before = *p.q_sent();
@@ -367,7 +366,7 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
             Some((1, true, -0.030 * (ts / 3.0).min(1.0))),
             k,
         );
-        d_at_estop = std::array::from_fn(|i| out.q_cmd[i] - q_before[i]);
+        let d_at_estop: [f64; 6] = std::array::from_fn(|i| out.q_cmd[i] - q_before[i]);
         if k + n(0.5) >= n(4.0) {
             for (m, d) in steady.iter_mut().zip(&d_at_estop) {
                 *m = m.max(d.abs());
@@ -399,32 +398,38 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     assert!(p.estop(t).is_some());
     let q_at_estop = *p.q_sent();
     let mut q_prev = q_at_estop;
-    // No jump: every joint's step changes by at most what the safety layer's acceleration cap
-    // allows in a cycle (`acc_frac` of its limit), from the step it had when the e-stop came;
-    // and the brake comes to rest. (The jerk-limited brake ramps its deceleration up from the
-    // acceleration it finds, so its first steps may be a little larger than the last one.)
-    let dt_s = DT_NS as f64 * 1e-9;
-    let acc_frac = PipelineConfig::default().safety.acc_frac;
-    let cap: [f64; 6] =
-        std::array::from_fn(|i| acc_frac * chain.limits().max_acc_rad_s2[i] * dt_s * dt_s);
-    let mut d_prev = d_at_estop;
+    // No jump: the e-stop's brake starts from the step each joint had when it came and keeps
+    // the joints' speed and acceleration caps on its own, so the safety layer never has to cut
+    // its path (it would: a brake that stopped dead, or restarted from rest, asks for a step
+    // change beyond the acceleration cap, which cuts it to size and says so in `clamps`).
+    let before = *p.counters();
     let mut f_max = 0.0f64;
     for k in 0..n(1.0) {
         let out = cycle(&mut p, &mut sim, &mut t, Some((1, true, -0.030)), k);
         assert_eq!(out.state, SiteState::Estop);
-        for i in 0..6 {
-            let step = out.q_cmd[i] - q_prev[i];
-            assert!(
-                (step - d_prev[i]).abs() <= cap[i] + 1e-12,
-                "no jump in the e-stop: J{} step {step} rad after {} rad",
-                i + 1,
-                d_prev[i]
-            );
-            d_prev[i] = step;
-        }
+        assert_eq!(
+            out.clamps,
+            Clamps::default(),
+            "the safety layer cut the e-stop's brake at cycle {k}: q {:?} after {q_prev:?}",
+            out.q_cmd
+        );
         q_prev = out.q_cmd;
         f_max = f_max.max(norm3(&sim.wrench_tool()));
     }
+    let after = *p.counters();
+    assert_eq!(
+        (
+            after.clamp_velocity,
+            after.clamp_acceleration,
+            after.clamp_joint_limit
+        ),
+        (
+            before.clamp_velocity,
+            before.clamp_acceleration,
+            before.clamp_joint_limit
+        ),
+        "the safety layer's counters moved in the e-stop"
+    );
     assert!(
         f_max < f_pressed + 3.0,
         "no push: {f_max} N after {f_pressed} N"

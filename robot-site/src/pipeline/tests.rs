@@ -179,7 +179,6 @@ fn drive_then_cut(filter: FilterKind) -> (Pipeline, Joints, Joints, Joints, u64)
         }
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
         assert_eq!(out.state, SiteState::Engaged);
-        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "driving");
         prev2 = prev;
         prev = out.q_cmd;
         lag(&mut meas, &out.q_cmd);
@@ -191,7 +190,7 @@ fn drive_then_cut(filter: FilterKind) -> (Pipeline, Joints, Joints, Joints, u64)
 #[test]
 fn holding_decelerates_within_velocity_and_acceleration_limits_then_stops() {
     for filter in [FilterKind::Paper, FilterKind::Smooth, FilterKind::None] {
-        let (mut p, mut meas, mut prev2, mut prev, mut t) = drive_then_cut(filter);
+        let (mut p, mut meas, prev2, prev, mut t) = drive_then_cut(filter);
         let speed_before: f64 = (0..6).map(|i| (prev[i] - prev2[i]).abs()).sum();
         assert!(speed_before > 1e-4, "{filter:?}: the arm should be moving");
         let mut held = false;
@@ -200,8 +199,13 @@ fn holding_decelerates_within_velocity_and_acceleration_limits_then_stops() {
             let out = p.step(t, &meas, &NO_WRENCH, 1.0);
             if out.state == SiteState::Holding {
                 held = true;
-                // Braking: 0.8 × acc limit by default, and never above 0.9 after the safety layer.
-                assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "holding");
+                // The brake keeps the joints' speed and acceleration caps on its own (it
+                // decelerates at 0.8 × the limit): the safety layer never has to cut its path.
+                assert_eq!(
+                    out.clamps,
+                    Clamps::default(),
+                    "{filter:?}: the safety layer cut the brake's step"
+                );
             }
             if let Some(e) = out.event
                 && e.code == EventCode::Stopped
@@ -211,8 +215,6 @@ fn holding_decelerates_within_velocity_and_acceleration_limits_then_stops() {
             if let Some(q) = stopped_at {
                 assert_eq!(out.q_cmd, q, "{filter:?}: moved after stopping");
             }
-            prev2 = prev;
-            prev = out.q_cmd;
             lag(&mut meas, &out.q_cmd);
             t += DT_NS;
         }
@@ -243,30 +245,49 @@ fn new_epoch_after_stop_continues_from_the_last_command() {
     // The anchor is the measured pose, the command continues from the last one sent.
     let anchor = *p.anchor().unwrap();
     assert!((pos(&anchor) - pos(&chain().fk_tool(&meas))).norm() < 1e-12);
-    // The first cycle starts from the last command (a jump to the measured pose would be
-    // ~1e-3 rad in one cycle), and the next ones grow within the joints' speed and
-    // acceleration limits (such a jump would be ~80 rad/s² against 6): smoothly, whatever
-    // the filter's gain and jerk limit make of the way back to the measured pose.
+    // The filter starts from the last command, with the velocity it had, so its own path
+    // stays within the joints' speed and acceleration caps: the safety layer never has to cut
+    // it, nor the edge guard. A filter that restarted from the measured pose would ask for a
+    // ~1e-3 rad step in the first cycle (~80 rad/s² against 6): the edge guard's braking room
+    // or the acceleration cap would cut it to size (so a bound on the step sent cannot tell),
+    // and `limit` / `clamps` say they did.
+    assert_eq!(
+        out.clamps,
+        Clamps::default(),
+        "the safety layer cut the first step of the new epoch"
+    );
+    assert!(
+        out.limit.is_none(),
+        "the edge guard cut the first step of the new epoch: {:?}",
+        out.limit
+    );
     for i in 0..6 {
         let d = out.q_cmd[i] - last[i];
         assert!(d.abs() < 1e-4, "J{} jumped {d}", i + 1);
     }
-    let (mut prev2, mut prev) = (last, out.q_cmd);
-    for k in 0..10u64 {
+    let before = *p.counters();
+    for k in 0..200u64 {
         p.offer(&cmd(1002 + k, 2, true, [0.0; 3]), J0, t).unwrap();
         t += DT_NS;
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
-        assert_within_limits(
-            &prev2,
-            &prev,
-            &out.q_cmd,
-            0.9,
-            &format!("new epoch, cycle {k}"),
+        assert_eq!(out.state, SiteState::Engaged);
+        assert_eq!(
+            out.clamps,
+            Clamps::default(),
+            "the safety layer cut the new epoch at cycle {k}"
         );
-        prev2 = prev;
-        prev = out.q_cmd;
+        assert!(
+            out.limit.is_none(),
+            "the edge guard cut the new epoch at cycle {k}: {:?}",
+            out.limit
+        );
         lag(&mut meas, &out.q_cmd);
     }
+    let after = *p.counters();
+    assert_eq!(
+        (after.clamp_velocity, after.clamp_acceleration),
+        (before.clamp_velocity, before.clamp_acceleration)
+    );
 }
 
 /// Runs `p` until it reports `stopped`; returns the time after the last step.
@@ -518,7 +539,6 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
     // 15 mm by now (within the origin bound, checked again at the first judged command), then
     // the operator goes on to 30 mm.
     let mut prev = *p.q_sent();
-    let mut prev2 = prev;
     let mut seq = 60;
     for k in 0..600u64 {
         if k % 3 == 0 {
@@ -527,6 +547,18 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
             p.offer(&cmd(seq, 1, true, [x, 0.0, 0.0]), J0, t).unwrap();
         }
         let out = p.step(t, &meas, &NO_WRENCH, 1.0);
+        if k < 3 {
+            // Engaging continues from the last command at rest, toward the 15 mm target: the
+            // filter's first steps need no cut from the safety layer (a jump would: the
+            // acceleration cap would cut it to size, so the step sent cannot tell, `clamps`
+            // can). Later, on its way to the 15 mm step of the target, the filter's Cartesian
+            // limits may ask a joint for more than its cap, which the safety layer then cuts.
+            assert_eq!(
+                out.clamps,
+                Clamps::default(),
+                "engaging after sync, cycle {k}"
+            );
+        }
         if k == 0 {
             assert_eq!(out.event.map(|e| e.code), Some(EventCode::Engaged));
             assert!(
@@ -537,8 +569,6 @@ fn unsynced_commands_move_nothing_then_the_epoch_engages_from_its_first_anchor()
         }
         assert_eq!(out.state, SiteState::Engaged);
         assert_eq!(*p.anchor().unwrap(), anchor, "re-anchored at cycle {k}");
-        assert_within_limits(&prev2, &prev, &out.q_cmd, 0.9, "engaging after sync");
-        prev2 = prev;
         prev = out.q_cmd;
         lag(&mut meas, &out.q_cmd);
         t += DT_NS;

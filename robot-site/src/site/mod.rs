@@ -280,6 +280,7 @@ impl RunningSite {
             );
             l.shutdown();
         }
+        let shared = control.shared().clone();
         control.begin_stop();
         // The Zenoh side stays up while the arm brakes (bounded, 2 s), so an e-stop during the
         // controlled stop is still heard (DESIGN §6.1: e-stop wins); the wait runs off the async
@@ -289,7 +290,10 @@ impl RunningSite {
             .ok()
             .flatten();
         net.close().await;
-        let mut report = SiteReport::default();
+        let mut report = SiteReport {
+            late_steps: shared.step_margins().0,
+            ..SiteReport::default()
+        };
         if let Some(d) = driver {
             report.link = Some(LinkReport {
                 counters: d.counters(),
@@ -317,6 +321,9 @@ pub struct SiteReport {
     /// The controller link over the whole run; `None` if the control thread could not hand the
     /// driver back (it panicked).
     pub link: Option<LinkReport>,
+    /// Control steps over the whole run, the controlled stop included, that ended after the
+    /// driver's send was due (their set-point waited a cycle: [`RunningSite::step_margins`]).
+    pub late_steps: u64,
 }
 
 /// The controller link over a run, as the driver counted it.

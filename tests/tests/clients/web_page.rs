@@ -31,16 +31,19 @@ use teleop_tests::{free_port, measured_position, session_to, wait_state};
 
 const CELL: &str = "cell1";
 
-/// Site events that end a move for reasons of the machine, not of the page. A command timeout
-/// is one: while the page's stream stalls (up to `stale_ms`, 2 s here) the agent re-sends the
-/// last delta every 20 ms, so only a starved agent or site lets 100 ms pass without one.
-const STARVED: [&str; 5] = [
-    "watchdog:command_timeout",
+/// Site events that end a move for reasons of the test machine, not of the page or the agent:
+/// the site's own feedback and wrench polls starved by the software-rendering browser beside it
+/// (two cores), and the latency watchdog. A command timeout or an expired lease is not among
+/// them: the agent re-sends the last delta while the page's stream stalls (up to `stale_ms`)
+/// and renews its lease on its own, so those are what a regression of the page's path produces.
+const STARVED: [&str; 3] = [
     "watchdog:wrench_stale",
     "watchdog:feedback_stale",
     "watchdog:latency_high",
-    "lease:lease_expired",
 ];
+
+/// Moves done again (both moves together) after a hold in [`STARVED`] spoiled one.
+const MAX_RETRIES: usize = 2;
 
 fn web_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("web")
@@ -184,7 +187,7 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
 
     let mut before = [0.0; 3];
     let mut events_at_before = 0;
-    let mut retries = 0;
+    let mut retries: Vec<String> = Vec::new();
     let mut moved = [0.0; 3];
     let mut result = None;
     let mut steps = Vec::new();
@@ -223,26 +226,29 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
                 moved = settled(&watch).await;
                 let d = dist(moved, before) * 1e3;
                 // A hold the page did not cause (a watchdog of the site starved by the loaded
-                // test machine, or a lease renewal that came too late) spoils the attempt, not
-                // the page: the move is done again from where the arm is, five times at most
-                // (both moves together).
-                let spoiled = events.lock().unwrap()[events_at_before..]
+                // test machine) spoils the attempt, not the page: the move is done again from
+                // where the arm is, MAX_RETRIES times at most (both moves together), each one
+                // reported.
+                let during: Vec<String> = events.lock().unwrap()[events_at_before..].to_vec();
+                let spoiled_by: Vec<&String> = during
                     .iter()
-                    .any(|e| STARVED.contains(&e.as_str()));
-                if spoiled && (d - 30.0).abs() > 3.0 && retries < 5 {
-                    retries += 1;
+                    .filter(|e| STARVED.contains(&e.as_str()))
+                    .collect();
+                if !spoiled_by.is_empty() && (d - 30.0).abs() > 3.0 && retries.len() < MAX_RETRIES {
+                    let why = format!("{step}: moved {d:.2} mm, spoiled by {spoiled_by:?}");
                     eprintln!(
-                        "{step}: attempt spoiled by {:?}; again",
-                        events.lock().unwrap()
+                        "{why}; again (retry {} of {MAX_RETRIES})",
+                        retries.len() + 1
                     );
+                    retries.push(why);
                     stdin.write_all(b"retry\n").unwrap();
                     stdin.flush().unwrap();
                     continue;
                 }
                 assert!(
                     (d - 30.0).abs() <= 3.0,
-                    "{step}: the arm moved {d:.2} mm ({before:?} → {moved:?}); page: {v}; site events: {:?}",
-                    events.lock().unwrap()
+                    "{step}: the arm moved {d:.2} mm ({before:?} → {moved:?}); page: {v}; site \
+                     events during the move: {during:?}; retries before: {retries:?}"
                 );
                 if step == "desktop_moved" {
                     // W is base +x.
@@ -275,7 +281,20 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         "console errors: {result}"
     );
     assert!(r["ok"].as_bool().unwrap() && status.success(), "{result}");
-    assert_eq!(steps.len(), 9 + 2 * retries, "{steps:?}");
+    assert_eq!(steps.len(), 9 + 2 * retries.len(), "{steps:?}");
+    let attempts = |k: &str| r["checks"][k].as_u64().unwrap() as usize;
+    assert_eq!(
+        attempts("desktop_attempts") + attempts("vr_attempts"),
+        2 + retries.len(),
+        "{result}"
+    );
+    eprintln!("web page: {} retries {retries:?}", retries.len());
+    // Whatever the moves measured: the agent never let the site's command watchdog or the
+    // lease run out.
+    let all = events.lock().unwrap().clone();
+    for bad in ["watchdog:command_timeout", "lease:lease_expired"] {
+        assert!(!all.iter().any(|e| e == bad), "{bad} in {all:?}");
+    }
     let mut firsts: Vec<&str> = Vec::new();
     for s in &steps {
         if !firsts.contains(&s.as_str()) {
@@ -302,6 +321,129 @@ async fn browser_page_drives_the_site_in_desktop_and_webxr_modes() {
         "{result}"
     );
     eprintln!("web page checks: {}", r["checks"]);
+    op.shutdown().await.unwrap();
+    site.shutdown().await.unwrap();
+}
+
+/// The page's stream through the agent's `/rosbridge` (the page's own WebSocket, driven here
+/// as the page drives it, without a browser) with the default `input.stale_ms` (250 ms): the
+/// agent keeps the site's command watchdog fed while poses flow; a stream that stalls well past
+/// `stale_ms` (1 s here) clutches out once (the site holds with `clutch_out`, never a command
+/// timeout), and the stream coming back with the clutch still held starts a new epoch that
+/// drives again. Counts and order only: a slower machine makes the stall longer, never shorter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_stream_stalled_past_the_default_stale_ms_clutches_out_once() {
+    use futures_util::SinkExt;
+    use serde_json::json;
+
+    let port = free_port();
+    let mut cfg = teleop_tests::site_defaults().unwrap();
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.zenoh.multicast = false;
+    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
+        .await
+        .unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let watch = session_to(&endpoint).await.unwrap();
+    let events = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let ev = events.clone();
+    let _events = watch
+        .declare_subscriber(format!("teleop/{CELL}/site/events"))
+        .callback(move |s| {
+            let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap_or_default();
+            ev.lock()
+                .unwrap()
+                .push(format!("{}:{}", v["kind"], v["code"]).replace('"', ""));
+        })
+        .await
+        .unwrap();
+    let mut raw = RawConfig::default();
+    raw.operator.id = "page".into();
+    raw.rosbridge.bind = format!("127.0.0.1:{}", free_port());
+    raw.web.bind = Some(SocketAddr::from(([127, 0, 0, 1], free_port())));
+    let ocfg = Config::from_raw(raw).unwrap();
+    assert_eq!(ocfg.input.stale_ns, 250_000_000, "the default stale_ms");
+    let op = teleop_operator::run::start(session_to(&endpoint).await.unwrap(), &ocfg, None)
+        .await
+        .unwrap();
+    for _ in 0..200 {
+        if op.lease_held() && site.status().clock_synced {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(op.lease_held(), "the operator never got the lease");
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{}/rosbridge", op.web_addr().unwrap()))
+            .await
+            .unwrap();
+    type Ws = tokio_tungstenite::WebSocketStream<
+        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+    >;
+    async fn publish(ws: &mut Ws, topic: &str, msg: Value) {
+        let text = json!({"op": "publish", "topic": topic, "msg": msg}).to_string();
+        ws.send(tokio_tungstenite::tungstenite::Message::text(text))
+            .await
+            .unwrap();
+    }
+    let pose = |x: f64| {
+        json!({"header": {"frame_id": "base"},
+               "pose": {"position": {"x": x, "y": 0.0, "z": 0.5},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}})
+    };
+    // Clutch in and stream 60 Hz poses, 10 mm along x over a second.
+    publish(&mut ws, "/teleop/engage", json!({"data": true})).await;
+    for k in 0..60u32 {
+        publish(
+            &mut ws,
+            "/teleop/target_pose",
+            pose(0.4 + 0.01 * f64::from(k) / 60.0),
+        )
+        .await;
+        tokio::time::sleep(Duration::from_millis(16)).await;
+    }
+    wait_state(&watch, CELL, SiteState::Engaged).await.unwrap();
+    let before_stall = events.lock().unwrap().len();
+    // The stream stalls (the clutch still held), far past stale_ms.
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let st = site.status();
+    assert!(
+        matches!(st.state, SiteState::Holding | SiteState::Stopped),
+        "{st:?}; events {:?}",
+        events.lock().unwrap()
+    );
+    let during: Vec<String> = events.lock().unwrap()[before_stall..].to_vec();
+    assert_eq!(
+        during.iter().filter(|e| e.ends_with(":clutch_out")).count(),
+        1,
+        "{during:?}"
+    );
+    // The stream comes back: a new epoch engages and drives.
+    let at_rest = settled(&watch).await;
+    for k in 0..90u32 {
+        publish(
+            &mut ws,
+            "/teleop/target_pose",
+            pose(0.41 + 0.01 * f64::from(k) / 90.0),
+        )
+        .await;
+        tokio::time::sleep(Duration::from_millis(16)).await;
+    }
+    wait_state(&watch, CELL, SiteState::Engaged).await.unwrap();
+    let moved = settled(&watch).await;
+    assert!(
+        moved[0] - at_rest[0] > 0.005,
+        "the new epoch did not drive: {at_rest:?} → {moved:?}"
+    );
+    let all = events.lock().unwrap().clone();
+    for bad in ["watchdog:command_timeout", "lease:lease_expired"] {
+        assert!(!all.iter().any(|e| e == bad), "{bad} in {all:?}");
+    }
+    assert_eq!(
+        all.iter().filter(|e| e.ends_with(":clutch_out")).count(),
+        1,
+        "{all:?}"
+    );
     op.shutdown().await.unwrap();
     site.shutdown().await.unwrap();
 }

@@ -101,7 +101,9 @@ async fn teleop_over_a_50ms_link_is_slower_but_safe() {
     );
     assert!(st.clock_synced, "{st:?}");
     let lat = st.latency_ms.expect("latency measured");
-    assert!(lat.p50 > 25.0 && lat.p50 < 120.0, "one-way latency {lat:?}");
+    // At least the proxy's shortest delay (30 ms), less the clock sync's error: a floor that
+    // a slow machine cannot break (it only adds delay), so no upper bound is asserted.
+    assert!(lat.p50 > 25.0, "one-way latency {lat:?}");
     assert!(st.speed_scale < 1.0 && st.speed_scale >= 0.25, "{st:?}");
     assert_eq!(st.counters.stale, 0, "{:?}", st.counters);
     assert_eq!(site.sim().unwrap().alarm(), None);

@@ -3,8 +3,10 @@
 //! site on its embedded simulator over Zenoh. The site's status carries the ledger's seven stages,
 //! its recording has one `/site/ledger` entry per command, and `metrics` prints the ledger. Each
 //! entry's stages are present, the ones measured on one clock are in order (non-negative), and
-//! they sum to the whole, which is the time from the headset's own stamp to the measured motion.
-//! No wall-clock thresholds: those are the benchmark's (tests/benches/latency.rs).
+//! `filter` and `servo` come together. That the stages telescope to the whole (the time from the
+//! headset's own stamp to the measured motion) is the ledger's own arithmetic, checked with
+//! known stamps by its unit tests (robot-site `site::ledger`). No wall-clock thresholds: those
+//! are the benchmark's (tests/benches/latency.rs).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -61,7 +63,7 @@ async fn status_of(site: &teleop_robot_site::site::RunningSite) -> SiteStatus {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn the_ledger_has_every_stage_in_order_summing_to_the_whole() {
+async fn the_ledger_has_every_stage_in_order() {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("ledger.mcap");
     let port = free_port();
@@ -142,16 +144,6 @@ async fn the_ledger_has_every_stage_in_order_summing_to_the_whole() {
             assert!(s >= 0.0, "seq {}: servo = {s} ms", r.seq);
             with_motion += 1;
         }
-        // The stages sum to the whole, and the whole is the entry's own end − sample.
-        let sum: f64 = r.stages_ms.values().flatten().sum();
-        assert!(
-            (sum - r.whole_ms).abs() < 1e-6,
-            "seq {}: stages {sum} ms, whole {} ms",
-            r.seq,
-            r.whole_ms
-        );
-        let span_ms = (r.t_ns - r.sample_ns) as f64 * 1e-6;
-        assert!((span_ms - r.whole_ms).abs() < 1e-6, "seq {}", r.seq);
     }
     assert!(with_motion > 10, "{with_motion} entries saw the arm move");
     // `metrics` prints it.
