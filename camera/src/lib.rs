@@ -25,7 +25,7 @@ pub mod h264;
 pub mod jpeg;
 /// The moving test pattern, a frame source without a device.
 pub mod pattern;
-/// The UVC camera source `v4l2:/dev/videoN`.
-pub mod v4l2;
 pub mod render;
 pub mod scene;
+/// The UVC camera source `v4l2:/dev/videoN`.
+pub mod v4l2;

@@ -229,7 +229,15 @@ mod tests {
         keys.sort_unstable();
         assert_eq!(
             keys,
-            ["codec", "codec_string", "height", "keyframe", "seq", "t_ns", "width"]
+            [
+                "codec",
+                "codec_string",
+                "height",
+                "keyframe",
+                "seq",
+                "t_ns",
+                "width"
+            ]
         );
     }
 }

@@ -380,6 +380,8 @@ pub enum EventKind {
     State,
     /// Fault or e-stop cleared.
     Reset,
+    /// A camera failed or came back (extension; the site keeps driving either way).
+    Camera,
 }
 
 /// Site → all, `teleop/{cell}/site/events`.

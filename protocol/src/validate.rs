@@ -51,6 +51,12 @@ pub enum ValidationError {
         /// What is wrong with it.
         source: IdError,
     },
+    /// A camera name outside `[a-z0-9_]{1,32}`.
+    #[error("name: {source}")]
+    BadCameraName {
+        /// What is wrong with it.
+        source: crate::camera::CameraNameError,
+    },
     /// Arrays that must have equal (or fixed) lengths do not.
     #[error("{field} has length {len}, expected {expected}")]
     BadLength {
@@ -92,6 +98,7 @@ impl ValidationError {
             Self::RotationTooLarge { .. } => "rotation_too_large",
             Self::GripperOutOfRange { .. } => "gripper_out_of_range",
             Self::BadId { .. } => "bad_id",
+            Self::BadCameraName { .. } => "bad_camera_name",
             Self::BadLength { .. } => "bad_length",
             Self::NotUnitQuaternion { .. } => "not_unit_quaternion",
             Self::OutOfRange { .. } => "out_of_range",
@@ -216,6 +223,14 @@ impl Validate for LeaseReply {
             id("holder", h)?;
         }
         Ok(())
+    }
+}
+
+impl Validate for crate::camera::CameraDrawn {
+    fn check(&self) -> Result<(), ValidationError> {
+        crate::camera::CameraName::new(self.name.clone())
+            .map(|_| ())
+            .map_err(|source| ValidationError::BadCameraName { source })
     }
 }
 

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use teleop_protocol::CellId;
 use teleop_protocol::messages::FilterKind;
 
+use crate::camera::config::{CameraConfig, CameraSpec};
 use crate::melfa::realtime::RtPolicy;
 use crate::melfa::sim::SimSection;
 use crate::pipeline::admittance::{ContactConfig, ContactConfigError};
@@ -58,6 +59,9 @@ pub enum ConfigError {
     /// The `[contact]` section is invalid.
     #[error("config: {0}")]
     Contact(#[from] ContactConfigError),
+    /// A `[[camera]]` table is invalid (the message names the table and the key).
+    #[error("config: {0}")]
+    Camera(#[from] crate::camera::config::CameraConfigError),
 }
 
 /// Zenoh session mode.
@@ -277,6 +281,9 @@ pub struct RawSiteConfig {
     pub contact: ContactConfig,
     /// The embedded simulator's world (used with `controller.kind = "sim"`).
     pub sim: SimSection,
+    /// `[[camera]]` tables; absent: none, or the default `sim` camera where the command line
+    /// asks for it ([`Overrides::default_camera`]); `camera = []` is none at all.
+    pub camera: Option<Vec<CameraConfig>>,
 }
 
 /// Validated configuration.
@@ -302,6 +309,8 @@ pub struct SiteConfig {
     pub contact: ContactConfig,
     /// The embedded simulator's world.
     pub sim: SimSection,
+    /// The cameras, checked (their tables are in `CameraSpec::table`).
+    pub cameras: Vec<CameraSpec>,
 }
 
 /// What the command line sets over the file (DESIGN §8): `--cell`, `--robot` / `--sim`,
@@ -332,6 +341,11 @@ pub struct Overrides {
     pub realtime: Option<RtPolicy>,
     /// `--foxglove ADDR` (`foxglove.bind`).
     pub foxglove: Option<SocketAddr>,
+    /// With the embedded simulator and no `[[camera]]` key in the file, stream the default
+    /// `sim` camera (`run --sim` and `demo` set it).
+    pub default_camera: bool,
+    /// `--no-camera`: no camera at all, whatever the file says.
+    pub no_camera: bool,
 }
 
 /// Which values came from the command line, so a refusal can say where they came from.
@@ -465,6 +479,15 @@ impl SiteConfig {
             pipeline.filter = f;
         }
         pipeline.cycle_s = raw.controller.cycle_ms * 1e-3;
+        let tables = match (o.no_camera, raw.camera) {
+            (true, _) => Vec::new(),
+            (false, Some(t)) => t,
+            (false, None) if o.default_camera && raw.controller.kind == ControllerChoice::Sim => {
+                vec![CameraConfig::sim_default()]
+            }
+            (false, None) => Vec::new(),
+        };
+        let cameras = crate::camera::config::check_all(&tables)?;
         let cfg = Self {
             cell,
             zenoh: raw.zenoh,
@@ -476,6 +499,7 @@ impl SiteConfig {
             foxglove: raw.foxglove,
             contact: raw.contact,
             sim: raw.sim,
+            cameras,
         };
         cfg.check(Origins::of(o))?;
         Ok(cfg)
@@ -588,7 +612,21 @@ impl SiteConfig {
             "foxglove": self.foxglove,
             "contact": self.contact,
             "sim": self.sim,
+            "camera": self.camera_tables(),
         })
+    }
+
+    /// The cameras as `[[camera]]` tables, their poses resolved (so a printed configuration
+    /// loads back to the same cameras).
+    pub fn camera_tables(&self) -> Vec<CameraConfig> {
+        self.cameras
+            .iter()
+            .map(|c| CameraConfig {
+                pose_m: Some(c.pose_m),
+                rpy_rad: Some(c.rpy_rad),
+                ..c.table.clone()
+            })
+            .collect()
     }
 
     /// The effective configuration as a file: every key with the value it resolved to (unset
@@ -609,6 +647,7 @@ impl SiteConfig {
             foxglove: self.foxglove.clone(),
             contact: self.contact.clone(),
             sim: self.sim.clone(),
+            camera: Some(self.camera_tables()),
         })
     }
 

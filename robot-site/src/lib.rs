@@ -19,6 +19,7 @@
 //! Invariant: the controller exchange runs on its own named thread and never awaits, blocks on a
 //! lock, allocates or logs per cycle.
 
+pub mod camera;
 pub mod check;
 pub mod cli;
 pub mod config;

@@ -148,7 +148,12 @@ pub fn camera_frames<'a>(
 ) -> Vec<u8> {
     let transforms: Vec<Value> = cameras
         .into_iter()
-        .filter(|(_, m)| m.p_base_m.iter().chain(m.q_base.iter()).all(|x| x.is_finite()))
+        .filter(|(_, m)| {
+            m.p_base_m
+                .iter()
+                .chain(m.q_base.iter())
+                .all(|x| x.is_finite())
+        })
         .map(|(frame_id, m)| {
             let (p, q) = (m.p_base_m, m.q_base);
             json!({
@@ -180,8 +185,9 @@ mod tests {
     #[test]
     fn video_carries_the_access_unit_in_base64_and_the_capture_stamp() {
         let au = [0u8, 0, 0, 1, 0x67, 0x42, 0xff];
-        let v: Value = serde_json::from_slice(&compressed_video(1_500_000_001, "camera_sim", 4, true, &au))
-            .unwrap_or_default();
+        let v: Value =
+            serde_json::from_slice(&compressed_video(1_500_000_001, "camera_sim", 4, true, &au))
+                .unwrap_or_default();
         assert_eq!(v["format"], "h264");
         assert_eq!(v["frame_id"], "camera_sim");
         assert_eq!(v["timestamp"]["sec"], 1);

@@ -59,7 +59,7 @@ pub const SITE_STATUS: &[u8] = br#"{
 /// `SiteEvent`.
 pub const SITE_EVENT: &[u8] = br#"{
  "title":"teleop.SiteEvent","type":"object",
- "properties":{"t_ns":{"type":"integer"},"kind":{"enum":["fault","watchdog","lease","estop","state","reset"]},
+ "properties":{"t_ns":{"type":"integer"},"kind":{"enum":["fault","watchdog","lease","estop","state","reset","camera"]},
   "code":{"type":"string"},"message":{"type":"string"},
   "state":{"enum":["idle","engaged","holding","stopped","fault","estop"]}},
  "required":["t_ns","kind","code","message","state"]}"#;

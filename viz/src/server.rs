@@ -308,14 +308,11 @@ impl Hub {
             let c = t.spec();
             (Chan::Fixed(*t), c.name, c.schema_name, c.schema)
         });
-        let extra = self.extra.iter().enumerate().map(|(i, c)| {
-            (
-                Chan::Extra(i),
-                c.topic.as_str(),
-                c.schema_name,
-                c.schema,
-            )
-        });
+        let extra = self
+            .extra
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (Chan::Extra(i), c.topic.as_str(), c.schema_name, c.schema));
         let channels: Vec<_> = fixed
             .chain(extra)
             .map(|(id, topic, schema_name, schema)| {

@@ -36,7 +36,7 @@ pub mod shaper;
 pub mod sim;
 pub mod stats;
 
-pub use rt::mono_now_ns;
+pub use rt::{mono_now_ns, set_thread_nice};
 
 use crate::kinematics::JointLimits;
 

@@ -47,6 +47,25 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Lowers the calling thread's scheduling priority to nice `nice` (0 to 19; the camera threads use
+/// 10). On Linux a nice value is per thread, so the rest of the process keeps its own. A
+/// SCHED_FIFO thread (driver, control) outranks any nice value; when SCHED_FIFO was refused, the
+/// nice value still keeps a busy encoder behind the control and driver threads' CFS share.
+pub fn set_thread_nice(nice: i32) -> io::Result<()> {
+    let nice = nice.clamp(0, 19);
+    // SAFETY: gettid takes no arguments and touches no memory; setpriority takes plain integers
+    // (PRIO_PROCESS with a thread id addresses that one thread on Linux) and touches no memory.
+    let rc = unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(io::Error::last_os_error())
+    }
+}
+
 /// Set the calling thread's timer slack (the kernel's default 50 µs is a large part of a
 /// 3.5 ms cycle's jitter budget). Unprivileged.
 pub fn set_timer_slack_ns(slack_ns: u64) -> io::Result<()> {

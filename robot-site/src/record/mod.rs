@@ -29,6 +29,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
 use teleop_protocol::messages::{JOINT_NAMES, Pose};
+use teleop_viz::camera::{CameraModel, CameraTopics};
 use teleop_viz::channels::{ALL, MESSAGE_ENCODING, SCHEMA_ENCODING, Topic};
 use teleop_viz::{TfTree, derive};
 
@@ -67,7 +68,7 @@ pub enum RecordError {
     Urdf(#[from] teleop_viz::derive::TfError),
 }
 
-/// What a recording carries besides the cycles: the robot and the `/tf` rate.
+/// What a recording carries besides the cycles: the robot, the `/tf` rate and the cameras.
 #[derive(Debug, Clone)]
 pub struct RecordOptions {
     /// URDF text: recorded once on `/robot_description`, and the `/tf` tree.
@@ -75,7 +76,20 @@ pub struct RecordOptions {
     /// Shortest site-clock time between two `/tf` messages, ns (the feedback period; the
     /// cycles between are not repeated on `/tf`).
     pub tf_period_ns: u64,
+    /// The cameras, in the site's camera order: each gets `/camera/{name}` and its latched
+    /// `/camera/{name}/calibration`, and its frame on `/tf` (at most [`MAX_RECORDED_CAMERAS`]).
+    pub cameras: Vec<(CameraTopics, CameraModel)>,
 }
+
+/// Cameras one recording carries at most.
+pub const MAX_RECORDED_CAMERAS: usize = 8;
+/// Heap bytes queued access units may hold in all: about 20 s of one default camera. When video
+/// outruns the disk, a camera's access units are skipped up to its next IDR (counted in
+/// [`RecordSink::video_skipped`]) and the camera is asked for one; the JSON budget and the
+/// control cycles' slots are untouched.
+pub const VIDEO_BUDGET_BYTES: usize = 4 << 20;
+/// Queue slots access units may take.
+pub const VIDEO_MAX_ENTRIES: usize = QUEUE_CAPACITY / 8;
 
 impl Default for RecordOptions {
     /// The embedded RV-5AS at the default feedback rate (100 Hz).
@@ -83,6 +97,7 @@ impl Default for RecordOptions {
         Self {
             urdf: crate::kinematics::RV5AS_URDF.to_owned(),
             tf_period_ns: 10_000_000,
+            cameras: Vec::new(),
         }
     }
 }
@@ -130,6 +145,8 @@ pub enum JsonTopic {
     Events,
     /// `/site/ledger`: one latency-ledger entry per command (issue 16, `site::ledger`).
     Ledger,
+    /// `/site/camera_ledger`: one camera draw report judged on the site clock.
+    CameraLedger,
 }
 
 impl JsonTopic {
@@ -141,6 +158,7 @@ impl JsonTopic {
             JsonTopic::Status => Topic::Status,
             JsonTopic::Events => Topic::Events,
             JsonTopic::Ledger => Topic::Ledger,
+            JsonTopic::CameraLedger => Topic::CameraLedger,
         }
     }
 }
@@ -162,6 +180,30 @@ pub enum Record {
         /// The JSON bytes.
         data: Vec<u8>,
     },
+    /// One camera access unit (written as `foxglove.CompressedVideo`).
+    Video {
+        /// The camera's index in [`RecordOptions::cameras`].
+        camera: u16,
+        /// Capture time, site wall clock, ns since the Unix epoch.
+        t_capture_ns: u64,
+        /// The camera's frame number.
+        seq: u64,
+        /// An IDR.
+        keyframe: bool,
+        /// The Annex B access unit.
+        data: Vec<u8>,
+    },
+}
+
+/// What [`RecordSink::push_video`] did with an access unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VideoPush {
+    /// Queued.
+    Queued,
+    /// Skipped: the camera is waiting for its next IDR after an earlier drop.
+    Skipped,
+    /// Dropped for lack of room: the camera should send an IDR soon.
+    Dropped,
 }
 
 /// Producer side, cheap to clone.
@@ -170,6 +212,15 @@ pub struct RecordSink {
     queue: Arc<ArrayQueue<Record>>,
     dropped: Arc<AtomicU64>,
     json: Arc<JsonBudget>,
+    video: Arc<VideoGate>,
+}
+
+/// The access units' own budget and each camera's "skip to the next IDR" flag.
+#[derive(Debug)]
+struct VideoGate {
+    budget: JsonBudget,
+    waiting_idr: [AtomicBool; MAX_RECORDED_CAMERAS],
+    skipped: AtomicU64,
 }
 
 /// What queued JSON records hold, against their bounds.
@@ -218,6 +269,7 @@ impl Record {
         match self {
             Record::Cycle(_) => None,
             Record::Json { data, .. } => Some(data.capacity()),
+            Record::Video { .. } => None,
         }
     }
 }
@@ -228,7 +280,62 @@ impl RecordSink {
             queue: Arc::new(ArrayQueue::new(capacity)),
             dropped: Arc::new(AtomicU64::new(0)),
             json: Arc::new(JsonBudget::new(json_max_bytes, json_max_entries)),
+            video: Arc::new(VideoGate {
+                budget: JsonBudget::new(VIDEO_BUDGET_BYTES, VIDEO_MAX_ENTRIES),
+                waiting_idr: Default::default(),
+                skipped: AtomicU64::new(0),
+            }),
         }
+    }
+
+    /// Queues a copy of camera `camera`'s access unit; never blocks. After a drop the camera's
+    /// access units are skipped up to its next IDR, so the recording never holds a stream that
+    /// cannot be decoded; every skipped or dropped one is counted ([`RecordSink::video_skipped`]).
+    pub fn push_video(
+        &self,
+        camera: usize,
+        t_capture_ns: u64,
+        seq: u64,
+        keyframe: bool,
+        au: &[u8],
+    ) -> VideoPush {
+        let Some(waiting) = self.video.waiting_idr.get(camera) else {
+            return VideoPush::Skipped;
+        };
+        if waiting.load(Ordering::Acquire) {
+            if !keyframe {
+                self.video.skipped.fetch_add(1, Ordering::Relaxed);
+                return VideoPush::Skipped;
+            }
+            waiting.store(false, Ordering::Release);
+        }
+        let dropped = || {
+            waiting.store(true, Ordering::Release);
+            self.video.skipped.fetch_add(1, Ordering::Relaxed);
+            VideoPush::Dropped
+        };
+        if !self.video.budget.reserve(au.len()) {
+            return dropped();
+        }
+        let r = Record::Video {
+            camera: camera as u16,
+            t_capture_ns,
+            seq,
+            keyframe,
+            data: au.to_vec(),
+        };
+        match self.queue.push(r) {
+            Ok(()) => VideoPush::Queued,
+            Err(_) => {
+                self.video.budget.release(au.len());
+                dropped()
+            }
+        }
+    }
+
+    /// Access units skipped or dropped (the video budget was spent, or waiting for an IDR).
+    pub fn video_skipped(&self) -> u64 {
+        self.video.skipped.load(Ordering::Relaxed)
     }
 
     /// Queues a record; never blocks. Returns false (and counts) when the queue is full or a
@@ -294,6 +401,9 @@ impl RecordSink {
         let r = self.queue.pop()?;
         if let Some(n) = r.heap_bytes() {
             self.json.release(n);
+        }
+        if let Record::Video { data, .. } = &r {
+            self.video.budget.release(data.len());
         }
         Some(r)
     }
@@ -400,6 +510,17 @@ struct Channels<W: Write + std::io::Seek> {
     /// The robot description, until it is written at the first message's time (a log time of
     /// 0 would stretch Foxglove's timeline back to 1970).
     description: Option<Vec<u8>>,
+    /// Per camera: the video and calibration channel ids, the frame id, the model.
+    cameras: Vec<CameraChannels>,
+    /// The cameras' calibrations and `/tf` frames are written with the first message.
+    cameras_pending: bool,
+}
+
+struct CameraChannels {
+    video: u16,
+    calibration: u16,
+    topics: CameraTopics,
+    model: CameraModel,
 }
 
 impl<W: Write + std::io::Seek> Channels<W> {
@@ -431,6 +552,32 @@ impl<W: Write + std::io::Seek> Channels<W> {
                 w.add_channel(schema, c.name, MESSAGE_ENCODING, &none)?,
             );
         }
+        let mut cameras = Vec::new();
+        for (topics, model) in options.cameras.iter().take(MAX_RECORDED_CAMERAS) {
+            let mut schema_of =
+                |name: &'static str, schema: &'static [u8]| match schema_ids.get(name) {
+                    Some(&id) => Ok::<u16, RecordError>(id),
+                    None => {
+                        let id = w.add_schema(name, SCHEMA_ENCODING, schema)?;
+                        schema_ids.insert(name, id);
+                        Ok(id)
+                    }
+                };
+            let vs = schema_of(
+                teleop_viz::camera::VIDEO_SCHEMA_NAME,
+                teleop_viz::camera::COMPRESSED_VIDEO,
+            )?;
+            let cs = schema_of(
+                teleop_viz::camera::CALIBRATION_SCHEMA_NAME,
+                teleop_viz::camera::CAMERA_CALIBRATION,
+            )?;
+            cameras.push(CameraChannels {
+                video: w.add_channel(vs, &topics.video, MESSAGE_ENCODING, &none)?,
+                calibration: w.add_channel(cs, &topics.calibration, MESSAGE_ENCODING, &none)?,
+                topics: topics.clone(),
+                model: model.clone(),
+            });
+        }
         w.write_metadata(&mcap::records::Metadata {
             name: "teleop".into(),
             metadata,
@@ -444,21 +591,35 @@ impl<W: Write + std::io::Seek> Channels<W> {
             tf_period_ns: options.tf_period_ns,
             last_tf_ns: None,
             description: Some(derive::robot_description(&options.urdf)),
+            cameras_pending: !cameras.is_empty(),
+            cameras,
         })
     }
 
-    fn put(&mut self, topic: Topic, t_ns: u64, data: &[u8]) -> Result<(), RecordError> {
-        // Latched: once, at the start (Foxglove's URDF layer loads it by topic).
-        if let Some(d) = self.description.take() {
-            self.put_now(Topic::RobotDescription, t_ns, &d)?;
+    /// The cameras' latched calibrations and their fixed frames on `/tf`, at `t_ns`.
+    fn put_cameras(&mut self, t_ns: u64) -> Result<(), RecordError> {
+        self.cameras_pending = false;
+        let mut calibrations = Vec::new();
+        for c in &self.cameras {
+            if let Some(j) =
+                teleop_viz::camera::camera_calibration(t_ns, &c.topics.frame_id, &c.model)
+            {
+                calibrations.push((c.calibration, j));
+            }
         }
-        self.put_now(topic, t_ns, data)
+        for (id, j) in calibrations {
+            self.put_to(id, t_ns, &j)?;
+        }
+        let frames = teleop_viz::camera::camera_frames(
+            t_ns,
+            self.cameras
+                .iter()
+                .map(|c| (c.topics.frame_id.as_str(), &c.model)),
+        );
+        self.put_now(Topic::Tf, t_ns, &frames)
     }
 
-    fn put_now(&mut self, topic: Topic, t_ns: u64, data: &[u8]) -> Result<(), RecordError> {
-        let Some(&channel_id) = self.ids.get(&topic) else {
-            return Ok(());
-        };
+    fn put_to(&mut self, channel_id: u16, t_ns: u64, data: &[u8]) -> Result<(), RecordError> {
         self.seq = self.seq.wrapping_add(1);
         self.w.write_to_known_channel(
             &mcap::records::MessageHeader {
@@ -473,6 +634,31 @@ impl<W: Write + std::io::Seek> Channels<W> {
         Ok(())
     }
 
+    fn put(&mut self, topic: Topic, t_ns: u64, data: &[u8]) -> Result<(), RecordError> {
+        // Latched: once, at the start (Foxglove's URDF layer loads it by topic).
+        self.latched_first(t_ns)?;
+        self.put_now(topic, t_ns, data)
+    }
+
+    /// The latched records (robot description, camera calibrations and frames), once, at the
+    /// first message's time.
+    fn latched_first(&mut self, t_ns: u64) -> Result<(), RecordError> {
+        if let Some(d) = self.description.take() {
+            self.put_now(Topic::RobotDescription, t_ns, &d)?;
+        }
+        if self.cameras_pending {
+            self.put_cameras(t_ns)?;
+        }
+        Ok(())
+    }
+
+    fn put_now(&mut self, topic: Topic, t_ns: u64, data: &[u8]) -> Result<(), RecordError> {
+        let Some(&channel_id) = self.ids.get(&topic) else {
+            return Ok(());
+        };
+        self.put_to(channel_id, t_ns, data)
+    }
+
     fn write(&mut self, r: Record) -> Result<(), RecordError> {
         match r {
             Record::Json {
@@ -480,6 +666,27 @@ impl<W: Write + std::io::Seek> Channels<W> {
                 log_time_ns,
                 data,
             } => self.put(topic.topic(), log_time_ns, &data),
+            Record::Video {
+                camera,
+                t_capture_ns,
+                seq,
+                keyframe,
+                data,
+            } => {
+                let Some(c) = self.cameras.get(usize::from(camera)) else {
+                    return Ok(());
+                };
+                let (id, frame_id) = (c.video, c.topics.frame_id.clone());
+                self.latched_first(t_capture_ns)?;
+                let j = teleop_viz::camera::compressed_video(
+                    t_capture_ns,
+                    &frame_id,
+                    seq,
+                    keyframe,
+                    &data,
+                );
+                self.put_to(id, t_capture_ns, &j)
+            }
             Record::Cycle(c) => {
                 let t = c.t_ns;
                 if let Some(target) = &c.target {

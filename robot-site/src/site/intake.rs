@@ -420,6 +420,12 @@ impl Desk {
         }
     }
 
+    /// How far `op`'s clock runs ahead of the site's (its session's clock exchange), ns; `None`
+    /// before an exchange (only the lease holder's clock is exchanged).
+    pub fn clock_offset_ns(&self, op: &OperatorId) -> Option<i64> {
+        self.clocks.get(op)?.estimate().map(|e| e.offset_ns)
+    }
+
     /// Whom to exchange clocks with now (the holder) and its session's generation.
     pub fn clock_target(&mut self, now: Now) -> Option<(OperatorId, u64)> {
         let (op, _) = self.lease.holder(now.mono_ns)?;

@@ -359,6 +359,16 @@ impl Ledger {
     }
 }
 
+/// The median and 99th percentile of `v` (nearest rank); `None` when empty.
+pub fn p50_p99(mut v: Vec<f64>) -> Option<(f64, f64)> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Some((at(0.5), at(0.99)))
+}
+
 /// The async side's window of finished entries: p50/p99 per stage over the last `window_ns`.
 #[derive(Debug, Clone)]
 pub struct LedgerWindow {
@@ -398,14 +408,7 @@ impl LedgerWindow {
         if self.entries.is_empty() {
             return None;
         }
-        let pct = |mut v: Vec<f64>| -> Option<(f64, f64)> {
-            if v.is_empty() {
-                return None;
-            }
-            v.sort_by(f64::total_cmp);
-            let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-            Some((at(0.5), at(0.99)))
-        };
+        let pct = p50_p99;
         let ms = |ns: i64| ns as f64 * 1e-6;
         let stages = (0..STAGES.len())
             .filter_map(|i| {

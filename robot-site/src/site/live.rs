@@ -13,9 +13,10 @@ use std::sync::Arc;
 
 use teleop_protocol::messages::JOINT_NAMES;
 use teleop_protocol::pose::iso_to_pose;
+use teleop_viz::camera::{self, CameraModel, CameraTopics};
 use teleop_viz::channels::{SITE_LIVE, Topic};
 use teleop_viz::server::{LiveError, QUEUE_FRAMES};
-use teleop_viz::{Hub, LiveServer, LiveStats, TfTree, derive};
+use teleop_viz::{ExtraChannel, Hub, LiveServer, LiveStats, TfTree, derive};
 
 use super::control::Snapshot;
 use super::publish::Feedback;
@@ -38,21 +39,85 @@ pub enum SiteLiveError {
 pub struct SiteLive {
     server: LiveServer,
     tree: TfTree,
+    cameras: Vec<(CameraTopics, CameraModel)>,
+    /// When the cameras' fixed frames were last sent on `/tf` (wall ns).
+    camera_tf_ns: std::sync::atomic::AtomicU64,
+}
+
+/// How often the cameras' fixed frames go out on `/tf`, ns (a viewer that subscribes late has
+/// them within this time).
+const CAMERA_TF_PERIOD_NS: u64 = 1_000_000_000;
+
+/// The live hub's extra channels of `cameras`: per camera its video (index `2i`) and its latched
+/// calibration (`2i + 1`).
+fn camera_channels(cameras: &[(CameraTopics, CameraModel)]) -> Vec<ExtraChannel> {
+    cameras
+        .iter()
+        .flat_map(|(t, _)| {
+            [
+                ExtraChannel {
+                    topic: t.video.clone(),
+                    schema_name: camera::VIDEO_SCHEMA_NAME,
+                    schema: camera::COMPRESSED_VIDEO,
+                    latched: false,
+                },
+                ExtraChannel {
+                    topic: t.calibration.clone(),
+                    schema_name: camera::CALIBRATION_SCHEMA_NAME,
+                    schema: camera::CAMERA_CALIBRATION,
+                    latched: true,
+                },
+            ]
+        })
+        .collect()
 }
 
 impl SiteLive {
     /// Serves the site's channels on `bind`; `urdf` is the robot description (latched) and the
     /// `/tf` tree; `t_ns` stamps the description.
-    pub async fn start(bind: SocketAddr, urdf: &str, t_ns: u64) -> Result<Self, SiteLiveError> {
+    pub async fn start(
+        bind: SocketAddr,
+        urdf: &str,
+        t_ns: u64,
+        cameras: Vec<(CameraTopics, CameraModel)>,
+    ) -> Result<Self, SiteLiveError> {
         let tree = TfTree::from_urdf(urdf)?;
-        let hub = Arc::new(Hub::new("teleop-robot-site", SITE_LIVE, QUEUE_FRAMES));
+        let hub = Arc::new(Hub::with_extra(
+            "teleop-robot-site",
+            SITE_LIVE,
+            camera_channels(&cameras),
+            QUEUE_FRAMES,
+        ));
         hub.publish(
             Topic::RobotDescription,
             t_ns,
             &derive::robot_description(urdf),
         );
+        for (i, (t, m)) in cameras.iter().enumerate() {
+            if let Some(j) = camera::camera_calibration(t_ns, &t.frame_id, m) {
+                hub.publish_extra(2 * i + 1, t_ns, &j);
+            }
+        }
         let server = LiveServer::start(bind, hub).await?;
-        Ok(Self { server, tree })
+        Ok(Self {
+            server,
+            tree,
+            cameras,
+            camera_tf_ns: std::sync::atomic::AtomicU64::new(0),
+        })
+    }
+
+    /// Camera `index`'s access unit, if a viewer subscribes to its channel (called from the
+    /// camera's encoder thread; never waits).
+    pub fn video(&self, index: usize, t_capture_ns: u64, seq: u64, keyframe: bool, au: &[u8]) {
+        let hub = self.server.hub();
+        let Some((t, _)) = self.cameras.get(index) else {
+            return;
+        };
+        if hub.wants_extra(2 * index) {
+            let j = camera::compressed_video(t_capture_ns, &t.frame_id, seq, keyframe, au);
+            hub.publish_extra(2 * index, t_capture_ns, &j);
+        }
     }
 
     /// The bound address.
@@ -108,6 +173,16 @@ impl SiteLive {
                 Some(&commanded),
             );
             hub.publish(Topic::Tf, t, &tf);
+            let last = self.camera_tf_ns.load(std::sync::atomic::Ordering::Relaxed);
+            if !self.cameras.is_empty() && t.saturating_sub(last) >= CAMERA_TF_PERIOD_NS {
+                self.camera_tf_ns
+                    .store(t, std::sync::atomic::Ordering::Relaxed);
+                let frames = camera::camera_frames(
+                    t,
+                    self.cameras.iter().map(|(c, m)| (c.frame_id.as_str(), m)),
+                );
+                hub.publish(Topic::Tf, t, &frames);
+            }
         }
     }
 

@@ -25,6 +25,10 @@ use std::sync::Arc;
 use teleop_protocol::Keys;
 use teleop_protocol::messages::{ControllerKind, SiteStatus};
 
+use crate::camera::output::SiteOutput;
+use crate::camera::source::SourceContext;
+use crate::camera::stream::StreamDeps;
+use crate::camera::{CameraHub, CameraThreads};
 use crate::config::{ControllerChoice, SiteConfig};
 use crate::kinematics::Chain;
 use crate::melfa::driver::{Driver, DriverConfig, HandIo};
@@ -76,6 +80,8 @@ pub struct RunningSite {
     sim: Option<SimHandle>,
     keys: Keys,
     live: Option<Arc<live::SiteLive>>,
+    cameras: Option<CameraThreads>,
+    camera_hub: Option<Arc<CameraHub>>,
 }
 
 impl std::fmt::Debug for RunningSite {
@@ -154,9 +160,11 @@ pub async fn start(
         .or_insert_with(|| cfg.pipeline.safety.enabled.to_string());
     metadata.insert("config".into(), cfg.to_json().to_string());
     metadata.insert("version".into(), env!("CARGO_PKG_VERSION").into());
+    let camera_models: Vec<_> = cfg.cameras.iter().map(crate::camera::model_of).collect();
     let record_options = RecordOptions {
         urdf: chain.urdf_text().to_owned(),
         tf_period_ns: (1e9 / cfg.publish.feedback_hz) as u64,
+        cameras: camera_models.clone(),
     };
     let recorder = match &cfg.record {
         Some(p) => Some(Recorder::start_with(p, metadata, record_options)?),
@@ -193,12 +201,13 @@ pub async fn start(
         Some(addr) => {
             let t_ns = wall_clock.wall_ns(crate::melfa::mono_now_ns());
             Some(Arc::new(
-                live::SiteLive::start(addr, chain.urdf_text(), t_ns).await?,
+                live::SiteLive::start(addr, chain.urdf_text(), t_ns, camera_models).await?,
             ))
         }
         None => None,
     };
-    let net = Net::start(
+    let camera_hub = (!cfg.cameras.is_empty()).then(|| CameraHub::new(&cfg.cameras));
+    let mut net = Net::start(
         net::zenoh_config(&cfg.zenoh)?,
         keys.clone(),
         info,
@@ -206,8 +215,32 @@ pub async fn start(
         recorder.as_ref().map(|r| r.sink()),
         wall_clock,
         live.clone(),
+        camera_hub.clone(),
     )
     .await?;
+    // The cameras last: their threads read the control thread's snapshots and feed Zenoh, the
+    // recorder and the live view, which are all up now.
+    let cameras = match &camera_hub {
+        Some(hub) => {
+            let output = SiteOutput {
+                publishers: net.take_camera_publishers(),
+                recorder: recorder.as_ref().map(|r| r.sink()),
+                live: live.clone(),
+            };
+            let deps = StreamDeps {
+                ctx: SourceContext {
+                    urdf: chain.urdf_text().to_owned(),
+                    world: cfg.sim.world.clone(),
+                    joints: Some(control.shared().clone()),
+                },
+                clock: wall_clock,
+                output: Arc::new(output),
+                notices: net.camera_notices(),
+            };
+            Some(CameraThreads::start(hub, deps).map_err(SiteError::Thread)?)
+        }
+        None => None,
+    };
     tracing::info!(
         "site up: cell {}, controller {:?} at {robot}, filter {}, state idle",
         cfg.cell,
@@ -221,6 +254,8 @@ pub async fn start(
         sim,
         keys,
         live,
+        cameras,
+        camera_hub,
     })
 }
 
@@ -233,6 +268,12 @@ impl RunningSite {
     /// The embedded simulator, if any.
     pub fn sim(&self) -> Option<&SimHandle> {
         self.sim.as_ref()
+    }
+
+    /// The cameras' shared state (counters, keyframe requests, the delay ledger), when the site
+    /// has cameras.
+    pub fn cameras(&self) -> Option<&Arc<CameraHub>> {
+        self.camera_hub.as_ref()
     }
 
     /// The live Foxglove view, when `foxglove.bind` is set.
@@ -268,8 +309,13 @@ impl RunningSite {
             recorder,
             sim,
             live,
+            cameras,
             ..
         } = self;
+        // The cameras first: they read the control thread and feed Zenoh and the recorder.
+        if let Some(c) = cameras {
+            tokio::task::spawn_blocking(move || c.stop()).await.ok();
+        }
         if let Some(l) = &live {
             let s = l.stats();
             tracing::info!(

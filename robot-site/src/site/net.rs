@@ -25,10 +25,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
+use teleop_protocol::camera::{CameraDrawn, KeyframeReply, VIDEO_H264};
 use teleop_protocol::keys::LeaseForm;
 use teleop_protocol::messages::*;
 use teleop_protocol::time::ClockExchange;
-use teleop_protocol::{Keys, MAX_PAYLOAD_BYTES, decode, encode};
+use teleop_protocol::{Keys, MAX_PAYLOAD_BYTES, decode, decode_valid, encode};
 use zenoh::Wait;
 use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::qos::{CongestionControl, Priority};
@@ -39,6 +40,7 @@ use super::control::{ControlShared, Request, Snapshot, WallClock};
 use super::intake::{CmdVerdict, Counter, Desk, Notice, Payload, Refusal, Signals};
 use super::live::SiteLive;
 use super::publish::{self, Outgoing, Publishers, StatusParts};
+use crate::camera::{CameraHub, CameraNotice};
 use crate::melfa::mono_now_ns;
 use crate::pipeline::supervisor::HoldReason;
 use crate::record::{JsonTopic, RecordSink};
@@ -115,6 +117,8 @@ pub(super) struct Inner {
     log_limit: AtomicU64,
     /// The latency ledger's window for the status (issue 16; fed by the publisher task).
     pub(super) ledger: Mutex<super::ledger::LedgerWindow>,
+    /// The cameras, when the site has any.
+    cameras: Option<Arc<CameraHub>>,
 }
 
 /// The status's latency ledger covers the commands of the last this many ns.
@@ -236,6 +240,62 @@ impl Inner {
                 self.reject(&r, now.wall_ns);
             }
         }
+    }
+
+    /// A viewer's draw report: judged on the site clock with the reporting operator's clock
+    /// offset, recorded on `/site/camera_ledger`, counted in the status window.
+    fn on_camera_drawn(&self, key: &str, payload: Payload<'_>) {
+        let Some(hub) = &self.cameras else {
+            return;
+        };
+        let decoded = match (self.keys.operator_of(key), payload) {
+            (Some(op), Payload::Bytes(b)) => decode_valid::<CameraDrawn>(b)
+                .map(|d| (op, d))
+                .map_err(|e| e.to_string()),
+            (None, _) => Err(format!("{key} is not an operator's key")),
+            (_, Payload::TooLarge { len }) => Err(format!("{len} bytes")),
+        };
+        let (op, drawn) = match decoded {
+            Ok(x) => x,
+            Err(e) => {
+                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                self.warn_limited(|| format!("invalid camera draw report on {key}: {e}"));
+                return;
+            }
+        };
+        let now = self.now();
+        let offset = lock(&self.desk).clock_offset_ns(&op);
+        let entry = hub.ledger().drawn(op.as_str(), &drawn, offset, now.mono_ns);
+        if let Ok(e) = entry {
+            self.record(JsonTopic::CameraLedger, now.wall_ns, e.to_json(now.wall_ns));
+        }
+    }
+
+    /// A camera failed or recovered: an event (the status carries the error meanwhile).
+    pub(crate) fn camera_notice(&self, n: CameraNotice) {
+        let (code, message) = match n {
+            CameraNotice::Failed {
+                name,
+                error,
+                retry_ms,
+            } => (
+                "camera_failed",
+                format!("camera {name}: {error}; retrying every {retry_ms} ms or more"),
+            ),
+            CameraNotice::Recovered { name } => (
+                "camera_recovered",
+                format!("camera {name} delivers pictures again"),
+            ),
+        };
+        self.notify(
+            Notice {
+                kind: EventKind::Camera,
+                code: code.into(),
+                message,
+                op: None,
+            },
+            None,
+        );
     }
 
     fn on_estop(&self, payload: Payload<'_>) {
@@ -364,6 +424,15 @@ impl Inner {
             recorder_dropped: self.recorder.as_ref().map_or(0, |r| r.dropped()),
             fault: lock(&self.fault).clone(),
             ledger: lock(&self.ledger).summary(now.mono_ns),
+            cameras: self
+                .cameras
+                .as_ref()
+                .map(|c| c.status(now.mono_ns, now.wall_ns))
+                .unwrap_or_default(),
+            camera_ms: self
+                .cameras
+                .as_ref()
+                .and_then(|c| c.ledger().summary(now.mono_ns)),
             t_ns: now.wall_ns,
         })
     }
@@ -376,6 +445,7 @@ pub struct Net {
     _token: zenoh::liveliness::LivelinessToken,
     _subs: Vec<zenoh::pubsub::Subscriber<()>>,
     session: zenoh::Session,
+    camera_publishers: Vec<zenoh::pubsub::Publisher<'static>>,
 }
 
 impl std::fmt::Debug for Net {
@@ -438,6 +508,7 @@ impl Net {
         recorder: Option<RecordSink>,
         clock: WallClock,
         live: Option<Arc<SiteLive>>,
+        cameras: Option<Arc<CameraHub>>,
     ) -> Result<Self, NetError> {
         let session = zenoh::open(zcfg).await.map_err(zerr)?;
         let (ev_tx, ev_rx) = tokio::sync::mpsc::channel::<Outgoing>(256);
@@ -459,6 +530,7 @@ impl Net {
             clock_wake: tokio::sync::Notify::new(),
             log_limit: AtomicU64::new(0),
             ledger: Mutex::new(super::ledger::LedgerWindow::new(LEDGER_WINDOW_NS)),
+            cameras,
         });
         let k = inner.keys.clone();
 
@@ -476,6 +548,16 @@ impl Net {
         let estop_sub = session
             .declare_subscriber(k.estop())
             .callback(move |s| with_payload(s.payload(), |p| i.on_estop(p)))
+            .await
+            .map_err(zerr)?;
+
+        let i = inner.clone();
+        let drawn_sub = session
+            .declare_subscriber(k.camera_drawn_all())
+            .callback(move |s| {
+                let key = s.key_expr().as_str();
+                with_payload(s.payload(), |p| i.on_camera_drawn(key, p));
+            })
             .await
             .map_err(zerr)?;
 
@@ -620,18 +702,65 @@ impl Net {
 
         tasks.push(tokio::spawn(publish::run(inner.clone(), publishers, ev_rx)));
 
+        // Cameras: each one's access units (the one binary payload: Data, express, Drop; a
+        // frame lost in transit is a `seq` gap the viewer recovers from with a keyframe
+        // request), and its keyframe queryable (rate-limited per camera).
+        let mut camera_publishers = Vec::new();
+        if let Some(hub) = inner.cameras.clone() {
+            for cam in hub.cameras() {
+                camera_publishers.push(
+                    session
+                        .declare_publisher(k.camera(&cam.name))
+                        .priority(Data)
+                        .express(true)
+                        .congestion_control(Drop)
+                        .encoding(Encoding::from(VIDEO_H264))
+                        .await
+                        .map_err(zerr)?,
+                );
+                let q = session
+                    .declare_queryable(k.camera_keyframe(&cam.name))
+                    .await
+                    .map_err(zerr)?;
+                let (i, cam) = (inner.clone(), cam.clone());
+                tasks.push(tokio::spawn(async move {
+                    while let Ok(q) = q.recv_async().await {
+                        let accepted = cam.request_keyframe(i.now().mono_ns);
+                        if let Ok(body) = encode(&KeyframeReply { accepted }) {
+                            let _ = q
+                                .reply(q.key_expr().clone(), body)
+                                .encoding(Encoding::APPLICATION_JSON)
+                                .await;
+                        }
+                    }
+                }));
+            }
+        }
+
         Ok(Self {
             inner,
             tasks,
             _token: token,
-            _subs: vec![cmd_sub, estop_sub],
+            _subs: vec![cmd_sub, estop_sub, drawn_sub],
             session,
+            camera_publishers,
         })
     }
 
     /// The session (for in-process tools and tests).
     pub fn session(&self) -> &zenoh::Session {
         &self.session
+    }
+
+    /// The cameras' publishers, in camera order (moved to the cameras' encoder threads once).
+    pub fn take_camera_publishers(&mut self) -> Vec<zenoh::pubsub::Publisher<'static>> {
+        std::mem::take(&mut self.camera_publishers)
+    }
+
+    /// A sender of camera notices into the site's event stream, for the camera threads.
+    pub fn camera_notices(&self) -> Box<dyn Fn(CameraNotice) + Send + Sync> {
+        let i = self.inner.clone();
+        Box::new(move |n| i.camera_notice(n))
     }
 
     /// The current status, as published.

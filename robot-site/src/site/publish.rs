@@ -49,6 +49,10 @@ pub struct StatusParts<'a> {
     pub fault: Option<FaultInfo>,
     /// The latency ledger over its window.
     pub ledger: Option<LedgerMs>,
+    /// The cameras (`SiteStatus.cameras`).
+    pub cameras: Vec<teleop_protocol::camera::CameraStatus>,
+    /// The camera delay ledger over its window (`SiteStatus.camera_ms`).
+    pub camera_ms: Option<std::collections::BTreeMap<String, LedgerMs>>,
     /// Wall-clock time, ns.
     pub t_ns: u64,
 }
@@ -98,8 +102,8 @@ pub fn status(p: StatusParts<'_>) -> SiteStatus {
         limit: snap.and_then(|s| s.limit).map(|l| l.code().to_owned()),
         ledger_ms: p.ledger,
         contact: Some(p.info.contact.as_str().to_owned()),
-        cameras: Vec::new(),
-        camera_ms: None,
+        cameras: p.cameras,
+        camera_ms: p.camera_ms,
     }
 }
 
@@ -490,6 +494,8 @@ mod tests {
                 message: "m".into(),
             }),
             ledger: None,
+            cameras: Vec::new(),
+            camera_ms: None,
             t_ns: 11,
         }
     }
