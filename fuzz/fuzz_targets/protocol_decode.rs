@@ -1,4 +1,4 @@
-//! Fuzz target `protocol_decode`: the wire codec of every message type (DESIGN §5).
+//! Fuzz target `protocol_decode`: the wire codec of every message type (docs/CONTRACT.md §5).
 //!
 //! Properties, for each message type `T`, on arbitrary bytes:
 //! - `decode::<T>` and `decode_valid::<T>` never panic;

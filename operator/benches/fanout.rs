@@ -2,13 +2,13 @@
 //! clients, against a minimal Zenoh → WebSocket forwarder in the same run.
 //!
 //! `cargo bench -p teleop-operator --bench fanout [-- SECONDS [JOINTS]]` (default 60 s and the
-//! six joints of DESIGN §5; 12 joints make the frame ~750 B, above ROS#'s 457 B Nagle cliff,
-//! reference/anchors.md §3). Harness-free, `std::time::Instant`. One process: the bench thread
+//! six joints of docs/CONTRACT.md §5; 12 joints make the frame ~750 B, above ROS#'s 457 B Nagle cliff,
+//! docs/reference/anchors.md §3). Harness-free, `std::time::Instant`. One process: the bench thread
 //! publishes, the operator agent runs on its own 2-worker tokio runtime (like the binary on
 //! this machine), the WebSocket clients on a second 2-worker runtime. Zenoh sessions are peers over `tcp/127.0.0.1:<free port>`,
 //! multicast scouting off.
 //!
-//! - **Publisher**: a bare Zenoh session puts a realistic `JointState` (DESIGN §5: six joints,
+//! - **Publisher**: a bare Zenoh session puts a realistic `JointState` (docs/CONTRACT.md §5: six joints,
 //!   full-precision positions and velocities) on `teleop/cell1/site/joint_states` every 3.5 ms
 //!   (absolute deadlines; a tick more than one period late is skipped, never bunched), with the
 //!   site's QoS (InteractiveLow, express, Drop). `t_ns` is the send time on a bench clock (one
@@ -61,7 +61,7 @@ const WARM: Duration = Duration::from_secs(1);
 const WINDOW_NS: u64 = 10_000_000_000;
 const CLIENTS: usize = 8;
 const SLOW_READ: Duration = Duration::from_millis(20);
-/// What ROS# sends to subscribe (reference/stack.md §4.3), as a binary frame like
+/// What ROS# sends to subscribe (docs/reference/stack.md §4.3), as a binary frame like
 /// `WebSocketNetProtocol`.
 const SUBSCRIBE: &str = r#"{"op":"subscribe","id":"/joint_states:1","topic":"/joint_states","type":"sensor_msgs/msg/JointState","throttle_rate":0,"queue_length":1,"fragment_size":2147483647,"compression":"none"}"#;
 

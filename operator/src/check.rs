@@ -23,7 +23,7 @@
 //! - `site state`: from one `SiteStatus`; `fault` or `estop` warns (the site needs a reset).
 //! - `latency`: the round trip of [`CheckSettings::samples`] queries of
 //!   `teleop/{cell}/site/config` (after one warm-up query). Half the median RTT is reported as
-//!   the *estimated* one-way latency and judged against the site's latency limits (DESIGN §6.2).
+//!   the *estimated* one-way latency and judged against the site's latency limits (docs/CONTRACT.md §6.2).
 //!   It assumes a symmetric path and includes the site's reply time; once driving, the site
 //!   measures the true one-way latency of every command with its clock sync.
 //! - `lease`: acquire with the configured `lease.query_timeout_ms` on the configured lease key
@@ -49,7 +49,7 @@ use zenoh::sample::{Sample, SampleKind};
 use crate::config::Config;
 use crate::link::{self, ZenohSettings};
 
-/// Full speed up to this one-way latency, s (mirrors the site's `pipeline::latency`, DESIGN
+/// Full speed up to this one-way latency, s (mirrors the site's `pipeline::latency`, docs/CONTRACT.md
 /// §6.2; the operator crate cannot depend on the site crate, tests/tests/clients/operator_check.rs
 /// checks that the two agree).
 pub const FULL_SPEED_LATENCY_S: f64 = 0.050;
@@ -120,7 +120,7 @@ impl Default for CheckSettings {
     }
 }
 
-/// The speed scale the site applies at one-way latency `latency_s` (DESIGN §6.2), `None` where
+/// The speed scale the site applies at one-way latency `latency_s` (docs/CONTRACT.md §6.2), `None` where
 /// it holds.
 pub fn expected_speed_scale(latency_s: f64) -> Option<f64> {
     let l = latency_s.max(0.0);
@@ -621,7 +621,7 @@ fn latency_line(keys: &Keys, rtts: &[Duration], s: &CheckSettings, r: &mut Repor
             );
         }
         Some(scale) => {
-            // The site's stale gate is relative to the link (DESIGN §6.2): a steady latency
+            // The site's stale gate is relative to the link (docs/CONTRACT.md §6.2): a steady latency
             // drops nothing; a command later than the median one-way latency by more than
             // max_age is dropped. Half the RTT spread above the median estimates that lateness.
             let late_s = (sorted[sorted.len() - 1].as_secs_f64() - med.as_secs_f64()) / 2.0;
@@ -781,7 +781,7 @@ async fn lease_lines(
         }
         Some(other) => {
             let reason = other.reason.as_deref().unwrap_or("no reason given");
-            // A site with lease.legacy_selector = false refuses the DESIGN §4 selector.
+            // A site with lease.legacy_selector = false refuses the docs/CONTRACT.md §4 selector.
             let fix = if form == LeaseForm::Legacy && reason.contains("legacy_selector") {
                 "set lease.keyed = true in operator.toml: this site answers only its keyed \
                  lease teleop/{cell}/site/lease/{op}"
@@ -945,7 +945,7 @@ NTP (chrony, systemd-timesyncd) on both PCs so logs and recordings line up";
             format!(
                 "the site (clock sync at {sync_hz} Hz with the holder) did not query {key} during \
                  the {:.0} ms the lease was held; without clock sync it cannot judge command age \
-                 and our commands move nothing (DESIGN §6.2)",
+                 and our commands move nothing (docs/CONTRACT.md §6.2)",
                 ms(held)
             ),
             Some(&format!(

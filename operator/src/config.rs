@@ -171,7 +171,7 @@ pub struct RawInput {
     /// Further rotation VR → base after the axis map (roll, pitch, yaw), degrees.
     pub rotation_rpy_deg: [f64; 3],
     /// A pose older than this counts as lost tracking, ms: the keep-alive stops and the agent
-    /// clutches out (DESIGN §7: at most 250 ms).
+    /// clutches out (docs/CONTRACT.md §7: at most 250 ms).
     pub stale_ms: u64,
     /// `engaged=false` commands sent at clutch-out.
     pub release_repeats: u32,
@@ -286,7 +286,7 @@ pub struct RawLease {
     pub renew_ms: u64,
     /// Timeout of lease queries, ms.
     pub query_timeout_ms: u64,
-    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the DESIGN §4
+    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the docs/CONTRACT.md §4
     /// selector `teleop/{cell}/site/lease?op=ID;action=…` (default false). Needed behind a
     /// router whose ACL binds each operator to its own lease key (docs/SECURITY.md).
     pub keyed: bool,

@@ -1,6 +1,6 @@
 //! VR input → [`DeltaCommand`]: clutch, epochs, re-centre, frame calibration and motion scale.
 //!
-//! Pure, with the time ([`Now`]) injected. Forward on arrival (DESIGN §7, issue 16): a pose
+//! Pure, with the time ([`Now`]) injected. Forward on arrival (docs/CONTRACT.md §7, issue 16): a pose
 //! sample of the current mode, or an input that changes the clutch, becomes a command at once
 //! ([`InputMapper::on_arrival`]); its `t_ns` is the sample's header stamp when that stamp is
 //! usable on this machine's clock (not in the future, at most [`STAMP_MAX_AGE_NS`] old, later
@@ -21,7 +21,7 @@
 //! clutch and lease are both there, from the pose of that moment, so a hand that moved while
 //! another operator drove never lands on the arm as one big first delta.
 //!
-//! Two input modes (DESIGN §7): `target_pose` (the paper's virtual end-effector copy,
+//! Two input modes (docs/CONTRACT.md §7): `target_pose` (the paper's virtual end-effector copy,
 //! published in the base frame, plus engage / gripper topics) and `controller` (the raw
 //! controller pose plus a `sensor_msgs/Joy` with a button map: grip = clutch, trigger =
 //! gripper, menu = re-centre).
@@ -520,7 +520,7 @@ impl InputMapper {
         if !(np.is_finite() && nr.is_finite()) {
             return None;
         }
-        // Keep the command valid (DESIGN §5): the site refuses larger deltas outright.
+        // Keep the command valid (docs/CONTRACT.md §5): the site refuses larger deltas outright.
         if np > MAX_DELTA_P_M {
             p *= MAX_DELTA_P_M / np;
         }
@@ -657,7 +657,7 @@ mod tests {
         assert_eq!(m.on_arrival(&Inbound::Gripper(1.0), at_us(t_us + 20)), None);
     }
 
-    /// The keep-alive (DESIGN §7): through a stalled input the last delta is re-sent with a new
+    /// The keep-alive (docs/CONTRACT.md §7): through a stalled input the last delta is re-sent with a new
     /// `seq` and `t_ns` = send time at the keep-alive period; after 250 ms without a sample the
     /// mapper clutches out.
     #[test]

@@ -1,12 +1,12 @@
-//! The Zenoh side of the operator (DESIGN §4, §7): session, liveliness token, lease, clock
+//! The Zenoh side of the operator (docs/CONTRACT.md §4, §7): session, liveliness token, lease, clock
 //! queryable, command and e-stop publishers, and feedback forwarding to the rosbridge clients.
 //!
 //! - Session: mode `peer` or `client`, explicit `connect` / `listen` endpoints, multicast
 //!   scouting **off by default** (containers and CI often have no multicast, and scouting can
-//!   take minutes on multi-homed hosts; see reference/stack.md §1.9). An optional Zenoh config
+//!   take minutes on multi-homed hosts; see docs/reference/stack.md §1.9). An optional Zenoh config
 //!   file supplies TLS, user/password and other transport settings.
 //! - Lease: acquired at start and renewed every `renew` (default 300 ms, TTL at the site 1 s)
-//!   with `get(lease?op=ID;action=…)` (DESIGN §4), or `get(lease/{op}?action=…)` with
+//!   with `get(lease?op=ID;action=…)` (docs/CONTRACT.md §4), or `get(lease/{op}?action=…)` with
 //!   [`LinkSettings::lease_form`] keyed; released on [`Link::close`].
 //! - Clock: `operator/{op}/clock` answers `{"t_ns": now}` as soon as the query arrives.
 //! - Feedback: the site's `joint_states`, `wrench`, `ee_pose` and `status` are validated,
@@ -17,7 +17,7 @@
 //!   While the clutch is held out by something other than the hand (the lease was lost, or the
 //!   site ended the epoch), that status also carries `clutch_out: {code, message}`.
 //! - Site events: a `SiteEvent` naming this operator whose code ends its epoch
-//!   ([`EPOCH_ENDING_CODES`], e.g. `epoch_not_at_origin`, DESIGN §6.1) is counted in
+//!   ([`EPOCH_ENDING_CODES`], e.g. `epoch_not_at_origin`, docs/CONTRACT.md §6.1) is counted in
 //!   [`Link::epoch_refusals`]; the main loop clutches out on a change, as for a lost lease.
 
 use std::path::PathBuf;
@@ -215,7 +215,7 @@ impl Default for LinkSettings {
     }
 }
 
-/// Codes of the site events that end the named operator's clutch epoch (DESIGN §6.1).
+/// Codes of the site events that end the named operator's clutch epoch (docs/CONTRACT.md §6.1).
 pub const EPOCH_ENDING_CODES: [&str; 1] = ["epoch_not_at_origin"];
 
 /// Why the clutch is held out although the hand may still hold it; shown to the VR client as

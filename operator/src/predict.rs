@@ -1,4 +1,4 @@
-//! The predictive ghost (issue 17, DESIGN §7 `/teleop/predicted_pose`): where the arm will be
+//! The predictive ghost (issue 17, docs/CONTRACT.md §7 `/teleop/predicted_pose`): where the arm will be
 //! when the command the operator sends *now* takes effect at the site.
 //!
 //! What the operator knows at its time `t`: the site's newest end-effector sample (measured,
@@ -6,12 +6,12 @@
 //! since; and the one-way latency `L` from the site's clock exchange. The command sent at `t`
 //! reaches the site at `t + L_up`, so the prediction is the measured pose at `t + L_up`,
 //! `L_down + L_up` after the sample. Between the two the site's target moves exactly as the
-//! operator's deltas did one up-link latency earlier (`target = anchor ∘ delta`, DESIGN §1),
+//! operator's deltas did one up-link latency earlier (`target = anchor ∘ delta`, docs/CONTRACT.md §1),
 //! and the arm follows that target through a model of the site:
 //!
 //! - filter: the commanded pose moves toward the target with time constant
 //!   [`PredictorSettings::filter_tau_s`], at most [`PredictorSettings::v_max_m_s`] (the smooth
-//!   filter's proportional-then-saturated velocity law, DESIGN §6.3);
+//!   filter's proportional-then-saturated velocity law, docs/CONTRACT.md §6.3);
 //! - servo: the measured pose follows the commanded one with time constant
 //!   [`PredictorSettings::servo_tau_s`] (the heavy arm's lag behind the Mxt set-point).
 //!

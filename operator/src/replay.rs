@@ -6,7 +6,7 @@
 //!   clutch (`1`/`0`, `true`/`false` accepted) and the gripper trigger (0 open … 1 closed).
 //!   Blank lines and lines starting with `#` are skipped. Floats are written in Rust's shortest
 //!   round-trip form, so a recording replays bit for bit at its own instants.
-//! - **MCAP** (our site recordings, DESIGN §9): the pose from `/site/target`
+//! - **MCAP** (our site recordings, docs/CONTRACT.md §9): the pose from `/site/target`
 //!   (`foxglove.PoseInFrame` JSON, the operator's commanded EE pose), the clutch and gripper from
 //!   `/operator/cmd` (`DeltaCommand`; without that channel the replay is engaged with the gripper
 //!   open). The time line is the MCAP `log_time` (the recorder's clock) of each message.

@@ -7,7 +7,7 @@ use serde::{Serialize, de::DeserializeOwned};
 
 use crate::validate::{InboundError, Valid, Validate};
 
-/// Largest payload any receiver parses (DESIGN §5).
+/// Largest payload any receiver parses (docs/CONTRACT.md §5).
 pub const MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 
 /// Why bytes are not a message.

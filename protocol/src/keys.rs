@@ -1,11 +1,11 @@
-//! Key-expression builders for every key of DESIGN §4, plus the wildcard subscriptions, and
+//! Key-expression builders for every key of docs/CONTRACT.md §4, plus the wildcard subscriptions, and
 //! the parsers of inbound keys and lease selectors.
 //!
 //! Keys are built only from validated ids, so no caller can produce a key that escapes its cell.
 //!
-//! The lease has two forms. The DESIGN §4 one, `teleop/{cell}/site/lease?op=ID;action=ACTION`,
+//! The lease has two forms. The docs/CONTRACT.md §4 one, `teleop/{cell}/site/lease?op=ID;action=ACTION`,
 //! names the operator in a selector parameter, which Zenoh's access control cannot see. The
-//! keyed form, `teleop/{cell}/site/lease/{op}?action=ACTION` (an addition to DESIGN §4), puts
+//! keyed form, `teleop/{cell}/site/lease/{op}?action=ACTION` (an addition to docs/CONTRACT.md §4), puts
 //! the operator in the key, so a router ACL can grant each identity its own lease key only
 //! (docs/SECURITY.md).
 
@@ -90,7 +90,7 @@ impl Keys {
         )
     }
     /// `teleop/{cell}/site/lease/{op}`: operator `op`'s own lease key (keyed form, an addition
-    /// to DESIGN §4).
+    /// to docs/CONTRACT.md §4).
     pub fn lease_of(&self, op: &OperatorId) -> String {
         format!("{}/{}", self.lease(), op.as_str())
     }
@@ -243,7 +243,7 @@ impl LeaseAction {
 /// Which lease key an operator queries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LeaseForm {
-    /// DESIGN §4: `teleop/{cell}/site/lease?op=ID;action=ACTION`.
+    /// docs/CONTRACT.md §4: `teleop/{cell}/site/lease?op=ID;action=ACTION`.
     #[default]
     Legacy,
     /// `teleop/{cell}/site/lease/{op}?action=ACTION` (lets an ACL bind the lease to an identity).

@@ -1,5 +1,5 @@
 //! teleop-protocol: the wire contract between the operator agent, the robot-site agent and any
-//! Zenoh tool that watches them (DESIGN §3–§5).
+//! Zenoh tool that watches them (docs/CONTRACT.md §3–§5).
 //!
 //! This crate owns the message types, the key expressions, the one JSON codec, inbound
 //! validation, the pose math both agents share and the NTP-style clock arithmetic. It must never
@@ -7,8 +7,8 @@
 //!
 //! - [`camera`]: camera names, the frame attachment, draw reports, the delay stage names.
 //! - [`ids`]: validated [`CellId`] / [`OperatorId`] newtypes.
-//! - [`keys`]: key-expression builders for every key of DESIGN §4 ([`Keys`]).
-//! - [`messages`]: the serde types of DESIGN §5, field names exactly as in the contract.
+//! - [`keys`]: key-expression builders for every key of docs/CONTRACT.md §4 ([`Keys`]).
+//! - [`messages`]: the serde types of docs/CONTRACT.md §5, field names exactly as in the contract.
 //! - [`codec`]: [`encode`] / [`decode`] (JSON, bounded to [`MAX_PAYLOAD_BYTES`]).
 //! - [`validate`]: [`Validate`] and [`Valid`], the only way to obtain a checked inbound message.
 //! - [`pose`]: rotation vectors, `anchor ∘ delta`, `target ⊖ current`, interpolation.

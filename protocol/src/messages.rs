@@ -1,4 +1,4 @@
-//! The messages of DESIGN §5. Field names are the external contract: add fields, never rename.
+//! The messages of docs/CONTRACT.md §5. Field names are the external contract: add fields, never rename.
 //!
 //! Units are SI (m, rad, s, N, N·m); quaternions are `[x, y, z, w]`; rotation deltas are rotation
 //! vectors (axis × angle, rad) in the base frame; `t_ns` is nanoseconds since the Unix epoch on
@@ -109,7 +109,7 @@ pub struct EePose {
     pub commanded: Option<Pose>,
 }
 
-/// The robot site's state (DESIGN §6.1).
+/// The robot site's state (docs/CONTRACT.md §6.1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SiteState {
@@ -141,7 +141,7 @@ impl SiteState {
     }
 }
 
-/// The motion filter selected at the site (DESIGN §6.3).
+/// The motion filter selected at the site (docs/CONTRACT.md §6.3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FilterKind {
@@ -253,11 +253,11 @@ pub struct Counters {
     /// Faults entered.
     pub faults: u64,
     /// Commands from the lease holder that could not move the arm because its clock offset was
-    /// unknown (extension, DESIGN §6.2; absent from older sites).
+    /// unknown (extension, docs/CONTRACT.md §6.2; absent from older sites).
     #[serde(default)]
     pub unsynced: u64,
     /// Epochs refused because their first command was far from the origin (`epoch_not_at_origin`,
-    /// extension, DESIGN §6.1).
+    /// extension, docs/CONTRACT.md §6.1).
     #[serde(default)]
     pub epoch_not_at_origin: u64,
     /// Recorder entries dropped because its byte budget was full (extension).
@@ -302,7 +302,7 @@ pub struct SiteStatus {
     /// VR sample to the measured motion; `null` when no command went through.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ledger_ms: Option<LedgerMs>,
-    /// The contact mode (extension, DESIGN §6.3a): `off` or `stiffness`; absent from older sites.
+    /// The contact mode (extension, docs/CONTRACT.md §6.3a): `off` or `stiffness`; absent from older sites.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contact: Option<String>,
     /// One entry per configured camera (extension; empty when the site has none).

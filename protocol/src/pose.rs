@@ -1,4 +1,4 @@
-//! Pose math shared by both agents (DESIGN §3): rotation vector ↔ unit quaternion,
+//! Pose math shared by both agents (docs/CONTRACT.md §3): rotation vector ↔ unit quaternion,
 //! `anchor ∘ delta`, `target ⊖ current`, interpolation, and conversions to the wire [`Pose`].
 //!
 //! Convention: rotation deltas are applied in the base frame, on the left:

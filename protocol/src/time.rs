@@ -1,5 +1,5 @@
 //! Time helpers: nanoseconds since the Unix epoch, conversions, and NTP-style clock offset
-//! estimation from one request/reply exchange (DESIGN §3, §6.2).
+//! estimation from one request/reply exchange (docs/CONTRACT.md §3, §6.2).
 //!
 //! Reading the system clock is the only side effect here; timeouts elsewhere use the monotonic
 //! clock, never these stamps.

@@ -1,4 +1,4 @@
-//! Inbound validation (DESIGN §5): every float finite, |delta.p| ≤ 2 m, |delta.r| ≤ π,
+//! Inbound validation (docs/CONTRACT.md §5): every float finite, |delta.p| ≤ 2 m, |delta.r| ≤ π,
 //! gripper in [0, 1], ids match the pattern. [`Valid<T>`] can only be built by [`Validate`], so
 //! code that takes a `Valid<T>` cannot receive an unchecked message.
 
@@ -140,7 +140,7 @@ impl<T> Deref for Valid<T> {
     }
 }
 
-/// Checks a decoded message against the rules of DESIGN §5.
+/// Checks a decoded message against the rules of docs/CONTRACT.md §5.
 pub trait Validate: Sized {
     /// Checks only; [`Validate::validate`] wraps.
     fn check(&self) -> Result<(), ValidationError>;

@@ -1,4 +1,4 @@
-//! Golden JSON from DESIGN §5: outside tools rely on these exact field names.
+//! Golden JSON from docs/CONTRACT.md §5: outside tools rely on these exact field names.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 

@@ -3,11 +3,11 @@
   Mitsubishi Electric MELFA RV-5AS (ASSISTA) - kinematic description for Teleop.
 
   Written for this project from the published kinematic facts collected in
-  shared/reference/melfa.md section 5.1 (which summarises the joint table of Mitsubishi's
+  docs/reference/melfa.md section 5.1 (which summarises the joint table of Mitsubishi's
   MEAP melfa_description rv5as URDF and its MoveIt configuration). Kinematics and limits are
   the published facts; the geometry is ours: no meshes, no inertias.
 
-  Joint names are j1..j6, the names of JointState (DESIGN section 5), so any viewer (Unity's
+  Joint names are j1..j6, the names of JointState (docs/CONTRACT.md section 5), so any viewer (Unity's
   URDF importer, Foxglove's 3D panel, a browser) poses the model from /joint_states or /tf.
 
   Visual and collision geometry: primitives (cylinders and boxes) of our own, sized from the

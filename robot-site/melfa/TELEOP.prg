@@ -1,6 +1,6 @@
 ' TELEOP.prg -- controller side of Teleop's real-time external control (Mxt).
 ' Target: MELFA RV-5AS-D on a CR800-D. Written for this project; see
-' shared/reference/melfa.md section 3 for the facts it relies on.
+' docs/reference/melfa.md section 3 for the facts it relies on.
 '
 ' Before loading:
 '  * Replace 192.168.0.100 in the Open line by the IP of the cell PC that runs

@@ -1,4 +1,4 @@
-//! Site configuration (DESIGN §8): TOML parsed into raw structs that reject unknown keys by
+//! Site configuration (docs/CONTRACT.md §8): TOML parsed into raw structs that reject unknown keys by
 //! name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
 //! ([`SiteConfig::effective`]). The only place configuration is checked, and it checks what
 //! will run, after every override; it does no I/O beyond reading the file it is given.
@@ -150,7 +150,7 @@ pub struct ControllerConfig {
     /// SCHED_FIFO + mlockall on the cycle-keeping threads (the driver's and the embedded
     /// simulator's): `"auto"` (default: when the process may, else one warning line), `"on"`
     /// (`check` fails when not permitted), `"off"`. The old booleans still load (`true` = on,
-    /// `false` = off). DESIGN §6.4, docs/DEPLOY.md.
+    /// `false` = off). docs/CONTRACT.md §6.4, docs/DEPLOY.md.
     #[serde(deserialize_with = "realtime_policy")]
     pub realtime: RtPolicy,
     /// First bit of the gripper's hand-output window (900 on CR800).
@@ -235,7 +235,7 @@ pub struct LeaseConfig {
     pub ttl_ms: u64,
     /// Clock-sync queries per second to the lease holder.
     pub clock_sync_hz: f64,
-    /// Answer the DESIGN §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
+    /// Answer the docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
     /// The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
     /// false behind a router whose ACL grants each operator its own lease key
     /// (docs/SECURITY.md), and the legacy key then answers `granted: false` naming the keyed
@@ -273,7 +273,7 @@ pub struct RawSiteConfig {
     pub record: Option<PathBuf>,
     /// `[foxglove] bind`: the live Foxglove view (off unless set).
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world (used with `controller.kind = "sim"`).
     pub sim: SimSection,
@@ -298,13 +298,13 @@ pub struct SiteConfig {
     pub record: Option<PathBuf>,
     /// The live Foxglove view.
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world.
     pub sim: SimSection,
 }
 
-/// What the command line sets over the file (DESIGN §8): `--cell`, `--robot` / `--sim`,
+/// What the command line sets over the file (docs/CONTRACT.md §8): `--cell`, `--robot` / `--sim`,
 /// `--filter`, `--record`, `--listen`, `--connect`, `--mode`, `--realtime`. The site reads no environment
 /// variable for its configuration (`RUST_LOG` only sets the log filter).
 ///
@@ -541,7 +541,7 @@ impl SiteConfig {
         if self.publish.status_hz < 5.0 {
             return Err(ConfigError::Invalid {
                 key: "publish.status_hz",
-                problem: "must be at least 5 Hz (DESIGN §4)".into(),
+                problem: "must be at least 5 Hz (docs/CONTRACT.md §4)".into(),
             });
         }
         if self.lease.clock_sync_hz < 2.0 {

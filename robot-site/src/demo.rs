@@ -186,7 +186,7 @@ async fn run_task(
     let port = free_port()?;
     let stem = format!("{}_{}", task.as_str(), spec.filter.as_str());
     let rec = spec.out_dir.join(format!("{stem}.mcap"));
-    // The defaults with `--realtime` applied the one way every override is (DESIGN §8).
+    // The defaults with `--realtime` applied the one way every override is (docs/CONTRACT.md §8).
     let overrides = Overrides {
         realtime: spec.realtime,
         ..Overrides::default()

@@ -1,7 +1,7 @@
 """Independent check of a Teleop recording with the Python `mcap` reader.
 
 Reads every message, validates it against the JSON schema its channel declares, and checks that
-the DESIGN §9 channels and the `teleop` metadata are present. Prints a JSON summary; exits
+the docs/CONTRACT.md §9 channels and the `teleop` metadata are present. Prints a JSON summary; exits
 non-zero on any failure.
 
 A cleanly closed recording is read with the seeking reader, through its summary and footer; a

@@ -112,7 +112,7 @@ class Site:
 
 
 class Operator:
-    """An operator that speaks DESIGN §4-§5 itself: liveliness, lease, optional clock, cmds."""
+    """An operator that speaks docs/CONTRACT.md §4-§5 itself: liveliness, lease, optional clock, cmds."""
 
     def __init__(self, session, op, serve_clock):
         self.session, self.op, self.seq = session, op, 0

@@ -1,5 +1,5 @@
 """Independent Zenoh observer (Python eclipse-zenoh): subscribes to teleop/** on a running site,
-decodes every payload as JSON and checks the DESIGN §5 fields of each site key.
+decodes every payload as JSON and checks the docs/CONTRACT.md §5 fields of each site key.
 
 usage: zenoh_observer.py ENDPOINT SECONDS
 Prints {"keys": {key: count}, "errors": [...]}; exits non-zero on failure.

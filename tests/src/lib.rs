@@ -71,7 +71,7 @@ pub struct ScriptedOperator {
     _clock: zenoh::query::Queryable<()>,
     /// Next sequence number.
     pub seq: u64,
-    /// Which lease key [`Self::lease`] and [`Self::spawn_renewer`] query (DESIGN §4's by
+    /// Which lease key [`Self::lease`] and [`Self::spawn_renewer`] query (docs/CONTRACT.md §4's by
     /// default).
     pub lease_form: teleop_protocol::keys::LeaseForm,
 }

@@ -1,4 +1,4 @@
-//! The channels of a session (DESIGN §9): topic, schema name and JSON schema of each, one table
+//! The channels of a session (docs/CONTRACT.md §9): topic, schema name and JSON schema of each, one table
 //! for the recorder and both live servers, so a Foxglove layout made on a recording works live
 //! and the other way round.
 //!

@@ -55,7 +55,7 @@ pub fn pose_in_frame(t_ns: u64, p: &Pose) -> Vec<u8> {
     .into_bytes()
 }
 
-/// A `JointState` (DESIGN §5) as JSON.
+/// A `JointState` (docs/CONTRACT.md §5) as JSON.
 pub fn joint_state<S: AsRef<str>>(
     t_ns: u64,
     seq: u64,

@@ -1,4 +1,4 @@
-//! `teleop-operator`: the operator-PC agent (DESIGN §8). Thin: parse arguments, load and
+//! `teleop-operator`: the operator-PC agent (docs/CONTRACT.md §8). Thin: parse arguments, load and
 //! validate the configuration, initialise logging, call the library.
 //!
 //! ```text

@@ -1,4 +1,4 @@
-//! rosbridge v2 WebSocket server for the Unity ROS# client (and roslibpy), DESIGN §7.
+//! rosbridge v2 WebSocket server for the Unity ROS# client (and roslibpy), docs/CONTRACT.md §7.
 //!
 //! - [`frame`]: the pure per-client protocol state machine ([`frame::handle_frame`]).
 //! - [`msgs`]: ROS message JSON shapes in and out (ROS 1 and ROS 2 header styles).

@@ -1,9 +1,9 @@
 //! The synthetic cell: where the table and the task objects are, in the robot base frame
-//! (m; x forward, y left, z up; DESIGN §3).
+//! (m; x forward, y left, z up; docs/CONTRACT.md §3).
 //!
 //! The RV-5AS stands on the table top, so the table plane is `z = 0`. The end-effector frame the
 //! tasks move is the tool centre point between the gripper fingertips (tool z pointing down at
-//! home). With the default TCP (= flange, DESIGN §3) the numbers are the same; a real gripper
+//! home). With the default TCP (= flange, docs/CONTRACT.md §3) the numbers are the same; a real gripper
 //! needs its TCP configured at the site so the fingertips, not the flange, reach these points.
 //!
 //! ```text

@@ -133,7 +133,7 @@ impl TaskName {
         TaskName::PegUnplugging,
     ];
 
-    /// The CLI / recording name (DESIGN §8).
+    /// The CLI / recording name (docs/CONTRACT.md §8).
     pub fn as_str(self) -> &'static str {
         match self {
             TaskName::Bandu => "bandu",
@@ -391,7 +391,7 @@ impl VrSource for Task {
     }
 }
 
-/// The synthetic hand's answer to an epoch the site ended (DESIGN §6.1, e.g.
+/// The synthetic hand's answer to an epoch the site ended (docs/CONTRACT.md §6.1, e.g.
 /// `epoch_not_at_origin`): a human would let go of the clutch and grab it again, so the source's
 /// clutch is overridden to released for a few ticks after [`Reclutch::start`], then follows the
 /// source again. The next clutch-in is a new epoch from the pose of that moment (its first

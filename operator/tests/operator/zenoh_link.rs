@@ -430,7 +430,7 @@ async fn granting_site(
     (alive, lease)
 }
 
-/// The site's `SiteEvent` refusing `op`'s epoch (DESIGN §6.1), or another `code`.
+/// The site's `SiteEvent` refusing `op`'s epoch (docs/CONTRACT.md §6.1), or another `code`.
 async fn site_event(site: &Session, keys: &Keys, code: &str, op: Option<&str>) {
     let ev = teleop_protocol::messages::SiteEvent {
         t_ns: unix_now_ns(),

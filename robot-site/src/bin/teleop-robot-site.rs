@@ -260,7 +260,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             allow,
         } => {
             // The simulator's cycle thread keeps the controller's clock: real-time by default
-            // where the process may (DESIGN §6.4), like the driver.
+            // where the process may (docs/CONTRACT.md §6.4), like the driver.
             let realtime = cli
                 .run
                 .realtime

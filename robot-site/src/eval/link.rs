@@ -183,7 +183,7 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
-/// VR rate of the synthetic operator, Hz (DESIGN §7).
+/// VR rate of the synthetic operator, Hz (docs/CONTRACT.md §7).
 pub const VR_RATE_HZ: f64 = 90.0;
 /// Standard deviation of a VR tick around its nominal time, ns. Our choice: a headset's frame
 /// callbacks follow its display's vsync, so the jitter does not accumulate; what reaches the

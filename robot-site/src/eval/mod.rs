@@ -1,4 +1,4 @@
-//! Offline lockstep evaluation (DESIGN §8 `eval`) of the stack that ships: the synthetic
+//! Offline lockstep evaluation (docs/CONTRACT.md §8 `eval`) of the stack that ships: the synthetic
 //! operator, the site's intake, the control cycle and the driver's shaper against the
 //! controller-simulator core, all on one injected clock with no sockets and no threads, so a run
 //! is deterministic for its seed and runs far faster than real time.
@@ -671,7 +671,7 @@ fn pose_sample(t_s: f64, iso: &nalgebra::Isometry3<f64>) -> PoseSample {
 }
 
 /// Runs every (task, seed, variant) on every core and writes one table per variant, or the JSON
-/// object of DESIGN §9 when `json`. Progress goes to `progress` (stderr in the CLI).
+/// object of docs/CONTRACT.md §9 when `json`. Progress goes to `progress` (stderr in the CLI).
 pub fn run_eval(
     tasks: &[TaskName],
     seeds: u64,
@@ -786,7 +786,7 @@ pub fn run_eval_contact(
         )?;
     }
     if json {
-        // The DESIGN §9 object, with the link profile the runs saw.
+        // The docs/CONTRACT.md §9 object, with the link profile the runs saw.
         let mut buf = Vec::new();
         crate::metrics::report::write_json(&runs, &mut buf)?;
         let mut v: serde_json::Value =

@@ -1,4 +1,4 @@
-//! `teleop-robot-site export`: recordings (DESIGN §9) become a LeRobot dataset for imitation
+//! `teleop-robot-site export`: recordings (docs/CONTRACT.md §9) become a LeRobot dataset for imitation
 //! learning (docs/DATASETS.md).
 //!
 //! Owns: reading each recording leniently ([`recording`]), resampling it to `--fps` frames on
@@ -9,7 +9,7 @@
 //! damaged file lost (each file's line says what was skipped), or write into a directory that
 //! already holds files (a dataset is written whole, never merged).
 //!
-//! Lab only (feature `lab`): the cell-PC deploy build has no export (DESIGN §2).
+//! Lab only (feature `lab`): the cell-PC deploy build has no export (docs/CONTRACT.md §2).
 
 pub mod frames;
 pub mod lerobot;

@@ -56,7 +56,7 @@ pub struct JointLimits {
     /// Maximum joint speed magnitude (rad/s), from the URDF `velocity` attribute.
     pub max_vel_rad_s: Joints,
     /// Maximum joint acceleration magnitude (rad/s²), from the URDF 1.2 `acceleration` attribute
-    /// (for the RV-5AS: the MoveIt `joint_limits.yaml` values, reference/melfa.md §5.1).
+    /// (for the RV-5AS: the MoveIt `joint_limits.yaml` values, docs/reference/melfa.md §5.1).
     pub max_acc_rad_s2: Joints,
 }
 

@@ -191,7 +191,7 @@ fn fk_matches_k_crate_on_random_configurations() {
 
 /// `/tf` is the FK: the per-joint transforms the recorder and the live views send
 /// (`teleop_viz::TfTree`), composed the way a viewer composes them, land every link where the
-/// chain's FK puts it, by the `JointState` names `j1`..`j6` (DESIGN §5).
+/// chain's FK puts it, by the `JointState` names `j1`..`j6` (docs/CONTRACT.md §5).
 #[test]
 fn tf_tree_composes_to_the_chain_fk_by_joint_state_names() {
     let ours = rv5as();

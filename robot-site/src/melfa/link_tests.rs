@@ -419,7 +419,7 @@ struct Recorded {
 }
 
 /// A controller that only answers as the protocol requires and records every packet: it runs
-/// its own 3.5 ms cycle (reference/melfa.md §1.2) and, at each cycle, answers the newest NULL
+/// its own 3.5 ms cycle (docs/reference/melfa.md §1.2) and, at each cycle, answers the newest NULL
 /// or MOVE received since the previous one with FB_JOINT (the joints last commanded, as a
 /// perfect servo would report them) and the request's `CCount`, until `silent` is set; END gets
 /// no reply.
@@ -638,7 +638,7 @@ fn when_replies_stop_the_driver_sends_a_decaying_ramp_not_the_set_point_at_speed
 
 #[test]
 fn the_driver_measures_the_simulators_period_and_flags_a_mismatch() {
-    // 32/9 ms (reference/melfa.md §1.2: possibly the real CR800 value) against the configured
+    // 32/9 ms (docs/reference/melfa.md §1.2: possibly the real CR800 value) against the configured
     // 3.5 ms: measured, within 2 %, no mismatch. 3.7 ms (our choice: 5.7 % off, a controller
     // whose period was misconfigured) against 3.5 ms: flagged. The 64/9 ms case runs on the
     // injected clock (`driver::cycle_tests`).

@@ -40,7 +40,7 @@ pub use rt::mono_now_ns;
 
 use crate::kinematics::JointLimits;
 
-/// CR800-D Mxt control period (reference/melfa.md §1.2: "approx. 3.5 ms").
+/// CR800-D Mxt control period (docs/reference/melfa.md §1.2: "approx. 3.5 ms").
 pub const CYCLE_CR800_NS: u64 = 3_500_000;
 /// CR750/CR751 (and CR800 with user mechanical) period, 64/9 ms ≈ 7.11 ms.
 pub const CYCLE_CR750_NS: u64 = 7_111_111;
@@ -49,7 +49,7 @@ pub const MXT_PORT: u16 = 10_000;
 /// Default R3 text-protocol TCP port.
 pub const R3_PORT: u16 = 10_001;
 
-/// RV-5AS limits as published in Mitsubishi's URDF / MoveIt config (reference/melfa.md §5.1).
+/// RV-5AS limits as published in Mitsubishi's URDF / MoveIt config (docs/reference/melfa.md §5.1).
 /// The same numbers as `assets/rv5as.urdf` (a test checks they agree with the kinematics chain);
 /// kept here so that driver and simulator defaults need no fallible URDF parse.
 /// J6's 6.28318 rad/s is the published figure (360 °/s), not a rounded 2π.

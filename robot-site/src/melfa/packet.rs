@@ -1,4 +1,4 @@
-//! Mxt packet codec: the 196-byte `MXTCMD` struct (reference/melfa.md §2), pure, no I/O.
+//! Mxt packet codec: the 196-byte `MXTCMD` struct (docs/reference/melfa.md §2), pure, no I/O.
 //!
 //! Owns: the byte layout (little-endian, natural C alignment with explicit reserve words), the
 //! typed command/type/IO codes, the 40-byte union views, and the only mm/f32 ↔ SI conversions of

@@ -1,4 +1,4 @@
-//! Reads a recording (DESIGN §9: MCAP, `json` messages, `jsonschema` schemas) into a
+//! Reads a recording (docs/CONTRACT.md §9: MCAP, `json` messages, `jsonschema` schemas) into a
 //! [`Series`]. The whole file is read into memory (the `mcap` crate's slice readers need it);
 //! records are walked once with chunks flattened (every record length bounded), so files with or without chunks, indexes or a
 //! summary all work.
@@ -13,7 +13,7 @@
 //! messages' `log_time` (site clock), relative to the earliest message. A malformed file, bad
 //! JSON, a wrong-length vector or a non-finite number is a typed error, never a panic.
 //!
-//! Success flag: no topic of DESIGN §9 carries it yet, so a `/site/events` entry whose `code`
+//! Success flag: no topic of docs/CONTRACT.md §9 carries it yet, so a `/site/events` entry whose `code`
 //! is one of [`SUCCESS_CODES`] (any kind) marks `t_success`; without one, the completion time
 //! ends at the last target sample (see [`crate::metrics::report`]).
 

@@ -1,4 +1,4 @@
-//! The paper's metrics table, smoothness metrics and plots from a recording (DESIGN §9).
+//! The paper's metrics table, smoothness metrics and plots from a recording (docs/CONTRACT.md §9).
 //!
 //! - [`signal`]: pure numerics (resampling, derivatives, jerk, DJ/LDLJ, SPARC, RMS, lag search).
 //! - [`report`]: [`Series`] → [`TaskMetrics`]; the paper-format table; the JSON report.

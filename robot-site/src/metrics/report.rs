@@ -1,9 +1,9 @@
 //! Per-run metrics ([`TaskMetrics`]) from time-stamped series, the paper-format table and the
-//! `{"runs":[…],"summary":{…}}` JSON of DESIGN §9.
+//! `{"runs":[…],"summary":{…}}` JSON of docs/CONTRACT.md §9.
 //!
 //! Choices (filtering.md §4, stated again in [`Definitions`], which the JSON carries):
 //! - "Commanded" = `/site/target` (the operator's `anchor ∘ delta`), "executed" =
-//!   `/site/measured` (FK of the encoders), as in DESIGN §9 and the paper.
+//!   `/site/measured` (FK of the encoders), as in docs/CONTRACT.md §9 and the paper.
 //! - Engaged segments: `/site/target` exists only while engaged; a gap longer than
 //!   [`SEGMENT_GAP_S`] between target samples ends a segment. Every comparison uses only times
 //!   inside a segment, so nothing is interpolated across a clutch-out.
@@ -49,7 +49,7 @@ pub const START_DEADBAND_M: f64 = 0.001;
 /// Orientation deadband of the completion-time start, rad.
 pub const START_DEADBAND_RAD: f64 = 0.01;
 
-/// Joint speed limits of the RV-5AS, rad/s (URDF velocities, reference/melfa.md §5.1).
+/// Joint speed limits of the RV-5AS, rad/s (URDF velocities, docs/reference/melfa.md §5.1).
 // 6.28318 is the URDF's literal J6 limit, not an attempt at 2π.
 #[allow(clippy::approx_constant)]
 pub const RV5AS_MAX_JOINT_VEL_RAD_S: [f64; 6] =
@@ -148,7 +148,7 @@ pub struct Series {
     pub wrench: Vec<WrenchSample>,
 }
 
-/// The metrics of one run; field names are the DESIGN §9 contract (extra fields are additions).
+/// The metrics of one run; field names are the docs/CONTRACT.md §9 contract (extra fields are additions).
 /// Values that cannot be computed from the recording are `null`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TaskMetrics {

@@ -1,4 +1,4 @@
-//! The site-side admittance stage of `[contact] mode = "stiffness"` (DESIGN §6.3a,
+//! The site-side admittance stage of `[contact] mode = "stiffness"` (docs/CONTRACT.md §6.3a,
 //! docs/CONTACT.md): the arm yields under contact like a stiffness-controlled arm, with the
 //! configured stiffness, while the controller runs plain position control under Mxt.
 //!
@@ -63,7 +63,7 @@ pub struct ContactConfigError {
     pub problem: String,
 }
 
-/// `[contact]` (DESIGN §6.3a). The force limit stays `[pipeline.watchdog] max_force_n`.
+/// `[contact]` (docs/CONTRACT.md §6.3a). The force limit stays `[pipeline.watchdog] max_force_n`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ContactConfig {

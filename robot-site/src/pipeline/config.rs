@@ -116,7 +116,7 @@ impl PipelineConfig {
     }
 }
 
-/// Intake gates (DESIGN §6.2).
+/// Intake gates (docs/CONTRACT.md §6.2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntakeConfig {
@@ -126,7 +126,7 @@ pub struct IntakeConfig {
     /// A command stamped further than this in the site's future is dropped (clock sync broken).
     pub max_future_s: f64,
     /// The first engaged command of a clutch epoch must lie within this distance of the epoch's
-    /// origin (`|Δp|`, m), or the epoch is refused (DESIGN §6.1).
+    /// origin (`|Δp|`, m), or the epoch is refused (docs/CONTRACT.md §6.1).
     pub epoch_origin_max_m: f64,
     /// The same for the rotation (`|Δr|`, rad).
     pub epoch_origin_max_rad: f64,
@@ -209,7 +209,7 @@ pub struct PaperConfig {
     pub n_p_m: f64,
     /// `n_o`: orientation noise threshold (deadband on `‖Δr‖`), rad.
     pub n_o_rad: f64,
-    /// `f`: the operator command rate the linspace is sized for, Hz (DESIGN §7: 90 Hz).
+    /// `f`: the operator command rate the linspace is sized for, Hz (docs/CONTRACT.md §7: 90 Hz).
     pub command_rate_hz: f64,
 }
 
@@ -328,7 +328,7 @@ impl Default for SmoothConfig {
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
             // 5 mm + 1 m/s·Tₑ = 16 mm between 90 Hz samples (a hand at 1.45 m/s, four times the
-            // arm's v_max): the tracker's 2–5 cm glitches are held back (reference/filtering.md
+            // arm's v_max): the tracker's 2–5 cm glitches are held back (docs/reference/filtering.md
             // stage 1: a 2 cm floor). At 30 mm (session 7) the gate let the 2–4 cm ones through;
             // one at a placement's slow descent drove the command 3 mm below the target into
             // the support (session 8, fixtures eval: 143 N).
@@ -476,7 +476,7 @@ pub struct WorkspaceBox {
     pub max_m: [f64; 3],
 }
 
-/// Safety layer (DESIGN §6.3), after any filter.
+/// Safety layer (docs/CONTRACT.md §6.3), after any filter.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {

@@ -1,6 +1,6 @@
 //! The pipeline core: intake → supervisor → target → filter → safety → IK → joint command.
 //!
-//! Owns: the site state machine (DESIGN §6.1), the anchor, the last command sent and its two
+//! Owns: the site state machine (docs/CONTRACT.md §6.1), the anchor, the last command sent and its two
 //! previous increments, the counters, and the per-cycle flow. One [`Pipeline`] per arm.
 //! Must never: allocate, log, lock, or read a clock in [`Pipeline::offer`] or [`Pipeline::step`]
 //! (time is the `now_ns` argument, site monotonic clock), and never emit an increment larger
@@ -9,7 +9,7 @@
 //! Per step:
 //! 1. `(FK, J)` at the last command sent (`q_sent`) — "commanded pose" and Jacobian.
 //! 2. An epoch registered since the last step (its first engaged command arrived, judged or
-//!    not, and passed the origin rule of DESIGN §6.1) captures its anchor from the **measured**
+//!    not, and passed the origin rule of docs/CONTRACT.md §6.1) captures its anchor from the **measured**
 //!    pose (`FK(measured_q)`). The newest accepted command (if any) drives the state machine: the
 //!    first judged command of the registered epoch engages it, the filter continuing from the
 //!    last command sent (pose and velocity), so resuming never jumps; clutch-out → holding.
@@ -58,7 +58,7 @@ const NONE_SAFE_STEP_RAD: f64 = 0.03;
 #[non_exhaustive]
 pub enum ContactSwitchError {
     /// The arm is not at rest: the mode changes only in `idle`, `stopped`, `fault` or `estop`
-    /// with the brake done (DESIGN §6.3a).
+    /// with the brake done (docs/CONTRACT.md §6.3a).
     #[error("contact mode switched only at rest; the site is {0}")]
     NotAtRest(&'static str),
     /// The new `[contact]` values are invalid.
@@ -113,9 +113,9 @@ pub struct PipelineCounters {
     /// Cycles in which the filter's own speed limit (Cartesian or configuration-aware) acted.
     pub filter_saturated: u64,
     /// Commands from the driving operator that could not act because its clock offset was
-    /// unknown (DESIGN §6.2).
+    /// unknown (docs/CONTRACT.md §6.2).
     pub unsynced: u64,
-    /// Epochs refused because their first command was far from the origin (DESIGN §6.1).
+    /// Epochs refused because their first command was far from the origin (docs/CONTRACT.md §6.1).
     pub epoch_not_at_origin: u64,
     /// Cycles in which the workspace-edge guard slowed or stopped the arm.
     pub edge_limited: u64,
@@ -297,7 +297,7 @@ impl Pipeline {
         })
     }
 
-    /// Sets the contact behaviour (`[contact]`, DESIGN §6.3a). Refused unless the arm is at rest
+    /// Sets the contact behaviour (`[contact]`, docs/CONTRACT.md §6.3a). Refused unless the arm is at rest
     /// (`idle`, `stopped`, `fault`, `estop`, no brake running), so the stiffness never changes
     /// under the operator's hand or in contact being driven.
     pub fn set_contact(&mut self, cfg: &ContactConfig) -> Result<(), ContactSwitchError> {
@@ -355,7 +355,7 @@ impl Pipeline {
     /// next step.
     ///
     /// Every command past the sequence and age gates counts as received: its `seq` is recorded
-    /// and the first engaged command of an epoch registers that epoch (DESIGN §6.1) — refused
+    /// and the first engaged command of an epoch registers that epoch (docs/CONTRACT.md §6.1) — refused
     /// ([`Reject::EpochNotAtOrigin`], the epoch ended) if it is far from the origin, else its
     /// anchor is captured at the next step — even when the command itself cannot act: in
     /// `fault` / `estop` (the epoch is ended: a reset never resumes motion) or unsynced
@@ -454,7 +454,7 @@ impl Pipeline {
         if same_op && cmd.engaged && cmd.epoch == self.epoch && !self.begun && !self.epoch_ended {
             // The first judged command of an epoch registered while unsynced: the hand may have
             // moved on meanwhile, and engaging would drive that whole delta at once with no new
-            // input. The origin rule applies to the delta the epoch begins with (DESIGN §6.1).
+            // input. The origin rule applies to the delta the epoch begins with (docs/CONTRACT.md §6.1).
             if let Err(e) = self.intake.check_origin(cmd.epoch, &cmd.delta) {
                 self.epoch_ended = true;
                 self.anchor_due = false;
@@ -567,7 +567,7 @@ impl Pipeline {
 
     /// Controller alarm, link loss, bad feedback: `fault` until [`Pipeline::reset`]. No motion is
     /// commanded in `fault` (the controller has stopped); the reset re-seeds from the encoders.
-    /// In `estop` the state stays `estop` (e-stop wins, DESIGN §6.1), the command stops where it
+    /// In `estop` the state stays `estop` (e-stop wins, docs/CONTRACT.md §6.1), the command stops where it
     /// is and the reset re-seeds all the same.
     pub fn fault(&mut self, reason: FaultReason, now_ns: u64) -> Option<PipelineEvent> {
         if self.state == SiteState::Fault || (self.state == SiteState::Estop && self.faulted) {
@@ -585,7 +585,7 @@ impl Pipeline {
         Some(self.event(EventCode::Fault(reason), now_ns))
     }
 
-    /// Emergency stop, from every state (DESIGN §6.1): brake to rest within the joint limits,
+    /// Emergency stop, from every state (docs/CONTRACT.md §6.1): brake to rest within the joint limits,
     /// then stay until reset. In `fault` there is nothing to brake (the controller has stopped):
     /// the command stays at the last one sent and is not sent ([`Pipeline::command_is_live`]).
     pub fn estop(&mut self, now_ns: u64) -> Option<PipelineEvent> {

@@ -2,7 +2,7 @@
 //!
 //! Owns: the per-operator "last accepted `seq`" table (a fixed array of [`MAX_OPERATORS`] slots
 //! holding the operator id inline, least-recently-used eviction), the age checks (relative to the
-//! link's one-way latency, DESIGN §6.2) and the epoch-origin test (DESIGN §6.1).
+//! link's one-way latency, docs/CONTRACT.md §6.2) and the epoch-origin test (docs/CONTRACT.md §6.1).
 //! Must never: allocate, read a clock (the caller passes the [`CmdAge`] judged on arrival, on the
 //! site clock after the clock-offset correction, and `now_ns`), or trust the sender's stamp for a
 //! timeout. State-dependent rejects (epoch rules, unsynced, fault/e-stop) are decided by the
@@ -38,11 +38,11 @@ pub enum Reject {
         max_ns: i64,
     },
     /// The sender's clock offset is unknown: the command's age cannot be judged, so it moves
-    /// nothing (it still counts for the epoch-origin rule, DESIGN §6.2).
+    /// nothing (it still counts for the epoch-origin rule, docs/CONTRACT.md §6.2).
     #[error("age cannot be judged: the operator's clock offset is unknown")]
     Unsynced,
     /// The first engaged command of a clutch epoch was far from the epoch's origin; the epoch
-    /// is ended (DESIGN §6.1).
+    /// is ended (docs/CONTRACT.md §6.1).
     #[error(
         "epoch {epoch} began {dp_um} µm / {dr_urad} µrad from its origin; clutch out and in again"
     )]
@@ -105,7 +105,7 @@ impl Reject {
     }
 }
 
-/// How old a command is, as the site judged it when it arrived (DESIGN §6.2).
+/// How old a command is, as the site judged it when it arrived (docs/CONTRACT.md §6.2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CmdAge {
     /// The sender's clock offset is unknown (no clock exchange with this operator's session
@@ -165,7 +165,7 @@ pub struct Intake {
     origin_max_rad: f64,
 }
 
-/// Above this age a command is always stale, whatever the link (the latency hold, DESIGN §6.2).
+/// Above this age a command is always stale, whatever the link (the latency hold, docs/CONTRACT.md §6.2).
 const ALWAYS_STALE_NS: i64 = (HOLD_LATENCY_S * 1e9) as i64;
 
 /// Seconds → ns, saturating.
@@ -185,7 +185,7 @@ impl Intake {
         }
     }
 
-    /// Age gate only (DESIGN §6.2): `Stale` iff `age_ns − link_ns > max_age` or
+    /// Age gate only (docs/CONTRACT.md §6.2): `Stale` iff `age_ns − link_ns > max_age` or
     /// `age_ns > 500 ms`; `FromFuture` iff `-age_ns > max_future`. `link_ns` is the link's
     /// one-way latency from the clock exchange (negative values count as 0).
     pub fn check_age(&self, age_ns: i64, link_ns: i64) -> Result<(), Reject> {
@@ -205,7 +205,7 @@ impl Intake {
         Ok(())
     }
 
-    /// Epoch-origin test for the first engaged command of an epoch (DESIGN §6.1): `Ok` iff
+    /// Epoch-origin test for the first engaged command of an epoch (docs/CONTRACT.md §6.1): `Ok` iff
     /// `|Δp| ≤ epoch_origin_max_m` and `|Δr| ≤ epoch_origin_max_rad` (a non-finite norm fails).
     pub fn check_origin(&self, epoch: u64, delta: &Delta) -> Result<(), Reject> {
         let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();

@@ -1,4 +1,4 @@
-//! Latency-aware speed scaling (DESIGN §6.2) and a fixed-size latency window.
+//! Latency-aware speed scaling (docs/CONTRACT.md §6.2) and a fixed-size latency window.
 //!
 //! Owns: the map from the measured one-way latency p95 to a speed scale or a hold, and the ring
 //! buffer that yields p50 / p95 / p99 over the last second.
@@ -76,7 +76,7 @@ pub struct LatencyWindow {
 }
 
 impl LatencyWindow {
-    /// A window over the last `window_ns` (DESIGN: 1 s).
+    /// A window over the last `window_ns` (docs/CONTRACT.md: 1 s).
     pub fn new(window_ns: u64) -> LatencyWindow {
         LatencyWindow {
             t_ns: [0; WINDOW_CAPACITY],

@@ -1,4 +1,4 @@
-//! The motion pipeline: pure step functions with an injected clock (DESIGN §1, §6).
+//! The motion pipeline: pure step functions with an injected clock (docs/CONTRACT.md §1, §6).
 //!
 //! ```text
 //! offer(cmd, age, now) ─▶ intake gates ─▶ newest-wins slot

@@ -1,7 +1,7 @@
 //! Supervisor vocabulary: hold and fault reasons, the fixed-size [`PipelineEvent`], and the
 //! joint-space [`Brake`] that takes the arm smoothly to rest in `holding` / `estop`.
 //!
-//! The transitions themselves (DESIGN §6.1) live in [`crate::pipeline::Pipeline`], which owns the
+//! The transitions themselves (docs/CONTRACT.md §6.1) live in [`crate::pipeline::Pipeline`], which owns the
 //! state; this module owns what they emit and how a hold decelerates.
 //! Must never: allocate (events are `Copy`, codes are `&'static str`), log, or read a clock.
 //!
@@ -78,7 +78,7 @@ pub enum FaultReason {
         /// Alarm number.
         number: u32,
     },
-    /// No controller reply for too long (DESIGN §6.2: 20 cycles).
+    /// No controller reply for too long (docs/CONTRACT.md §6.2: 20 cycles).
     LinkLost,
     /// The measured joints were non-finite or outside the limits.
     BadFeedback,
@@ -144,7 +144,7 @@ pub enum EventCode {
     /// `fault` / `estop` cleared: `idle`.
     Reset,
     /// An epoch's first engaged command was far from its origin: refused, the epoch ended
-    /// (DESIGN §6.1). The state does not change.
+    /// (docs/CONTRACT.md §6.1). The state does not change.
     EpochNotAtOrigin,
 }
 

@@ -932,7 +932,7 @@ fn huge_target_step_is_capped_every_cycle() {
     let mut t = 0;
     for k in 0..300u64 {
         if k % 3 == 0 {
-            // The epoch begins at its origin (DESIGN §6.1), then jumps.
+            // The epoch begins at its origin (docs/CONTRACT.md §6.1), then jumps.
             let d = if k == 0 { [0.0; 3] } else { [0.3, 0.2, -0.2] };
             p.offer(&cmd(k + 1, 1, true, d), J0, t).unwrap();
         }

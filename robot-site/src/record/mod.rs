@@ -1,4 +1,4 @@
-//! MCAP recorder (DESIGN §9): the channels `metrics` reads, JSON messages with JSON schemas,
+//! MCAP recorder (docs/CONTRACT.md §9): the channels `metrics` reads, JSON messages with JSON schemas,
 //! poses in the `foxglove.PoseInFrame` shape, `/tf` (one transform per URDF link from the
 //! measured joints, plus the target and commanded frames) at the feedback rate and the latched
 //! `/robot_description` at the start, so Foxglove shows the arm in 3D. Topics, schemas and

@@ -1,4 +1,4 @@
-//! Per-operator clock sync (DESIGN §3, §6.2): NTP-style exchanges with the operator's clock
+//! Per-operator clock sync (docs/CONTRACT.md §3, §6.2): NTP-style exchanges with the operator's clock
 //! queryable; the minimum-RTT sample of a sliding window gives the offset, the median RTT/2 of
 //! the window gives the link's one-way latency, and the one-way latency of each command is
 //! judged on the site clock with the offset.
@@ -99,7 +99,7 @@ impl ClockSync {
 
     /// The link's one-way latency: half the median RTT of the window (the upper median for an
     /// even count), ns; `None` before the first exchange. From the exchanges only, so a burst
-    /// of late commands cannot widen it (DESIGN §6.2).
+    /// of late commands cannot widen it (docs/CONTRACT.md §6.2).
     pub fn link_one_way_ns(&self) -> Option<i64> {
         let mut rtts = [0i64; WINDOW];
         let mut n = 0;

@@ -10,15 +10,15 @@
 //! E-stops are a sticky latch, not a queued request: an atomic counter
 //! ([`ControlShared::raise_estop`]) that the thread acts on first every cycle, ahead of every
 //! queued request, and that only a reset requested after the newest e-stop clears
-//! ([`EstopLatch`], DESIGN §6.1).
+//! ([`EstopLatch`], docs/CONTRACT.md §6.1).
 //!
 //! It also owns the decisions of two safety rules at the controller side of the pipeline (the
 //! cycle applies them every step):
-//! - the controlled stop (DESIGN §6.1, "stopping the process is a hold"): after
+//! - the controlled stop (docs/CONTRACT.md §6.1, "stopping the process is a hold"): after
 //!   [`Control::begin_stop`] the pipeline holds ([`HoldReason::Shutdown`]), commands are
 //!   discarded, and the loop keeps cycling until [`stop_verdict`] says the commanded joints are
 //!   at rest (or the controller has stopped, or [`STOP_BOUND_NS`] passed); only then does it end
-//!   and the driver send END — never END at speed (reference/melfa.md §4);
+//!   and the driver send END — never END at speed (docs/reference/melfa.md §4);
 //! - the wrench's age ([`wrench_watch`]): with an F/T source, a sample older than
 //!   [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]); without one,
 //!   `Snapshot.force_monitoring` is false and the recorder gets no wrench.
@@ -63,7 +63,7 @@ pub enum Request {
     Estop,
     /// Clear fault / e-stop (also resets the controller's alarm). `estops_seen` is
     /// [`ControlShared::estops_raised`] when the reset was requested: a reset requested before an
-    /// e-stop never clears it (DESIGN §6.1).
+    /// e-stop never clears it (docs/CONTRACT.md §6.1).
     Reset {
         /// E-stops raised before this reset was requested.
         estops_seen: u64,
@@ -182,7 +182,7 @@ pub struct ControlShared {
     /// Cycles in which no feedback arrived.
     pub cycles_without_feedback: AtomicU64,
     /// The e-stop latch: e-stops raised since start (any e-stop message adds one). The control
-    /// thread checks it every cycle, ahead of every queued request (DESIGN §6.1).
+    /// thread checks it every cycle, ahead of every queued request (docs/CONTRACT.md §6.1).
     estops_raised: AtomicU64,
     /// When the current lease expires, site monotonic ns; 0 = no holder. Written by the Zenoh
     /// side on every grant, renew, touch and release; the control thread holds on expiry.
@@ -429,7 +429,7 @@ impl Control {
         &self.shared
     }
 
-    /// Starts the controlled stop without waiting (DESIGN §6.1, "stopping the process is a
+    /// Starts the controlled stop without waiting (docs/CONTRACT.md §6.1, "stopping the process is a
     /// hold"): from the next cycle the pipeline holds, operators' commands are discarded, and
     /// the loop keeps braking until the commanded joints are at rest. Idempotent.
     pub fn begin_stop(&self) {
@@ -516,7 +516,7 @@ fn sleep_until_ns(deadline_ns: u64) {
 }
 
 /// Offers one admitted command to the pipeline; a refusal is reported (`/site/rejects`) and,
-/// when it must be announced (`epoch_not_at_origin`, DESIGN §6.1), announced as a pipeline event
+/// when it must be announced (`epoch_not_at_origin`, docs/CONTRACT.md §6.1), announced as a pipeline event
 /// (a `SiteEvent`).
 pub(crate) fn offer_inbound(
     pipeline: &mut Pipeline,
@@ -539,7 +539,7 @@ pub(crate) fn offer_inbound(
     r.is_ok()
 }
 
-/// The e-stop latch as the control thread keeps it (DESIGN §6.1): every e-stop message adds one
+/// The e-stop latch as the control thread keeps it (docs/CONTRACT.md §6.1): every e-stop message adds one
 /// to [`ControlShared::raise_estop`]'s counter; the thread acts on it first every cycle, and only
 /// a reset requested *after* the newest e-stop clears it. Pure (the counter is passed in), so
 /// the decisions are unit-tested without threads.
@@ -605,7 +605,7 @@ impl EstopLatch {
     }
 }
 
-/// The controlled stop gives up after this long and ENDs anyway (DESIGN §6.1: bounded, 2 s).
+/// The controlled stop gives up after this long and ENDs anyway (docs/CONTRACT.md §6.1: bounded, 2 s).
 pub const STOP_BOUND_NS: u64 = 2_000_000_000;
 /// The commanded joint speed below which the arm counts as at rest, rad/s (every joint). The
 /// jerk-limited brake ends at exactly zero; this only absorbs rounding.
@@ -953,7 +953,7 @@ mod tests {
 
 #[cfg(test)]
 mod latch_tests {
-    //! The e-stop latch's decisions on a real pipeline, without threads (DESIGN §6.1).
+    //! The e-stop latch's decisions on a real pipeline, without threads (docs/CONTRACT.md §6.1).
     #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
     use teleop_protocol::Validate;

@@ -4,7 +4,7 @@
 //! the same step on its own clock against an in-process port (`eval::plant`), so what is
 //! measured is what ships.
 //!
-//! Order inside a cycle (DESIGN §6.1, §6.2): the e-stop latch first; driver events; requests;
+//! Order inside a cycle (docs/CONTRACT.md §6.1, §6.2): the e-stop latch first; driver events; requests;
 //! forgotten operators; encoder feedback (a deferred reset acts on the first fresh reading);
 //! while stopping, commands are discarded; admitted commands are offered to the pipeline; the
 //! link watch (lease expiry, latency hold, speed scale: `site::watch::decide`); the wrench's
@@ -121,7 +121,7 @@ pub struct CycleOut {
 /// The control thread's state between cycles: the pipeline and everything the step keeps.
 #[derive(Debug)]
 pub struct ControlCycle {
-    /// The e-stop latch (DESIGN §6.1), checked first every cycle.
+    /// The e-stop latch (docs/CONTRACT.md §6.1), checked first every cycle.
     estop: EstopLatch,
     /// A reset was requested while the link was down: wait for the re-handshake.
     awaiting_restore: bool,
@@ -191,7 +191,7 @@ impl ControlCycle {
         shared: &ControlShared,
     ) -> CycleOut {
         self.cycle += 1;
-        // E-stop wins: ahead of every event, request and command (DESIGN §6.1).
+        // E-stop wins: ahead of every event, request and command (docs/CONTRACT.md §6.1).
         self.apply_estop_latch(now, shared);
 
         while let Some(ev) = port.pop_event() {
@@ -336,7 +336,7 @@ impl ControlCycle {
         }
     }
 
-    /// The controlled stop, once per cycle after the step (DESIGN §6.1): on the first cycle
+    /// The controlled stop, once per cycle after the step (docs/CONTRACT.md §6.1): on the first cycle
     /// after a stop request, hold ([`HoldReason::Shutdown`]; `hold` acts only while engaged —
     /// in holding / e-stop the brake already runs, idle / stopped are at rest); then judge the
     /// commanded joints with [`stop_verdict`]. `Some` ends the loop.
@@ -374,7 +374,7 @@ impl ControlCycle {
         }
     }
 
-    /// Judges the wrench's age (DESIGN §6.2, force limit): with an F/T source, a sample older
+    /// Judges the wrench's age (docs/CONTRACT.md §6.2, force limit): with an F/T source, a sample older
     /// than [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]), since
     /// the force watchdog would be blind. Without one, force monitoring is off (reported, never
     /// a hold: the site still runs without an F/T monitor).

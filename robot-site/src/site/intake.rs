@@ -1,4 +1,4 @@
-//! Operator input on the Zenoh side (DESIGN §4, §6.2): commands, e-stops, lease queries,
+//! Operator input on the Zenoh side (docs/CONTRACT.md §4, §6.2): commands, e-stops, lease queries,
 //! liveliness and clock replies, each judged by one [`Desk`] handler with the time injected, so
 //! every decision is unit-tested without Zenoh (like `Pipeline`). `site::net` only moves bytes
 //! in and applies what a handler returns.
@@ -26,7 +26,7 @@ use super::lease::{Lease, LeaseOutcome, parse_query};
 use crate::pipeline::intake::CmdAge;
 use crate::pipeline::latency::LatencyWindow;
 
-/// The command-latency window for the speed scale and the latency hold, ns (DESIGN §6.2: p95
+/// The command-latency window for the speed scale and the latency hold, ns (docs/CONTRACT.md §6.2: p95
 /// over 1 s).
 pub const LATENCY_WINDOW_NS: u64 = 1_000_000_000;
 

@@ -1,4 +1,4 @@
-//! The operator lease (DESIGN §4, issue "robot-site"): one operator at a time, TTL renewed by
+//! The operator lease (docs/CONTRACT.md §4, issue "robot-site"): one operator at a time, TTL renewed by
 //! accepted commands or an explicit renew; released on `release`, on the holder's liveliness
 //! loss, or by an e-stop.
 //!
@@ -12,7 +12,7 @@ use teleop_protocol::keys::{LeaseAction, LeaseForm, parse_lease_params};
 use teleop_protocol::{Keys, OperatorId};
 
 /// Who asks for what in a lease query on `key` with `params` in `form`, or why the query is
-/// refused before the lease is looked at. `legacy_selector`: whether the DESIGN §4 selector form
+/// refused before the lease is looked at. `legacy_selector`: whether the docs/CONTRACT.md §4 selector form
 /// (`…/site/lease?op=ID;action=…`) is honoured at this site.
 pub fn parse_query(
     keys: &Keys,

@@ -1,4 +1,4 @@
-//! The site's live Foxglove view (`--foxglove ADDR`, `[foxglove] bind`; DESIGN §9): the
+//! The site's live Foxglove view (`--foxglove ADDR`, `[foxglove] bind`; docs/CONTRACT.md §9): the
 //! recording's channels, built by the same `teleop_viz` encoders from what the publisher task
 //! already has (the control thread's newest [`Snapshot`] at the feedback rate, and the status,
 //! event, reject and command bytes the recorder gets), served by `teleop_viz::server`.

@@ -1,4 +1,4 @@
-//! The robot-site agent (DESIGN §1, §6): wires the controller (embedded simulator or a real
+//! The robot-site agent (docs/CONTRACT.md §1, §6): wires the controller (embedded simulator or a real
 //! MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
 //!
 //! Start order: simulator → driver (NULL handshake, seeded from the encoders) → control thread
@@ -117,7 +117,7 @@ pub async fn start(
         };
     let mut dcfg = DriverConfig::new(robot).with_cycle(cfg.cycle());
     // The cycle-keeping thread asks for SCHED_FIFO + mlockall per `controller.realtime`
-    // (DESIGN §6.4); the control thread asks for the same policy one priority below it (the
+    // (docs/CONTRACT.md §6.4); the control thread asks for the same policy one priority below it (the
     // driver still coasts when the step is late, but the step is no longer starved by the
     // process's own bursts, e.g. at a shutdown).
     dcfg.realtime = cfg.controller.realtime;
@@ -251,7 +251,7 @@ impl RunningSite {
         self.net.session()
     }
 
-    /// Stops everything in order (DESIGN §6.1, stopping the process is a hold): the control
+    /// Stops everything in order (docs/CONTRACT.md §6.1, stopping the process is a hold): the control
     /// thread holds first (brake to rest; commands are no longer read), then Zenoh closes, the
     /// control thread ends once the arm is at rest (at most 2 s), the driver sends END, then the
     /// recorder and the simulator stop. Returns the entries recorded.
@@ -282,7 +282,7 @@ impl RunningSite {
         }
         control.begin_stop();
         // The Zenoh side stays up while the arm brakes (bounded, 2 s), so an e-stop during the
-        // controlled stop is still heard (DESIGN §6.1: e-stop wins); the wait runs off the async
+        // controlled stop is still heard (docs/CONTRACT.md §6.1: e-stop wins); the wait runs off the async
         // threads so the Zenoh tasks keep running on any runtime.
         let driver = tokio::task::spawn_blocking(move || control.stop())
             .await

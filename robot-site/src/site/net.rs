@@ -1,4 +1,4 @@
-//! The site's Zenoh side (DESIGN §4): declares the entities and spawns the tasks; every decision
+//! The site's Zenoh side (docs/CONTRACT.md §4): declares the entities and spawns the tasks; every decision
 //! is made by a pure handler elsewhere, with the time passed in.
 //!
 //! - commands, e-stops, lease queries, liveliness and clock replies → [`Desk`]
@@ -9,7 +9,7 @@
 //!   them (`site::watch`); nothing here can stall them.
 //! - feedback, status and events → `site::publish`, its own task.
 //!
-//! The lease is served on two queryables that share one handler: the DESIGN §4 key
+//! The lease is served on two queryables that share one handler: the docs/CONTRACT.md §4 key
 //! `teleop/{cell}/site/lease` (operator in the `op=` parameter; refused with a reason naming the
 //! keyed form when `lease.legacy_selector = false`) and the keyed `teleop/{cell}/site/lease/*`
 //! (operator in the key, so a router ACL can bind it).
@@ -78,7 +78,7 @@ pub struct NetInfo {
     pub cycle_ms: f64,
     /// Lease TTL, ns.
     pub lease_ttl_ns: u64,
-    /// Whether the DESIGN §4 lease selector (`…/site/lease?op=ID;…`) is honoured
+    /// Whether the docs/CONTRACT.md §4 lease selector (`…/site/lease?op=ID;…`) is honoured
     /// (`lease.legacy_selector`); the keyed form always is.
     pub lease_legacy_selector: bool,
     /// Feedback rate, Hz.
@@ -387,7 +387,7 @@ impl std::fmt::Debug for Net {
 }
 
 /// The largest message the site's Zenoh session reassembles, bytes (Zenoh's own default is
-/// 1 GiB). Nothing the site receives is legitimately larger than a command (64 KiB, DESIGN §5);
+/// 1 GiB). Nothing the site receives is legitimately larger than a command (64 KiB, docs/CONTRACT.md §5);
 /// without this a peer could make Zenoh buffer a huge fragmented message before our size check
 /// sees it (issue 12 item 7). Larger messages are dropped by Zenoh. A site in router mode drops
 /// them for everyone it routes; a `config_file` sets its own value.
@@ -670,7 +670,7 @@ async fn serve_lease(i: Arc<Inner>, q_lease: Queryable, form: LeaseForm) {
     }
 }
 
-/// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to DESIGN §4).
+/// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to docs/CONTRACT.md §4).
 pub fn reset_key(k: &Keys) -> String {
     format!("{}/reset", k.site_all().trim_end_matches("/*"))
 }

@@ -1,4 +1,4 @@
-//! What the site publishes (DESIGN §4, §5): feedback (`JointState`, `EePose`, `Wrench`),
+//! What the site publishes (docs/CONTRACT.md §4, §5): feedback (`JointState`, `EePose`, `Wrench`),
 //! `SiteStatus` and `SiteEvent`s, and the publisher task that puts them.
 //!
 //! Owns: building each message from a control-thread [`Snapshot`] and the Zenoh side's state
@@ -23,7 +23,7 @@ use crate::melfa::mono_now_ns;
 use crate::pipeline::supervisor::{EventCode, PipelineEvent};
 use crate::record::JsonTopic;
 
-/// Pipeline event code of an epoch refused because it began far from its origin (DESIGN §6.1).
+/// Pipeline event code of an epoch refused because it began far from its origin (docs/CONTRACT.md §6.1).
 pub const EPOCH_NOT_AT_ORIGIN: &str = "epoch_not_at_origin";
 
 /// Everything a `SiteStatus` is built from.
@@ -192,7 +192,7 @@ pub struct ControlOutcome {
 }
 
 /// The notice of a pipeline event. An epoch refused at its origin names the lease holder, so
-/// its agent clutches out (DESIGN §6.1).
+/// its agent clutches out (docs/CONTRACT.md §6.1).
 pub fn pipeline_notice(e: &PipelineEvent, holder: Option<&OperatorId>) -> Notice {
     notice_of(e.code.as_str(), e.code.kind(), e.state, holder)
 }

@@ -1,4 +1,4 @@
-//! The control thread's link watch (DESIGN §6.2, issue 12 item 8): the lease-expiry hold, the
+//! The control thread's link watch (docs/CONTRACT.md §6.2, issue 12 item 8): the lease-expiry hold, the
 //! latency hold and the latency speed scale, decided every cycle from the values the Zenoh side
 //! writes into `ControlShared` atomics (lease deadline, command-latency p95, link one-way
 //! latency). Nothing here can be stalled by a publisher.

@@ -1,4 +1,4 @@
-//! The operator's keep-alive against the site's watchdog (issue 16 item 2, DESIGN §7): the
+//! The operator's keep-alive against the site's watchdog (issue 16 item 2, docs/CONTRACT.md §7): the
 //! operator agent's own input mapper feeds the site's own pipeline on one injected clock. A hand
 //! that moves, comes to rest, and then whose stream stalls for 200 ms keeps the site engaged
 //! without motion; after 250 ms of stall the operator clutches out and the site holds. With the

@@ -1,4 +1,4 @@
-//! The offline evaluator: determinism, the DESIGN §9 JSON fields, and a fault model that bites.
+//! The offline evaluator: determinism, the docs/CONTRACT.md §9 JSON fields, and a fault model that bites.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 

@@ -10,14 +10,14 @@
 //! lease holder's id), lease queries, clock answers and liveliness tokens never reach the
 //! site; a second operator cannot take the lease: his `acquire` is refused naming the holder,
 //! and his attempts to release or acquire it under the holder's id — on her keyed lease key
-//! `teleop/cell1/site/lease/alice` or with the DESIGN §4 selector `…/site/lease?op=alice` —
+//! `teleop/cell1/site/lease/alice` or with the docs/CONTRACT.md §4 selector `…/site/lease?op=alice` —
 //! get no reply (the ACL grants each operator only its own lease key), so the holder keeps it;
 //! the operator does move the arm.
 //!
 //! Controls, so each of those can fail: without the ACL the same forgery drives the arm, the
-//! site's `lease.legacy_selector = false` alone refuses the DESIGN §4 selector (naming the
+//! site's `lease.legacy_selector = false` alone refuses the docs/CONTRACT.md §4 selector (naming the
 //! keyed form), and a query on the holder's keyed lease key does release her lease — so the
-//! ACL is what stops that; and a site with the DESIGN §4 default (`legacy_selector = true`)
+//! ACL is what stops that; and a site with the docs/CONTRACT.md §4 default (`legacy_selector = true`)
 //! lets any operator release the holder's lease with `?op=alice;action=release` and take it.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
@@ -371,7 +371,7 @@ async fn drive(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
     }
 }
 
-/// `n` commands of one epoch ramping from the origin to `p` (DESIGN §6.1: an epoch that begins
+/// `n` commands of one epoch ramping from the origin to `p` (docs/CONTRACT.md §6.1: an epoch that begins
 /// far from its origin is refused whoever sends it, so a forgery must ramp to be a real threat,
 /// and only the defence under test may stop it).
 async fn drive_ramp(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
@@ -693,7 +693,7 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     drive_ramp(&mut bob, 20, [0.05, 0.0, 0.0]).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let s = site.status();
-    // Commands go with congestion control Drop (DESIGN §4): on a loaded machine the router
+    // Commands go with congestion control Drop (docs/CONTRACT.md §4): on a loaded machine the router
     // may drop one, so not all 20 need arrive; every one that does is refused.
     let refused = s.counters.unauthorized - before.unauthorized;
     assert!((15..=20).contains(&refused), "{:?}", s.counters);
@@ -701,7 +701,7 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     assert!(dist(w.measured(), start) < 1e-4, "bob moved the arm");
 
     // (c') bob tries to take the lease by naming alice: release it on her lease key and with
-    // the DESIGN §4 selector, acquire on both forms. The ACL lets him query only his own key:
+    // the docs/CONTRACT.md §4 selector, acquire on both forms. The ACL lets him query only his own key:
     // everything else gets no reply, and the site refuses what reaches it.
     let attempts = lease_gets(
         &bob.session,
@@ -860,7 +860,7 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     eprintln!("without the ACL, forged commands moved the arm {moved:.4} m");
 
     // The lease without the ACL. cell.toml's legacy_selector = false alone refuses bob the
-    // DESIGN §4 selector, naming the keyed form …
+    // docs/CONTRACT.md §4 selector, naming the keyed form …
     let bob = r.client("bob", &r.quic).await;
     let lr = lease_get(&bob, "teleop/cell1/site/lease?op=alice;action=release")
         .await
@@ -891,7 +891,7 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     r.session.close().await.unwrap();
 }
 
-/// Control for the lease: a site with the DESIGN §4 default (`lease.legacy_selector = true`)
+/// Control for the lease: a site with the docs/CONTRACT.md §4 default (`lease.legacy_selector = true`)
 /// and no ACL in the way (a peer site, no router). `bob` releases `alice`'s lease with
 /// `?op=alice;action=release` and takes it: the theft that configs/secure/ stops.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

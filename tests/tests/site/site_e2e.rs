@@ -350,7 +350,7 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     renewer.abort();
     let written = site.shutdown().await.unwrap();
     assert!(written > 1000, "recorded {written} messages");
-    // The recording opens and holds the DESIGN §9 channels.
+    // The recording opens and holds the docs/CONTRACT.md §9 channels.
     let bytes = std::fs::read(&rec).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     let topics: Vec<_> = summary.channels.values().map(|c| c.topic.clone()).collect();

@@ -2,7 +2,7 @@
 //! event; a reset over Zenoh clears it, the arm re-seeds from its encoders, and a new clutch epoch
 //! drives it again without a jump.
 //!
-//! Stopping the process is a hold (DESIGN §6.1): with the arm moving at 0.1 m/s, SIGTERM to a
+//! Stopping the process is a hold (docs/CONTRACT.md §6.1): with the arm moving at 0.1 m/s, SIGTERM to a
 //! `teleop-robot-site` process (against the simulator's core) and `RunningSite::shutdown` (against
 //! a controller that only records packets) brake the joint command to rest before END, asserted on
 //! every packet the controller received.
@@ -164,7 +164,7 @@ impl FakeController {
                 // It stands for hardware, as the simulator's cycle thread does: real-time where
                 // the test may (root), so a busy test machine does not make it skip cycles.
                 let _ = enter_realtime("fake-controller", RtPolicy::Auto, SIM_CYCLE_PRIORITY);
-                // A controller keeps its own cycle (reference/melfa.md §1.2, DESIGN §6.4): it
+                // A controller keeps its own cycle (docs/reference/melfa.md §1.2, docs/CONTRACT.md §6.4): it
                 // answers the newest datagram received since its previous cycle, at the cycle.
                 const CYCLE: Duration = Duration::from_micros(3_500);
                 let t0 = Instant::now();

@@ -33,7 +33,7 @@ impl Default for HandIo {
     }
 }
 
-/// How the driver paces its MOVE packets (DESIGN §6.4; see [`super::cycle`]).
+/// How the driver paces its MOVE packets (docs/CONTRACT.md §6.4; see [`super::cycle`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Pacing {
     /// Send the next MOVE on the controller's reply to the previous one, with a deadline
@@ -84,7 +84,7 @@ pub struct DriverConfig {
     /// Consecutive missed replies that declare the link lost (20 × 3.5 ms = 70 ms).
     pub link_lost_after: u32,
     /// Consecutive missed replies after which the driver stops following set-points and coasts
-    /// the arm down at `max_acc_rad_s2` (reference/melfa.md §4: never stop at speed). Default 2:
+    /// the arm down at `max_acc_rad_s2` (docs/reference/melfa.md §4: never stop at speed). Default 2:
     /// one missed reply on a loaded PC is usually a late one (it is drained next cycle); two in
     /// a row mean the replies stopped. When replies resume, set-points are followed again.
     pub coast_after_missed: u32,

@@ -19,11 +19,11 @@
 //!    [`Streamer::deadline_ns`], call [`Streamer::on_deadline`] (which makes a send due);
 //! 3. [`DeadlineOutcome::link_lost`] ends streaming; [`Streamer::begin_coast`] (stop, link loss)
 //!    stops following set-points until [`Streamer::at_rest`]; END ([`Streamer::end_packet`])
-//!    only then (reference/melfa.md §4: never stop at speed).
+//!    only then (docs/reference/melfa.md §4: never stop at speed).
 //!
-//! Pacing (DESIGN §6.4). The controller runs its own cycle of period `T`, consumes the newest
+//! Pacing (docs/CONTRACT.md §6.4). The controller runs its own cycle of period `T`, consumes the newest
 //! datagram that arrived since its previous cycle and replies to it at its cycle
-//! (reference/melfa.md §1.1, §1.3). [`Pacing::Reply`] sends the next MOVE on the reply to the
+//! (docs/reference/melfa.md §1.1, §1.3). [`Pacing::Reply`] sends the next MOVE on the reply to the
 //! previous one: the reply leaves the controller at its cycle `k`, so a MOVE sent on it arrives
 //! during cycle window `k+1` whenever the round trip plus our wake-up delay is below `T` —
 //! exactly one MOVE per controller cycle, whatever `T` and however it drifts. When no reply
@@ -398,7 +398,7 @@ impl Streamer {
     }
 
     /// A datagram arrived during the handshake. A valid reply seeds the command from its
-    /// encoder joints (the first MOVE carries no step, reference/melfa.md §4), keeps the
+    /// encoder joints (the first MOVE carries no step, docs/reference/melfa.md §4), keeps the
     /// gripper as it is, and makes the first MOVE due at once (reply pacing) or one configured
     /// cycle later (timer pacing). `None`: not a usable reply, keep trying.
     pub fn on_handshake_reply(&mut self, bytes: &[u8], now_ns: u64) -> Option<Feedback> {
@@ -550,7 +550,7 @@ impl Streamer {
     /// The MOVE to send now: `newest` (the command cell's content, if any) through the seq
     /// floor and the shaper, or the coast when replies stopped (`coast_after_missed`) or
     /// [`Streamer::begin_coast`] was called. Joint mode; j7/j8 echo the feedback
-    /// (reference/melfa.md §4); the hand IO window carries the command's bits. Report the send
+    /// (docs/reference/melfa.md §4); the hand IO window carries the command's bits. Report the send
     /// with [`Streamer::sent`].
     pub fn next_move(&mut self, newest: Option<JointCommand>, now_ns: u64) -> &[u8; PACKET_LEN] {
         let _ = now_ns;

@@ -32,7 +32,7 @@ impl Controller {
             period_ns: 3_500_000.0,
         }
     }
-    /// 32/9 ms, the value reference/melfa.md §1.2 says may be the real CR800 one.
+    /// 32/9 ms, the value docs/reference/melfa.md §1.2 says may be the real CR800 one.
     fn cr800_32_9() -> Self {
         Controller {
             period_ns: 32.0e6 / 9.0,
@@ -118,7 +118,7 @@ impl Harness {
     }
 
     /// A moving set-point for time `t_ns`: J1 and J2 on a 0.2 rad sine of period 3 s
-    /// (0.42 rad/s, 0.88 rad/s²: well inside the RV-5AS limits of reference/melfa.md §5.1).
+    /// (0.42 rad/s, 0.88 rad/s²: well inside the RV-5AS limits of docs/reference/melfa.md §5.1).
     fn command(&mut self, t_ns: u64, q0: [f64; 6]) -> JointCommand {
         let t = t_ns as f64 * 1e-9;
         let s = if self.ramp {
@@ -406,7 +406,7 @@ fn a_reply_later_than_the_fallback_does_not_add_a_second_move_to_its_cycle() {
 
 #[test]
 fn a_controller_twice_as_slow_as_configured_is_followed_once_measured() {
-    // 64/9 ms (CR750, or CR800 with "user mechanical", reference/melfa.md §1.2) against the
+    // 64/9 ms (CR750, or CR800 with "user mechanical", docs/reference/melfa.md §1.2) against the
     // configured 3.5 ms: every reply comes after the 1.5 T fallback until the first estimate,
     // then pacing uses the measured period and each cycle gets exactly one MOVE.
     let ctl = Controller {

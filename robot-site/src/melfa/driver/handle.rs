@@ -107,7 +107,7 @@ pub(super) struct Shared {
     /// lock to, so their set-point is ready well before the next send.
     pub(super) last_send_mono_ns: AtomicU64,
     /// The controller's cycle measured from its reply times, ns (0 = not known yet). Written by
-    /// the driver thread, read by the site (status, `check`): DESIGN §6.4.
+    /// the driver thread, read by the site (status, `check`): docs/CONTRACT.md §6.4.
     pub(super) cycle_measured_ns: AtomicU64,
     /// The 2 % mismatch warning was logged (once, by the reader, off the cycle path).
     pub(super) cycle_warned: AtomicBool,
@@ -175,7 +175,7 @@ impl DriverHandle {
     }
 
     /// The controller's real cycle, ms, as measured from its reply times; `None` until enough
-    /// replies were seen (DESIGN §6.4: compare with the configured `cycle_ms`, warn past 2 %).
+    /// replies were seen (docs/CONTRACT.md §6.4: compare with the configured `cycle_ms`, warn past 2 %).
     pub fn cycle_ms_measured(&self) -> Option<f64> {
         let ns = self.shared.cycle_measured_ns.load(Ordering::Relaxed);
         if ns == 0 {
@@ -195,7 +195,7 @@ impl DriverHandle {
     }
 
     /// The measured controller cycle differs from the configured one by more than 2 %
-    /// (DESIGN §6.4); `false` while unknown.
+    /// (docs/CONTRACT.md §6.4); `false` while unknown.
     pub fn cycle_mismatch(&self) -> bool {
         match self.shared.cycle_measured_ns.load(Ordering::Relaxed) {
             0 => false,

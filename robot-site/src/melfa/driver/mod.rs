@@ -16,7 +16,7 @@
 //! against the simulator core), `thread` (the `melfa-rt` shell: socket, waits, clock, hand-over),
 //! `handle` ([`DriverHandle`] and the shared lock-free state).
 //!
-//! Cycle (DESIGN §6.4; details and the timing argument in `cycle`): the controller's clock is
+//! Cycle (docs/CONTRACT.md §6.4; details and the timing argument in `cycle`): the controller's clock is
 //! the master. With [`Pacing::Reply`] (default) the thread waits for a datagram or the core's
 //! deadline; each reply is decoded into [`Feedback`], feeds the period estimate, and makes the
 //! next MOVE due; the newest command is shaped relative to the last command *sent* (speed bound
@@ -25,7 +25,7 @@
 //! by 1.5 periods after the previous send counts `missed` and sends anyway (then every period),
 //! never two MOVEs in one controller cycle. From `coast_after_missed` consecutive misses on,
 //! set-points are no longer followed and the command coasts to rest at the acceleration bound
-//! (never keep going at speed on stale feedback, never stop dead — reference/melfa.md §4);
+//! (never keep going at speed on stale feedback, never stop dead — docs/reference/melfa.md §4);
 //! `link_lost_after` consecutive misses raise [`DriverEvent::LinkLost`], finish that coast, and
 //! stop streaming until [`DriverHandle::reconnect`] repeats the handshake. END only at rest.
 //! [`Pacing::Timer`] (a PC timer every `cycle`) is kept as the benchmark's baseline. The

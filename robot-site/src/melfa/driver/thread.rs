@@ -284,7 +284,7 @@ impl Rt {
     fn run_loop(&mut self) {
         loop {
             if self.shared.stop.load(Ordering::Acquire) {
-                // Never END at speed (reference/melfa.md §4): the site's controlled stop has
+                // Never END at speed (docs/reference/melfa.md §4): the site's controlled stop has
                 // normally brought the command to rest; if it could not (it gave up, or the
                 // control thread is gone), coast to rest first. After a link loss the coast has
                 // already run (`link_lost`); END then too, for a controller that still hears us.

@@ -1,6 +1,6 @@
 //! Force/torque contact model of the simulator: a world of a table plane and axis-aligned
 //! boxes, point contact at the tool point, the environment in series with the arm, seeded
-//! sensor noise (DESIGN §6.3a, docs/SIMULATOR.md "Contact").
+//! sensor noise (docs/CONTRACT.md §6.3a, docs/SIMULATOR.md "Contact").
 //!
 //! The servo drives the *servo pose* (where the position loop holds the arm); the environment
 //! (stiffness `k_env`) and the arm (stiffness `k_arm`: the structure and position loop of a

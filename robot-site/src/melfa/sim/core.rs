@@ -15,7 +15,7 @@
 //!   integrates one cycle (filter, servo, faults) and replies with the state of that cycle. A
 //!   cycle with nothing new while streaming reuses the previous command (`held`); a datagram
 //!   replaced before a cycle took it is lost (`overwritten`), as on a controller without a
-//!   command buffer (reference/melfa.md §1.3).
+//!   command buffer (docs/reference/melfa.md §1.3).
 //! - **Immediate** ([`SimCore::handle`]): integrate whole cycles up to `now_ns`, then apply and
 //!   reply at once — a convenience for offline callers that step the core themselves; it never
 //!   holds or overwrites, so it cannot show what the strict model shows. Do not mix the two on
@@ -82,7 +82,7 @@ pub struct SimStats {
     pub cycles: u64,
     /// Strict model: cycles of a streaming program (a MOVE was applied since the program
     /// started, no END since) in which no new datagram had arrived, so the previous command was
-    /// reused; the next MOVE then arrives as a jump (reference/melfa.md §1.3).
+    /// reused; the next MOVE then arrives as a jump (docs/reference/melfa.md §1.3).
     pub held: u64,
     /// Strict model: datagrams a newer one replaced before a cycle consumed them (two in one
     /// controller cycle: the older set-point is lost, never applied and never answered).
@@ -96,7 +96,7 @@ pub enum R3Refusal {
     /// An alarm is active: `RSTALRM` first.
     #[error("alarm {0} active: reset it first (RSTALRM)")]
     AlarmActive(u32),
-    /// The key switch is in MANUAL: "Mxt cannot run in MANUAL" (reference/melfa.md §3.2).
+    /// The key switch is in MANUAL: "Mxt cannot run in MANUAL" (docs/reference/melfa.md §3.2).
     #[error("key switch in MANUAL: the Mxt program runs only in AUTOMATIC")]
     Manual,
     /// The program is already running: `STOP` first.
@@ -441,7 +441,7 @@ impl SimCore {
     /// check's own copy of the Mxt filter by one cycle as it arrives, so the alarm trips on what
     /// the PC commanded (the site claims the shaper's bound for that stream), not on a cycle the
     /// host's scheduling held or overwrote — those are counted (`held`, `overwritten`) and their
-    /// jump still meets the real per-cycle speed limit (9010, reference/melfa.md §1.3). Our
+    /// jump still meets the real per-cycle speed limit (9010, docs/reference/melfa.md §1.3). Our
     /// choice, so that a simulator thread late on a shared host does not fault the arm for the
     /// PC: a real controller's cycle is hardware-timed. NULL, END and a non-running program
     /// end the stream; the next MOVE seeds the filter from the physical one.
@@ -953,7 +953,7 @@ impl SimCore {
     }
 
     /// Turn the key switch; MANUAL stops a running program (Mxt cannot run in MANUAL,
-    /// reference/melfa.md §3.2).
+    /// docs/reference/melfa.md §3.2).
     pub fn set_key_switch(&mut self, k: KeySwitch) {
         self.key_switch = k;
         if k == KeySwitch::Manual && self.state == ProgramState::Running {
@@ -985,7 +985,7 @@ impl SimCore {
         }
     }
 
-    /// R3 `RUN`: start the Mxt program again, in the states the model allows (reference/melfa.md
+    /// R3 `RUN`: start the Mxt program again, in the states the model allows (docs/reference/melfa.md
     /// §3.2, §4): no active alarm, key switch in AUTOMATIC, the program not already running, and
     /// the servo on — or switched on by the program's own first line
     /// ([`SimConfig::program_servo_on`]). The command is re-seeded from the encoder position; the
@@ -1479,7 +1479,7 @@ mod tests {
 
     #[test]
     fn a_held_cycle_at_speed_arrives_as_a_jump_the_controller_alarms_on() {
-        // reference/melfa.md §1.3: no command buffer — a cycle missed by the PC reuses the
+        // docs/reference/melfa.md §1.3: no command buffer — a cycle missed by the PC reuses the
         // command and the next one jumps. At the driver's 90 % speed clamp the jump is 1.8× the
         // per-cycle speed limit.
         let mut core = core_with(|c| c.acc_limit_rad_s2 = None);
@@ -1667,7 +1667,7 @@ mod tests {
     #[test]
     fn the_shaped_reversal_also_passes_at_a_32_9_ms_cycle() {
         // The shaper's bounds scale with the cycle it is given; the controller's period is the
-        // one the site measures and configures (DESIGN §6.4).
+        // one the site measures and configures (docs/CONTRACT.md §6.4).
         let (acc, lag, alarm) = shaped_reversal(|c| c.cycle = Duration::from_nanos(3_555_556));
         assert_eq!(alarm, None, "{acc} {lag}");
         let mut core = core_with(|c| c.cycle = Duration::from_nanos(3_555_556));

@@ -1,4 +1,4 @@
-//! Controller simulator speaking the Mxt UDP protocol (reference/melfa.md §8).
+//! Controller simulator speaking the Mxt UDP protocol (docs/reference/melfa.md §8).
 //!
 //! - [`SimCore`] (`core.rs`): the pure model — Mxt filter, heavy-arm servo dynamics, fault model,
 //!   IO window, F/T contact. Time is injected (`now_ns` arguments); it never reads a clock or
@@ -8,7 +8,7 @@
 //!   controller's own cycle clock (a thread on absolute deadlines, optional drift), the R3 TCP
 //!   text port for state/reset, and a UDP F/T monitor port — with network fault injection.
 //!
-//! The strict model (DESIGN §6.4, reference/melfa.md §1.1–§1.3): datagrams are only *received*
+//! The strict model (docs/CONTRACT.md §6.4, docs/reference/melfa.md §1.1–§1.3): datagrams are only *received*
 //! between cycles; at each of its cycles the controller takes the newest one, applies it and
 //! replies with the state of that cycle; a cycle without one reuses the previous command
 //! (`held`), a datagram replaced before a cycle took it is lost (`overwritten`).
@@ -77,7 +77,7 @@ pub enum CCountMode {
     Own,
 }
 
-/// Position of the controller's mode key switch (reference/melfa.md §3.2).
+/// Position of the controller's mode key switch (docs/reference/melfa.md §3.2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum KeySwitch {
     /// AUTOMATIC: programs (and so `Mxt`) may run.
