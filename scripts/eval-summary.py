@@ -43,7 +43,7 @@ if g.get("paper") and g.get("smooth"):
               f"{mean(s, 'rms_lagcomp_mm') / mean(p, 'rms_lagcomp_mm'):.2f} | "
               f"{mean(p, 'jerk_exe'):.2e} → {mean(s, 'jerk_exe'):.2e} |")
 if any(r.get("peak_force_n") is not None for r in runs):
-    # Contact (issue 18): per task and filter, over the seeds.
+    # Contact: per task and filter, over the seeds.
     print()
     print("| task | filter | peak F max (N) | mean contact F (N) | contact (s) | force holds "
           "| collision alarms | faults |")

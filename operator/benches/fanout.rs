@@ -2,15 +2,15 @@
 //! clients, against a minimal Zenoh → WebSocket forwarder in the same run.
 //!
 //! `cargo bench -p teleop-operator --bench fanout [-- SECONDS [JOINTS]]` (default 60 s and the
-//! six joints of docs/CONTRACT.md §5; 12 joints make the frame ~750 B, above ROS#'s 457 B Nagle cliff,
-//! docs/reference/anchors.md §3). Harness-free, `std::time::Instant`. One process: the bench thread
-//! publishes, the operator agent runs on its own 2-worker tokio runtime (like the binary on
+//! six joints of docs/CONTRACT.md §5; 12 joints make the frame ~750 B, above ROS#'s 457 B Nagle
+//! cliff, docs/reference/anchors.md §3). Harness-free, `std::time::Instant`. One process: the bench
+//! thread publishes, the operator agent runs on its own 2-worker tokio runtime (like the binary on
 //! this machine), the WebSocket clients on a second 2-worker runtime. Zenoh sessions are peers over `tcp/127.0.0.1:<free port>`,
 //! multicast scouting off.
 //!
-//! - **Publisher**: a bare Zenoh session puts a realistic `JointState` (docs/CONTRACT.md §5: six joints,
-//!   full-precision positions and velocities) on `teleop/cell1/site/joint_states` every 3.5 ms
-//!   (absolute deadlines; a tick more than one period late is skipped, never bunched), with the
+//! - **Publisher**: a bare Zenoh session puts a realistic `JointState` (docs/CONTRACT.md §5: six
+//!   joints, full-precision positions and velocities) on `teleop/cell1/site/joint_states` every 3.5
+//!   ms (absolute deadlines; a tick more than one period late is skipped, never bunched), with the
 //!   site's QoS (InteractiveLow, express, Drop). `t_ns` is the send time on a bench clock (one
 //!   `Instant` origin + the Unix time at that origin), taken just before encoding and `put`.
 //! - **Clients** subscribe exactly as ROS# does (`throttle_rate` 0, `queue_length` 1, JSON in a

@@ -1,4 +1,4 @@
-//! `teleop-operator check`: the operator-PC preflight checklist (issue 8, docs/DEPLOY.md).
+//! `teleop-operator check`: the operator-PC preflight checklist (docs/DEPLOY.md).
 //!
 //! Owns the operator-side checks and their wording: each [`Line`] is PASS, INFO, WARN or FAIL,
 //! with the fix for anything that does not pass; the binary prints the [`Report`] and exits
@@ -23,8 +23,8 @@
 //! - `site state`: from one `SiteStatus`; `fault` or `estop` warns (the site needs a reset).
 //! - `latency`: the round trip of [`CheckSettings::samples`] queries of
 //!   `teleop/{cell}/site/config` (after one warm-up query). Half the median RTT is reported as
-//!   the *estimated* one-way latency and judged against the site's latency limits (docs/CONTRACT.md §6.2).
-//!   It assumes a symmetric path and includes the site's reply time; once driving, the site
+//!   the *estimated* one-way latency and judged against the site's latency limits (docs/CONTRACT.md
+//!   §6.2). It assumes a symmetric path and includes the site's reply time; once driving, the site
 //!   measures the true one-way latency of every command with its clock sync.
 //! - `lease`: acquire with the configured `lease.query_timeout_ms` on the configured lease key
 //!   (`lease.keyed`: `teleop/{cell}/site/lease/{op}`, else `teleop/{cell}/site/lease`), then
@@ -49,9 +49,9 @@ use zenoh::sample::{Sample, SampleKind};
 use crate::config::Config;
 use crate::link::{self, ZenohSettings};
 
-/// Full speed up to this one-way latency, s (mirrors the site's `pipeline::latency`, docs/CONTRACT.md
-/// §6.2; the operator crate cannot depend on the site crate, tests/tests/clients/operator_check.rs
-/// checks that the two agree).
+/// Full speed up to this one-way latency, s (mirrors the site's `pipeline::latency`,
+/// docs/CONTRACT.md §6.2; the operator crate cannot depend on the site crate,
+/// tests/tests/clients/operator_check.rs checks that the two agree).
 pub const FULL_SPEED_LATENCY_S: f64 = 0.050;
 /// The site's speed scale reaches [`MIN_SCALE`] at this one-way latency, s.
 pub const MIN_SCALE_LATENCY_S: f64 = 0.300;
@@ -120,8 +120,8 @@ impl Default for CheckSettings {
     }
 }
 
-/// The speed scale the site applies at one-way latency `latency_s` (docs/CONTRACT.md §6.2), `None` where
-/// it holds.
+/// The speed scale the site applies at one-way latency `latency_s` (docs/CONTRACT.md §6.2), `None`
+/// where it holds.
 pub fn expected_speed_scale(latency_s: f64) -> Option<f64> {
     let l = latency_s.max(0.0);
     if l <= FULL_SPEED_LATENCY_S {
@@ -621,8 +621,8 @@ fn latency_line(keys: &Keys, rtts: &[Duration], s: &CheckSettings, r: &mut Repor
             );
         }
         Some(scale) => {
-            // The site's stale gate is relative to the link (docs/CONTRACT.md §6.2): a steady latency
-            // drops nothing; a command later than the median one-way latency by more than
+            // The site's stale gate is relative to the link (docs/CONTRACT.md §6.2): a steady
+            // latency drops nothing; a command later than the median one-way latency by more than
             // max_age is dropped. Half the RTT spread above the median estimates that lateness.
             let late_s = (sorted[sorted.len() - 1].as_secs_f64() - med.as_secs_f64()) / 2.0;
             let stale = if late_s > DEFAULT_MAX_AGE_S {

@@ -286,9 +286,10 @@ pub struct RawLease {
     pub renew_ms: u64,
     /// Timeout of lease queries, ms.
     pub query_timeout_ms: u64,
-    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the docs/CONTRACT.md §4
-    /// selector `teleop/{cell}/site/lease?op=ID;action=…` (default false). Needed behind a
-    /// router whose ACL binds each operator to its own lease key (docs/SECURITY.md).
+    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the
+    /// docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default false).
+    /// Needed behind a router whose ACL binds each operator to its own lease key
+    /// (docs/SECURITY.md).
     pub keyed: bool,
 }
 

@@ -1,6 +1,7 @@
 //! The operator's live Foxglove view (`teleop-operator run --foxglove ADDR`, `[foxglove] bind`;
-//! docs/CONTRACT.md §9): the recording's channels that can be derived from the site's Zenoh feedback, so
-//! it works wherever the operator's session reaches the site (LAN or WAN through routers).
+//! docs/CONTRACT.md §9): the recording's channels that can be derived from the site's Zenoh
+//! feedback, so it works wherever the operator's session reaches the site (LAN or WAN through
+//! routers).
 //!
 //! `joint_states` → `/site/joint_states` and `/tf` (the URDF's transforms at the measured
 //! joints, plus the target and commanded frames of the newest `ee_pose`); `ee_pose` →

@@ -1,6 +1,6 @@
 //! VR input → [`DeltaCommand`]: clutch, epochs, re-centre, frame calibration and motion scale.
 //!
-//! Pure, with the time ([`Now`]) injected. Forward on arrival (docs/CONTRACT.md §7, issue 16): a pose
+//! Pure, with the time ([`Now`]) injected. Forward on arrival (docs/CONTRACT.md §7): a pose
 //! sample of the current mode, or an input that changes the clutch, becomes a command at once
 //! ([`InputMapper::on_arrival`]); its `t_ns` is the sample's header stamp when that stamp is
 //! usable on this machine's clock (not in the future, at most [`STAMP_MAX_AGE_NS`] old, later
@@ -597,7 +597,7 @@ mod tests {
         }
     }
 
-    /// Forward on arrival (issue 16): every pose sample becomes a command in the same call, at
+    /// Forward on arrival: every pose sample becomes a command in the same call, at
     /// the arrival's injected time — with no timer tick in between — stamped with the header
     /// when usable, else with the arrival time; a clutch change goes out at once too.
     #[test]
@@ -657,9 +657,9 @@ mod tests {
         assert_eq!(m.on_arrival(&Inbound::Gripper(1.0), at_us(t_us + 20)), None);
     }
 
-    /// The keep-alive (docs/CONTRACT.md §7): through a stalled input the last delta is re-sent with a new
-    /// `seq` and `t_ns` = send time at the keep-alive period; after 250 ms without a sample the
-    /// mapper clutches out.
+    /// The keep-alive (docs/CONTRACT.md §7): through a stalled input the last delta is re-sent with
+    /// a new `seq` and `t_ns` = send time at the keep-alive period; after 250 ms without a sample
+    /// the mapper clutches out.
     #[test]
     fn keep_alive_resends_the_last_delta_then_clutches_out_after_250_ms() {
         let mut m = InputMapper::new("alice", InputSettings::default());

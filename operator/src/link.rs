@@ -1,5 +1,6 @@
-//! The Zenoh side of the operator (docs/CONTRACT.md §4, §7): session, liveliness token, lease, clock
-//! queryable, command and e-stop publishers, and feedback forwarding to the rosbridge clients.
+//! The Zenoh side of the operator (docs/CONTRACT.md §4, §7): session, liveliness token, lease,
+//! clock queryable, command and e-stop publishers, and feedback forwarding to the rosbridge
+//! clients.
 //!
 //! - Session: mode `peer` or `client`, explicit `connect` / `listen` endpoints, multicast
 //!   scouting **off by default** (containers and CI often have no multicast, and scouting can

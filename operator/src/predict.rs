@@ -1,4 +1,4 @@
-//! The predictive ghost (issue 17, docs/CONTRACT.md §7 `/teleop/predicted_pose`): where the arm will be
+//! The predictive ghost (docs/CONTRACT.md §7 `/teleop/predicted_pose`): where the arm will be
 //! when the command the operator sends *now* takes effect at the site.
 //!
 //! What the operator knows at its time `t`: the site's newest end-effector sample (measured,
@@ -6,8 +6,8 @@
 //! since; and the one-way latency `L` from the site's clock exchange. The command sent at `t`
 //! reaches the site at `t + L_up`, so the prediction is the measured pose at `t + L_up`,
 //! `L_down + L_up` after the sample. Between the two the site's target moves exactly as the
-//! operator's deltas did one up-link latency earlier (`target = anchor ∘ delta`, docs/CONTRACT.md §1),
-//! and the arm follows that target through a model of the site:
+//! operator's deltas did one up-link latency earlier (`target = anchor ∘ delta`, docs/CONTRACT.md
+//! §1), and the arm follows that target through a model of the site:
 //!
 //! - filter: the commanded pose moves toward the target with time constant
 //!   [`PredictorSettings::filter_tau_s`], at most [`PredictorSettings::v_max_m_s`] (the smooth
@@ -53,7 +53,7 @@ impl Default for PredictorSettings {
         // Fitted (grid search, robot-site's `ghost` benchmark with GHOST_FIT) on three of the
         // eval's tasks over the WAN profile with the default smooth filter, then checked on all
         // eight (BENCHMARKS.md "Predictive ghost"); v_max is the smooth filter's default
-        // (0.35 m/s since issue 16; the fit is flat in it: 0.347 at 0.25, 0.348 at 0.35).
+        // (0.35 m/s; the fit is flat in it: 0.347 at 0.25, 0.348 at 0.35).
         Self {
             filter_tau_s: 0.1,
             v_max_m_s: 0.35,

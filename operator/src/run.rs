@@ -2,7 +2,7 @@
 //! VR rate. The binary calls [`run`]; an in-process user (the robot site's `demo`, tests)
 //! calls [`start`] with its own session and, optionally, a synthetic [`VrSource`].
 //!
-//! Forward on arrival (docs/CONTRACT.md §7, issue 16): a client's pose sample, or an input that changes
+//! Forward on arrival (docs/CONTRACT.md §7): a client's pose sample, or an input that changes
 //! the clutch, is mapped and published as it arrives ([`InputMapper::on_arrival`]); the timer
 //! (default 90 Hz, missed ticks skipped, never bunched) is then only the keep-alive
 //! ([`InputMapper::keep_alive`]: the last delta again after `input.keepalive_ms` without a
@@ -12,9 +12,9 @@
 //! released (a few `engaged=false` commands), the lease released and the token withdrawn.
 //!
 //! When the site ends the epoch from its side — the lease was lost, or a `SiteEvent` naming
-//! this operator refused the epoch (`epoch_not_at_origin`, docs/CONTRACT.md §6.1) — the mapper clutches
-//! out and stays out while the clutch is held ([`InputMapper::interrupt`]); the status topic
-//! says why (`clutch_out`) until the operator engages again. A synthetic source cannot let go
+//! this operator refused the epoch (`epoch_not_at_origin`, docs/CONTRACT.md §6.1) — the mapper
+//! clutches out and stays out while the clutch is held ([`InputMapper::interrupt`]); the status
+//! topic says why (`clutch_out`) until the operator engages again. A synthetic source cannot let go
 //! by itself, so after a refused epoch it re-clutches ([`Reclutch`]): released for
 //! [`RECLUTCH_S`], then a new epoch.
 

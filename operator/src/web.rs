@@ -1,4 +1,4 @@
-//! The browser page (issue 17, docs/CONTRACT.md §7 `--web`): a small HTTP/1.1 server for the built page
+//! The browser page (docs/CONTRACT.md §7 `--web`): a small HTTP/1.1 server for the built page
 //! (`web/dist`: HTML, the bundled JavaScript, CSS) and, on the same origin, the agent's
 //! rosbridge WebSocket at [`ROSBRIDGE_PATH`]. The page is one more rosbridge client: an upgrade
 //! of `/rosbridge` is handed to [`Bridge::serve_upgraded`], the handler every rosbridge client

@@ -1,12 +1,13 @@
-//! Key-expression builders for every key of docs/CONTRACT.md §4, plus the wildcard subscriptions, and
-//! the parsers of inbound keys and lease selectors.
+//! Key-expression builders for every key of docs/CONTRACT.md §4, plus the wildcard subscriptions,
+//! and the parsers of inbound keys and lease selectors.
 //!
 //! Keys are built only from validated ids, so no caller can produce a key that escapes its cell.
 //!
-//! The lease has two forms. The docs/CONTRACT.md §4 one, `teleop/{cell}/site/lease?op=ID;action=ACTION`,
-//! names the operator in a selector parameter, which Zenoh's access control cannot see. The
-//! keyed form, `teleop/{cell}/site/lease/{op}?action=ACTION` (an addition to docs/CONTRACT.md §4), puts
-//! the operator in the key, so a router ACL can grant each identity its own lease key only
+//! The lease has two forms. The docs/CONTRACT.md §4 one,
+//! `teleop/{cell}/site/lease?op=ID;action=ACTION`, names the operator in a selector parameter,
+//! which Zenoh's access control cannot see. The keyed form,
+//! `teleop/{cell}/site/lease/{op}?action=ACTION` (an addition to docs/CONTRACT.md §4), puts the
+//! operator in the key, so a router ACL can grant each identity its own lease key only
 //! (docs/SECURITY.md).
 
 use crate::camera::CameraName;

@@ -1,4 +1,5 @@
-//! The messages of docs/CONTRACT.md §5. Field names are the external contract: add fields, never rename.
+//! The messages of docs/CONTRACT.md §5. Field names are the external contract: add fields, never
+//! rename.
 //!
 //! Units are SI (m, rad, s, N, N·m); quaternions are `[x, y, z, w]`; rotation deltas are rotation
 //! vectors (axis × angle, rad) in the base frame; `t_ns` is nanoseconds since the Unix epoch on
@@ -40,7 +41,7 @@ pub struct DeltaCommand {
     /// Gripper command, 0 open … 1 closed; absent means unchanged.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gripper: Option<f64>,
-    /// The operator's latency-ledger stamps (extension, issue 16; absent from older operators).
+    /// The operator's latency-ledger stamps (extension; absent from older operators).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stamps: Option<CmdStamps>,
 }
@@ -298,11 +299,12 @@ pub struct SiteStatus {
     /// (extension): `singularity`, `reach`, `joint_limit`, `workspace`, `branch`; `null` when not.
     #[serde(default)]
     pub limit: Option<String>,
-    /// The latency ledger over the last seconds (extension, issue 16): p50/p99 per stage from the
+    /// The latency ledger over the last seconds (extension): p50/p99 per stage from the
     /// VR sample to the measured motion; `null` when no command went through.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ledger_ms: Option<LedgerMs>,
-    /// The contact mode (extension, docs/CONTRACT.md §6.3a): `off` or `stiffness`; absent from older sites.
+    /// The contact mode (extension, docs/CONTRACT.md §6.3a): `off` or `stiffness`; absent from
+    /// older sites.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contact: Option<String>,
     /// One entry per configured camera (extension; empty when the site has none).

@@ -5,9 +5,10 @@
 //! 3 repeats). Harness-free, `std::time::Instant`, one thread.
 //!
 //! The recording is synthesized by the site's own recorder (`record::Recorder`, lz4 chunks,
-//! every docs/CONTRACT.md §9 cycle channel): MINUTES of 3.5 ms control cycles with a target (engaged) on
-//! two thirds of them, a wrench and the hand output on each, a slow sinusoid on every joint. Two
-//! timings per repeat, each from the file on disk (page cache warm after the first pass):
+//! every docs/CONTRACT.md §9 cycle channel): MINUTES of 3.5 ms control cycles with a target
+//! (engaged) on two thirds of them, a wrench and the hand output on each, a slow sinusoid on every
+//! joint. Two timings per repeat, each from the file on disk (page cache warm after the first
+//! pass):
 //! - **plain read**: the file read into memory and every record walked, chunks decompressed and
 //!   CRC-checked (`metrics::mcap_read::walk`, no message decoded): the floor of any reader.
 //! - **export**: the whole `run_export` at 50 fps into an empty directory (read, decode the

@@ -1,4 +1,4 @@
-//! The predictive ghost's accuracy through the eval's WAN profile (issue 17): for each task, the
+//! The predictive ghost's accuracy through the eval's WAN profile: for each task, the
 //! RMS error of the predicted pose at operator time t against the measured pose at t + L, and
 //! of the plain delayed measured pose (the baseline, same run); the ratio is the figure of merit
 //! (target ≤ 0.4). Deterministic per seed: not a timing benchmark, so no repetitions.

@@ -7,7 +7,7 @@
 //!    thread spins (the other core busy). Reports p50/p99/max |interval − 3.5 ms| and counts
 //!    stalls (send intervals longer than 5 ms) separately.
 //!
-//! 3. Pacing (issue 13, docs/CONTRACT.md §6.4): the driver against the simulator running its own cycle
+//! 3. Pacing (docs/CONTRACT.md §6.4): the driver against the simulator running its own cycle
 //!    of 3.5 ms, 32/9 ms, and 3.5 ms ± 0.5 % drift, with a producer locked to the driver's sends:
 //!    held + overwritten cycles as % of the simulator's cycles, reply pacing (the default)
 //!    against the former timer pacing (`Pacing::Timer`) as the baseline in the same run.

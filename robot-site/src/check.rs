@@ -14,10 +14,10 @@
 //!
 //! Controller timing: after the handshake, `cycle measured` sends NULL packets paced by the
 //! replies (the next one as the previous reply arrives; the controller answers in its following
-//! cycle, docs/reference/melfa.md §1.1) and takes the median reply interval as the controller's period,
-//! compared with `controller.cycle_ms` (warn past 2 %, docs/CONTRACT.md §6.4). `real-time` reports the
-//! effective `controller.realtime` policy and what this process may do, probed on a throwaway
-//! thread exactly as the cycle threads ask (SCHED_FIFO + mlockall), never guessed.
+//! cycle, docs/reference/melfa.md §1.1) and takes the median reply interval as the controller's
+//! period, compared with `controller.cycle_ms` (warn past 2 %, docs/CONTRACT.md §6.4). `real-time`
+//! reports the effective `controller.realtime` policy and what this process may do, probed on a
+//! throwaway thread exactly as the cycle threads ask (SCHED_FIFO + mlockall), never guessed.
 
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::time::Duration;
@@ -227,9 +227,9 @@ fn probe_realtime() -> Option<String> {
         .map_or_else(Some, |refused| refused.map(|e| e.to_string()))
 }
 
-/// The contact line (docs/CONTRACT.md §6.3a): which mode, with what stiffness, and that in stiffness mode
-/// the yield needs a live wrench (without an F/T source the arm is position-controlled whatever
-/// the mode says: a warning).
+/// The contact line (docs/CONTRACT.md §6.3a): which mode, with what stiffness, and that in
+/// stiffness mode the yield needs a live wrench (without an F/T source the arm is
+/// position-controlled whatever the mode says: a warning).
 pub fn contact_line(cfg: &SiteConfig) -> Line {
     use crate::pipeline::ContactMode;
     const WHAT: &str = "contact";
@@ -266,8 +266,8 @@ pub fn contact_line(cfg: &SiteConfig) -> Line {
     }
 }
 
-/// The force-monitoring line: the force watchdog (docs/CONTRACT.md §6.2, `max_force_n`) needs an F/T
-/// source. Without one the site runs with force monitoring off (`SiteStatus.force_monitoring =
+/// The force-monitoring line: the force watchdog (docs/CONTRACT.md §6.2, `max_force_n`) needs an
+/// F/T source. Without one the site runs with force monitoring off (`SiteStatus.force_monitoring =
 /// false`, no `Wrench` published), which `check` says as a warning, never silently.
 pub fn force_monitoring_line(cfg: &SiteConfig) -> Line {
     const WHAT: &str = "force monitoring";
@@ -717,7 +717,8 @@ fn clock_line(
             Outcome::Fail,
             format!(
                 "{op}: no reply from {key} in {} tries: without clock sync the site cannot \
-                 judge command age and the operator's commands move nothing (docs/CONTRACT.md §6.2)",
+                 judge command age and the operator's commands move nothing \
+                 (docs/CONTRACT.md §6.2)",
                 o.clock_exchanges,
             ),
             Some(&format!(
@@ -749,9 +750,9 @@ fn clock_line(
     );
     const LATENCY_FIX: &str = "shorten the path (same LAN, a router nearer the cell, QUIC on \
 lossy links); on a jittery WAN, raise intake.max_age_s above the lateness";
-    // The stale gate is relative to the link (docs/CONTRACT.md §6.2): a steady latency drops nothing; a
-    // command later than the median one-way latency by more than max_age is dropped. Half the
-    // RTT spread above the median estimates how late commands come.
+    // The stale gate is relative to the link (docs/CONTRACT.md §6.2): a steady latency drops
+    // nothing; a command later than the median one-way latency by more than max_age is dropped.
+    // Half the RTT spread above the median estimates how late commands come.
     let late_s = (rtts_ns[n - 1] - median_ns) as f64 * 0.5e-9;
     if late_s > max_age_s {
         return Line::new(

@@ -1,5 +1,5 @@
-//! Site configuration (docs/CONTRACT.md §8): TOML parsed into raw structs that reject unknown keys by
-//! name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
+//! Site configuration (docs/CONTRACT.md §8): TOML parsed into raw structs that reject unknown keys
+//! by name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
 //! ([`SiteConfig::effective`]). The only place configuration is checked, and it checks what
 //! will run, after every override; it does no I/O beyond reading the file it is given.
 
@@ -235,8 +235,8 @@ pub struct LeaseConfig {
     pub ttl_ms: u64,
     /// Clock-sync queries per second to the lease holder.
     pub clock_sync_hz: f64,
-    /// Answer the docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
-    /// The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
+    /// Answer the docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default
+    /// true). The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
     /// false behind a router whose ACL grants each operator its own lease key
     /// (docs/SECURITY.md), and the legacy key then answers `granted: false` naming the keyed
     /// form.
@@ -309,7 +309,7 @@ pub struct SiteConfig {
 /// variable for its configuration (`RUST_LOG` only sets the log filter).
 ///
 /// Applied by [`SiteConfig::effective`] *before* the one validation, so a flag can never
-/// bring in a combination the file alone would be refused for (issue 12 item 3).
+/// bring in a combination the file alone would be refused for.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Overrides {
     /// `--cell`.

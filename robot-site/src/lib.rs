@@ -13,8 +13,8 @@
 //! - [`site`]: Zenoh wiring, lease, clock sync, feedback, status, events.
 //!
 //! [`demo`], [`eval`], [`export`] and [`metrics`] are the lab around the agent and sit behind the default-on
-//! cargo feature `lab` (docs/CONTRACT.md §2): a deploy build (`--no-default-features`) is the bare cell
-//! agent, linking neither the operator crate nor the plotting stack.
+//! cargo feature `lab` (docs/CONTRACT.md §2): a deploy build (`--no-default-features`) is the bare
+//! cell agent, linking neither the operator crate nor the plotting stack.
 //!
 //! Invariant: the controller exchange runs on its own named thread and never awaits, blocks on a
 //! lock, allocates or logs per cycle.

@@ -1,4 +1,4 @@
-//! The demo on a busy machine (issue 13 item 4): `teleop-robot-site demo --max-s S` while 0, 1
+//! The demo on a busy machine: `teleop-robot-site demo --max-s S` while 0, 1
 //! and 2 processes spin (`sh -c 'while :; do :; done'`, one core each on this 2-core machine),
 //! with `--realtime off` and `--realtime auto`, the quiet `off` run being the baseline of the same
 //! run. Per case it prints what the demo's link line counted: site faults, missed and late

@@ -1,4 +1,4 @@
-//! The site's cost of live Foxglove viewers (issue 14): the real `teleop-robot-site run --sim
+//! The site's cost of live Foxglove viewers: the real `teleop-robot-site run --sim
 //! --foxglove ADDR` process, idle at the default feedback rate (100 Hz), measured for SECONDS
 //! with no viewer (the baseline, same run), then for SECONDS with four: three reading every
 //! channel and one stalled (connected, subscribed to everything, never reading). Prints the

@@ -1,4 +1,4 @@
-//! Hand → first MOVE (issue 16 benchmark): a WebSocket client (the headset's rosbridge client)
+//! Hand → first MOVE: a WebSocket client (the headset's rosbridge client)
 //! steps the target pose by 20 mm with the arm at rest; measured is the time from the client's
 //! send until an independent controller receives the first MOVE that differs from the resting
 //! command by ≥ 1 µrad on some joint. Baseline in the same run: bare Zenoh one-way between the
@@ -18,7 +18,7 @@
 //! grid, it sends the pose 20 mm away (alternating +x / −x) and keeps streaming that. The
 //! figure is from the send of the stepped sample to the first MOVE received after it that
 //! differs from the last MOVE before it by ≥ 1 µrad. Also printed: the control thread's step
-//! margin (time from its step's end to the send that takes its set-point; issue 16 item 3) and
+//! margin (time from its step's end to the send that takes its set-point) and
 //! the site's latency ledger at the end (status `ledger_ms`).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a bench: a panic is a failure report

@@ -1,4 +1,4 @@
-//! Soak over the WAN profile (issue 7 benchmark): the site and the operator as separate OS
+//! Soak over the WAN profile: the site and the operator as separate OS
 //! processes, the operator a Zenoh client behind the fault proxy at 50 ± 20 ms one way,
 //! driving the paper's eight synthetic tasks back to back (one operator process per task, so
 //! every task is also a fresh session, lease and clutch epoch) for `MINUTES` (default 30).

@@ -1,4 +1,4 @@
-//! Safety transitions on the live site (issue 12 benchmark): how fast an e-stop stops an arm
+//! Safety transitions on the live site: how fast an e-stop stops an arm
 //! moving at ~0.1 m/s, how far the tool travels meanwhile, and how long the controlled stop of
 //! `RunningSite::shutdown` takes, against bare Zenoh one-way latency in the same run.
 //!

@@ -1,6 +1,5 @@
-"""An independent operator (Python eclipse-zenoh) pressing the tool onto the simulator's table
-(issue 18). Driven by tests/tests/site/contact_e2e.rs; the site runs with a table 10 mm below the
-tool.
+"""An independent operator (Python eclipse-zenoh) pressing the tool onto the simulator's table.
+Driven by tests/tests/site/contact_e2e.rs; the site runs with a table 10 mm below the tool.
 
 usage: contact_operator.py ENDPOINT
 

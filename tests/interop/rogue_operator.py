@@ -1,5 +1,5 @@
-"""Independent operators (Python eclipse-zenoh) that try a running site at its transitions
-(issue 12). Driven by tests/tests/site/site_e2e.rs; each scenario takes seconds.
+"""Independent operators (Python eclipse-zenoh) that try a running site at its transitions.
+Driven by tests/tests/site/site_e2e.rs; each scenario takes seconds.
 
 usage: rogue_operator.py ENDPOINT SCENARIO [ARG]
 

@@ -236,8 +236,8 @@ pub fn run_python(script: &str, args: &[&str]) -> anyhow::Result<serde_json::Val
 /// The site's defaults for a test, with `controller.realtime = "auto"` said explicitly: the
 /// simulator is as strict as a controller (one held or overwritten cycle at speed is an
 /// acceleration alarm), so every test that moves the arm needs the driver's and the simulator's
-/// cycle threads to keep time on a 2-core machine shared with other tests (issue 13 item 4: "tests
-/// run with it off unless they need it" — these do). Without the permission (not root, no rtprio
+/// cycle threads to keep time on a 2-core machine shared with other tests (tests run with it off
+/// unless they need it; these do). Without the permission (not root, no rtprio
 /// limit) it warns and runs normally. Use it wherever a test would call `SiteConfig::defaults()`.
 pub fn site_defaults() -> anyhow::Result<teleop_robot_site::config::SiteConfig> {
     let mut cfg = teleop_robot_site::config::SiteConfig::defaults()?;

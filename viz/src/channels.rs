@@ -1,6 +1,6 @@
-//! The channels of a session (docs/CONTRACT.md §9): topic, schema name and JSON schema of each, one table
-//! for the recorder and both live servers, so a Foxglove layout made on a recording works live
-//! and the other way round.
+//! The channels of a session (docs/CONTRACT.md §9): topic, schema name and JSON schema of each, one
+//! table for the recorder and both live servers, so a Foxglove layout made on a recording works
+//! live and the other way round.
 //!
 //! Owns: the topic names, schema names and schemas, and which channels each producer serves.
 //! Must never: differ between the recording and a live view (there is one table, [`ALL`]).
@@ -35,7 +35,7 @@ pub enum Topic {
     Tf,
     /// `/robot_description`: the URDF text, latched.
     RobotDescription,
-    /// `/site/ledger`: one latency-ledger entry per command (issue 16, recorded only).
+    /// `/site/ledger`: one latency-ledger entry per command (recorded only).
     Ledger,
 }
 

@@ -1,4 +1,4 @@
-//! teleop-viz: the Foxglove view of a teleop session (docs/CONTRACT.md §9, issue 14).
+//! teleop-viz: the Foxglove view of a teleop session (docs/CONTRACT.md §9).
 //!
 //! - [`channels`]: the one table of topics, schema names and JSON schemas that the MCAP recorder
 //!   and both live servers use, so a layout made on a recording works live and vice versa.

@@ -1,4 +1,4 @@
-// The operator's browser page (issue 17, docs/CONTRACT.md §7 `--web`): one more rosbridge client of
+// The operator's browser page (docs/CONTRACT.md §7 `--web`): one more rosbridge client of
 // teleop-operator, on the page's own origin (`/rosbridge`, so https gives wss with the same
 // certificate). It reads /joint_states, /teleop/ee_pose, /wrench, /teleop/status, the ghosts
 // (/teleop/site_target, /teleop/commanded_pose, /teleop/predicted_pose) and the URDF

@@ -179,8 +179,8 @@ impl Script {
     /// block down and then pushes on it; where exactly it touches they cannot see to the
     /// millimetre (the hand's sway and tremor move it by up to ≈ 1.7 mm), so they go slowly over
     /// the last millimetres instead of ending a quicker stroke at the touching point they think
-    /// it is (that met the support at 1–3 cm/s: session 8, docs/CONTACT.md "The synthetic
-    /// operator"). No draw of its own, so a seed's other draws stay what they were.
+    /// it is (that met the support at 1–3 cm/s: docs/CONTACT.md "The synthetic operator").
+    /// No draw of its own, so a seed's other draws stay what they were.
     fn touch_and_press(&mut self, p: Vector3<f64>, r: Vector3<f64>, touch_s: f64) {
         let d = PRESS_M + GUARD_M;
         self.nudge(p + Vector3::z() * d, r, touch_s);

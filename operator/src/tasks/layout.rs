@@ -3,8 +3,9 @@
 //!
 //! The RV-5AS stands on the table top, so the table plane is `z = 0`. The end-effector frame the
 //! tasks move is the tool centre point between the gripper fingertips (tool z pointing down at
-//! home). With the default TCP (= flange, docs/CONTRACT.md §3) the numbers are the same; a real gripper
-//! needs its TCP configured at the site so the fingertips, not the flange, reach these points.
+//! home). With the default TCP (= flange, docs/CONTRACT.md §3) the numbers are the same; a real
+//! gripper needs its TCP configured at the site so the fingertips, not the flange, reach these
+//! points.
 //!
 //! ```text
 //!            +y (left)

@@ -1,4 +1,4 @@
-//! The page server of `--web` (issue 17) over real sockets: static files from the assets
+//! The page server of `--web` over real sockets: static files from the assets
 //! directory and nothing outside it; the rosbridge WebSocket on the same origin (`/rosbridge`),
 //! the same handler as the rosbridge port (get_param, an e-stop publish reaching the operator);
 //! without the built page it refuses to start, naming the build command; with `--web-tls` the

@@ -1,4 +1,4 @@
-//! The eval and the live site command the same joints for the same input (issue 13, "Tests").
+//! The eval and the live site command the same joints for the same input.
 //!
 //! One recorded input — a task's operator, its link profile, the site's desk — drives both:
 //! - the live control thread's shell (`site::control::Loop`: phase-locked wake-ups, one

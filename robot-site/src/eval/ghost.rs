@@ -1,4 +1,4 @@
-//! Scores the operator's predictive ghost ([`teleop_operator::predict`], issue 17) on an eval
+//! Scores the operator's predictive ghost ([`teleop_operator::predict`]) on an eval
 //! run: how far the predicted pose at operator time `t` is from the measured pose at `t + L`
 //! (L the link's one-way latency), against the plain delayed measured pose (what a viewer
 //! without prediction shows at `t`).
@@ -42,7 +42,7 @@ pub struct GhostScore {
 }
 
 impl GhostScore {
-    /// `rms_predicted / rms_delayed` (the issue's target: ≤ 0.4).
+    /// `rms_predicted / rms_delayed` (the target: ≤ 0.4).
     pub fn ratio(&self) -> f64 {
         self.rms_predicted_mm / self.rms_delayed_mm.max(1e-12)
     }

@@ -1,4 +1,4 @@
-//! Issue 16's ledger check: does the latency ledger's sum match the hand-to-motion delay
+//! The ledger check: does the latency ledger's sum match the hand-to-motion delay
 //! measured without it?
 //!
 //! The ledger (`site::ledger`) places each command's VR sample on the site clock through the

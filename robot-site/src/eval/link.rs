@@ -1,4 +1,4 @@
-//! The eval's network and headset models (issue 13 item 1): seeded, deterministic per seed.
+//! The eval's network and headset models: seeded, deterministic per seed.
 //!
 //! A [`Profile`] is a one-way delay distribution with loss, used in both directions (operator →
 //! site for commands, lease queries, liveliness and clock replies; site → operator for the
@@ -58,14 +58,14 @@ impl Profile {
                 floor_ns: 0.3 * MS,
                 ..Params::steady()
             },
-            // Issue 13: "WAN 50 ± 20 ms" (± as two standard deviations).
+            // WAN: 50 ± 20 ms one way (± as two standard deviations).
             Profile::Wan => Params {
                 mean_ns: 50.0 * MS,
                 sd_ns: 10.0 * MS,
                 floor_ns: 20.0 * MS,
                 ..Params::steady()
             },
-            // Issue 13: "lossy Wi-Fi". Our choice: 5 ± 10 ms with a 1 ms floor; a two-state
+            // Lossy Wi-Fi. Our choice: 5 ± 10 ms with a 1 ms floor; a two-state
             // (Gilbert–Elliott) burst model: a burst starts with probability 0.5 % per packet
             // and lasts 10 packets on average (≈ 110 ms at 90 Hz), adds 40 ± 20 ms and drops
             // 25 %; outside bursts 1 % is lost. Steady state: 4.8 % of packets in a burst,

@@ -490,7 +490,7 @@ pub fn run_with(
     run_traced(spec, profile, base, dcfg, None, None)
 }
 
-/// Issue 16's ledger check on one run (today's pipeline defaults, the eval's driver): the run's
+/// The ledger check on one run (today's pipeline defaults, the eval's driver): the run's
 /// metrics and its ledger against the hand-to-motion delay measured from the run's ground truth
 /// ([`ledger_check`]).
 pub fn run_ledger_check(

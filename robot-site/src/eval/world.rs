@@ -1,4 +1,4 @@
-//! The eval's operator and the site's async side, on the eval's clock (issue 13 item 1).
+//! The eval's operator and the site's async side, on the eval's clock.
 //!
 //! The synthetic operator does what the operator agent does: a liveliness token and a lease
 //! query at start, the lease renewed every 300 ms (the operator's `lease.renew_ms` default), a
@@ -143,9 +143,9 @@ pub struct World {
 }
 
 /// An offset of the arm from where the script wants it that the operator notices and re-aims
-/// for, m (our choice). Session 9: 5 → 2 mm. At the 84 regrasps of the fixtures eval (8 tasks ×
-/// 5 seeds) the arm stood a median 2.0 mm, at the 90th percentile 5.2 mm, from there (the arm
-/// still settling when the clutch opened). At 5 mm bandu seed 3 went on 4.6 mm low, its next
+/// for, m (our choice). At the 84 regrasps of the fixtures eval (8 tasks × 5 seeds) the arm
+/// stood a median 2.0 mm, at the 90th percentile 5.2 mm, from there (the arm still settling
+/// when the clutch opened). With a 5 mm threshold bandu seed 3 went on 4.6 mm low, its next
 /// approach ended on the support instead of 5 mm above it, and the run ended in the collision
 /// alarm. A person who sees the arm against the object it is about to set down corrects such an
 /// offset; 2 mm is our guess at what they see in the headset.
@@ -483,8 +483,8 @@ mod tests {
 
     /// The site's anchoring (target = arm + hand − hand at the clutch-in) with an arm that
     /// follows its target: one offset seen at a regrasp is taken out once, and later regrasps
-    /// that find the arm on the script add nothing (measured against the hand with its offset,
-    /// as before session 9's review, each of them took the same offset out again).
+    /// that find the arm on the script add nothing (were the offset measured against the hand
+    /// with its offset, each of them would take the same offset out again).
     #[test]
     fn re_aims_bring_the_target_back_to_the_script_and_never_add_up() {
         let script = |t_s: f64| Vector3::new(0.01 * t_s, 0.002 * t_s, -0.001 * t_s);

@@ -1,5 +1,5 @@
-//! `teleop-robot-site export`: recordings (docs/CONTRACT.md §9) become a LeRobot dataset for imitation
-//! learning (docs/DATASETS.md).
+//! `teleop-robot-site export`: recordings (docs/CONTRACT.md §9) become a LeRobot dataset for
+//! imitation learning (docs/DATASETS.md).
 //!
 //! Owns: reading each recording leniently ([`recording`]), resampling it to `--fps` frames on
 //! the site clock and cutting episodes ([`frames`], the pure core), the statistics

@@ -1,5 +1,5 @@
-//! The R3 text protocol on TCP 10001 (docs/reference/melfa.md §1.1, §4): a small subset used to read
-//! the controller's error and to reset it and restart the Mxt program without the pendant.
+//! The R3 text protocol on TCP 10001 (docs/reference/melfa.md §1.1, §4): a small subset used to
+//! read the controller's error and to reset it and restart the Mxt program without the pendant.
 //!
 //! Owns: the request/reply text format of the simulator's R3 port ([`respond`], pure) and a
 //! blocking client ([`R3Client`]) for the driver and tools. Must never be called on the

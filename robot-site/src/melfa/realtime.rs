@@ -1,6 +1,6 @@
 //! Real-time scheduling for the threads that keep the controller's cycle (the driver's `melfa-rt`
 //! and the simulator's cycle thread): the policy, and one call that applies it to the calling
-//! thread (docs/CONTRACT.md §6.4; issue 13 item 4).
+//! thread (docs/CONTRACT.md §6.4).
 //!
 //! Owns: the decision what a refusal means. Must never fail a thread for a refusal under
 //! [`RtPolicy::Auto`] (it warns once per thread and carries on with normal scheduling), and never

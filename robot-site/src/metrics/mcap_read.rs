@@ -13,9 +13,9 @@
 //! messages' `log_time` (site clock), relative to the earliest message. A malformed file, bad
 //! JSON, a wrong-length vector or a non-finite number is a typed error, never a panic.
 //!
-//! Success flag: no topic of docs/CONTRACT.md §9 carries it yet, so a `/site/events` entry whose `code`
-//! is one of [`SUCCESS_CODES`] (any kind) marks `t_success`; without one, the completion time
-//! ends at the last target sample (see [`crate::metrics::report`]).
+//! Success flag: no topic of docs/CONTRACT.md §9 carries it yet, so a `/site/events` entry whose
+//! `code` is one of [`SUCCESS_CODES`] (any kind) marks `t_success`; without one, the completion
+//! time ends at the last target sample (see [`crate::metrics::report`]).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};

@@ -98,7 +98,7 @@ pub fn run_metrics_with_limits(
     Ok(MetricsOutput { metrics, plots })
 }
 
-/// The latency ledger of a recording (`/site/ledger`, issue 16): per stage from the hand to the
+/// The latency ledger of a recording (`/site/ledger`): per stage from the hand to the
 /// arm, p50 / p99 / mean over every entry, and the whole; nothing for a recording without one.
 pub fn write_ledger(rows: &[mcap_read::LedgerRow], out: &mut impl Write) -> std::io::Result<()> {
     if rows.is_empty() {

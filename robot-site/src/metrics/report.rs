@@ -148,8 +148,8 @@ pub struct Series {
     pub wrench: Vec<WrenchSample>,
 }
 
-/// The metrics of one run; field names are the docs/CONTRACT.md §9 contract (extra fields are additions).
-/// Values that cannot be computed from the recording are `null`.
+/// The metrics of one run; field names are the docs/CONTRACT.md §9 contract (extra fields are
+/// additions). Values that cannot be computed from the recording are `null`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TaskMetrics {
     /// Task name (`unknown` if not recorded).

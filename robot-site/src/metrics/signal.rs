@@ -2,9 +2,9 @@
 //! tracking error. No I/O; everything works on `f64` slices (positions as `[f64; 3]` in m,
 //! quaternions as `[x, y, z, w]`, times in s, strictly increasing where a function says so).
 //!
-//! Formulas follow `docs/reference/filtering.md` §4; each function states its own in its doc comment.
-//! Functions that cannot produce a meaningful number for their input (too few samples, zero
-//! peak speed, …) return `None` rather than `NaN`, so the JSON output never carries a NaN.
+//! Formulas follow `docs/reference/filtering.md` §4; each function states its own in its doc
+//! comment. Functions that cannot produce a meaningful number for their input (too few samples,
+//! zero peak speed, …) return `None` rather than `NaN`, so the JSON output never carries a NaN.
 
 use std::ops::Range;
 

@@ -288,8 +288,8 @@ pub struct SmoothConfig {
     pub k_pos_per_s: f64,
     /// Proportional gain on the orientation error, 1/s (DROID: 2).
     pub k_rot_per_s: f64,
-    /// Cartesian speed limit `v_max`, m/s (before the latency scale). 0.5 since issue 16 (0.25
-    /// before: the largest share of the lag, the law saturated on ordinary hand motions); the
+    /// Cartesian speed limit `v_max`, m/s (before the latency scale). Default 0.35 (at 0.25 it
+    /// was the largest share of the lag: the law saturated on ordinary hand motions); the
     /// configuration-aware joint limit and the safety layer still bound every joint.
     pub v_max_m_s: f64,
     /// Angular speed limit, rad/s.
@@ -328,10 +328,10 @@ impl Default for SmoothConfig {
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
             // 5 mm + 1 m/s·Tₑ = 16 mm between 90 Hz samples (a hand at 1.45 m/s, four times the
-            // arm's v_max): the tracker's 2–5 cm glitches are held back (docs/reference/filtering.md
-            // stage 1: a 2 cm floor). At 30 mm (session 7) the gate let the 2–4 cm ones through;
-            // one at a placement's slow descent drove the command 3 mm below the target into
-            // the support (session 8, fixtures eval: 143 N).
+            // arm's v_max): the tracker's 2–5 cm glitches are held back
+            // (docs/reference/filtering.md stage 1: a 2 cm floor). A 30 mm gate lets the 2–4 cm
+            // ones through: one at a placement's slow descent drove the command 3 mm below the
+            // target into the support (fixtures eval: 143 N).
             glitch_jump_m: 0.005,
             glitch_jump_rad: 0.3,
             glitch_confirm_s: 0.15,
@@ -341,12 +341,13 @@ impl Default for SmoothConfig {
             deadband_off_rad: 0.003,
             still_speed_m_s: 0.004,
             still_speed_rad_s: 0.03,
-            // Issue 16 (smooth.rs, "Where the lag was"): 5.5 /s, 0.35 m/s and 15 m/s³ instead of
-            // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 77 ms in the eval with less
-            // executed jerk. 0.35 m/s is the lowest limit that no longer clips the eval's hand
-            // motions (0.4 and 0.5 give the same lag); the stop after a link loss is bounded by
-            // v_max·(hold_after + 1 cycle) plus the joint brake's distance (README, "Latency").
-            // A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1, T1).
+            // smooth.rs, "Where the lag was": 5.5 /s, 0.35 m/s and 15 m/s³ instead of the
+            // slower set's 5 /s, 0.25 m/s and 20 m/s³ (`smooth~slow`): lag 154 → 77 ms in the
+            // eval with less executed jerk. 0.35 m/s is the lowest limit that no longer clips the
+            // eval's hand motions (0.4 and 0.5 give the same lag); the stop after a link loss is
+            // bounded by v_max·(hold_after + 1 cycle) plus the joint brake's distance (README,
+            // "Latency"). A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1,
+            // T1).
             k_pos_per_s: 5.5,
             k_rot_per_s: 5.0,
             v_max_m_s: 0.35,

@@ -215,10 +215,9 @@ fn a_force_hold_in_stiffness_mode_holds_the_yielded_pose_instead_of_pressing_on(
     // The target goes the 30 mm down in 0.8 s: the table is met at ≈ 4 cm/s, the servo's lag
     // carries the arm past the force limit, and the site holds. The hold keeps the stage
     // yielding, and once stopped it goes on yielding while still pressed, so the arm comes to
-    // rest where the stage puts it (11 N with the session-7 filter), not pressed into the table
-    // at the force the brake left it with (without the yield in the hold: 71 N at rest with the
-    // session-6 filter; with the faster session-7 filter the brake comes to rest before the
-    // yield has caught up, and without the yield while stopped it rests at 75 N).
+    // rest where the stage puts it (≈ 11 N), not pressed into the table at the force the brake
+    // left it with (without the yield in the hold it rests at ≈ 71 N; and since the brake comes
+    // to rest before the yield has caught up, without the yield while stopped it rests at 75 N).
     let r = press_in(ContactMode::Stiffness, 0.8);
     eprintln!("fast stiffness: {r:?}");
     assert!(r.force_holds > 0, "{r:?}");
@@ -233,8 +232,9 @@ fn a_later_hold_ends_the_force_holds_settling_yield() {
     // After the force hold of the fast press the stopped arm settles by yielding (it moves);
     // a hold condition arriving then (shutdown, stale wrench, lease lost: here an external
     // hold requested every cycle from HOLD_S) ends that at once: the arm stays where it is.
-    // The settling lasts ≈ 30 ms with the session-10 filter (it ran past 0.75 s with session
-    // 9's): the later hold comes two cycles after the arm stopped, wherever that is.
+    // The settling lasts ≈ 30 ms with the default filter (past 0.75 s without the tremor notch
+    // and with a 4 Hz feed-forward): the later hold comes two cycles after the arm stopped,
+    // wherever that is.
     let first = press_with(ContactMode::Stiffness, 0.8, None, f64::INFINITY);
     let stopped_s = first
         .stopped_at_s
@@ -352,7 +352,7 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     let n = |s: f64| (s * 1e9 / DT_NS as f64) as u64;
     let mut last = None;
     // The arm is never perfectly still on a contact (the yield follows the noisy force
-    // direction: steps up to ≈ 1e-4 rad per cycle, as before session 8), so "no jump" is per
+    // direction: steps up to ≈ 1e-4 rad per cycle), so "no jump" is per
     // joint: the e-stop's brake never steps further than that joint was moving when it came.
     let mut steady = [0.0f64; 6];
     let (mut sq_sum, mut sq_n) = (0.0f64, 0u32);
@@ -380,8 +380,8 @@ fn an_estop_while_yielding_wins_without_a_push_and_nothing_jumps_on_reset_or_res
     }
     let pressed = last.unwrap();
     // Measured over the last 0.5 s (largest joint step per cycle): RMS 4.9e-5, largest
-    // 1.57e-4 rad with the session-10 filter; 5.5e-5 / 1.30e-4 with session 9's. A bound on
-    // the largest step alone sat at the noise's extreme (1.5e-4 until session 10).
+    // 1.57e-4 rad with the default filter; 5.5e-5 / 1.30e-4 without the tremor notch and with a
+    // 4 Hz feed-forward. A bound on the largest step alone (1.5e-4) sits at the noise's extreme.
     let rms_step = (sq_sum / f64::from(sq_n.max(1))).sqrt();
     assert!(
         rms_step < 7e-5 && steady.iter().all(|m| *m < 2e-4),

@@ -1,7 +1,7 @@
 //! The pipeline core: intake → supervisor → target → filter → safety → IK → joint command.
 //!
-//! Owns: the site state machine (docs/CONTRACT.md §6.1), the anchor, the last command sent and its two
-//! previous increments, the counters, and the per-cycle flow. One [`Pipeline`] per arm.
+//! Owns: the site state machine (docs/CONTRACT.md §6.1), the anchor, the last command sent and its
+//! two previous increments, the counters, and the per-cycle flow. One [`Pipeline`] per arm.
 //! Must never: allocate, log, lock, or read a clock in [`Pipeline::offer`] or [`Pipeline::step`]
 //! (time is the `now_ns` argument, site monotonic clock), and never emit an increment larger
 //! than one nominal cycle allows, whatever the time between calls.
@@ -9,10 +9,11 @@
 //! Per step:
 //! 1. `(FK, J)` at the last command sent (`q_sent`) — "commanded pose" and Jacobian.
 //! 2. An epoch registered since the last step (its first engaged command arrived, judged or
-//!    not, and passed the origin rule of docs/CONTRACT.md §6.1) captures its anchor from the **measured**
-//!    pose (`FK(measured_q)`). The newest accepted command (if any) drives the state machine: the
-//!    first judged command of the registered epoch engages it, the filter continuing from the
-//!    last command sent (pose and velocity), so resuming never jumps; clutch-out → holding.
+//!    not, and passed the origin rule of docs/CONTRACT.md §6.1) captures its anchor from the
+//!    **measured** pose (`FK(measured_q)`). The newest accepted command (if any) drives the state
+//!    machine: the first judged command of the registered epoch engages it, the filter continuing
+//!    from the last command sent (pose and velocity), so resuming never jumps; clutch-out →
+//!    holding.
 //! 3. Watchdogs (engaged only): the operator clutched in anew (a newer epoch registered or
 //!    refused) → hold; `|F| > max_force` → hold; `now − last_accept ≥ hold_after` → hold.
 //! 4. Engaged: `target = anchor ∘ delta` (tool position clamped to the workspace box) → filter →
@@ -297,9 +298,9 @@ impl Pipeline {
         })
     }
 
-    /// Sets the contact behaviour (`[contact]`, docs/CONTRACT.md §6.3a). Refused unless the arm is at rest
-    /// (`idle`, `stopped`, `fault`, `estop`, no brake running), so the stiffness never changes
-    /// under the operator's hand or in contact being driven.
+    /// Sets the contact behaviour (`[contact]`, docs/CONTRACT.md §6.3a). Refused unless the arm is
+    /// at rest (`idle`, `stopped`, `fault`, `estop`, no brake running), so the stiffness never
+    /// changes under the operator's hand or in contact being driven.
     pub fn set_contact(&mut self, cfg: &ContactConfig) -> Result<(), ContactSwitchError> {
         cfg.validate()?;
         let at_rest = matches!(
@@ -355,9 +356,9 @@ impl Pipeline {
     /// next step.
     ///
     /// Every command past the sequence and age gates counts as received: its `seq` is recorded
-    /// and the first engaged command of an epoch registers that epoch (docs/CONTRACT.md §6.1) — refused
-    /// ([`Reject::EpochNotAtOrigin`], the epoch ended) if it is far from the origin, else its
-    /// anchor is captured at the next step — even when the command itself cannot act: in
+    /// and the first engaged command of an epoch registers that epoch (docs/CONTRACT.md §6.1) —
+    /// refused ([`Reject::EpochNotAtOrigin`], the epoch ended) if it is far from the origin, else
+    /// its anchor is captured at the next step — even when the command itself cannot act: in
     /// `fault` / `estop` (the epoch is ended: a reset never resumes motion) or unsynced
     /// ([`Reject::Unsynced`]: motion starts with the epoch's first judged command). A command
     /// judged stale or from the future is dropped first and counts for nothing.
@@ -454,7 +455,8 @@ impl Pipeline {
         if same_op && cmd.engaged && cmd.epoch == self.epoch && !self.begun && !self.epoch_ended {
             // The first judged command of an epoch registered while unsynced: the hand may have
             // moved on meanwhile, and engaging would drive that whole delta at once with no new
-            // input. The origin rule applies to the delta the epoch begins with (docs/CONTRACT.md §6.1).
+            // input. The origin rule applies to the delta the epoch begins with (docs/CONTRACT.md
+            // §6.1).
             if let Err(e) = self.intake.check_origin(cmd.epoch, &cmd.delta) {
                 self.epoch_ended = true;
                 self.anchor_due = false;
@@ -567,8 +569,8 @@ impl Pipeline {
 
     /// Controller alarm, link loss, bad feedback: `fault` until [`Pipeline::reset`]. No motion is
     /// commanded in `fault` (the controller has stopped); the reset re-seeds from the encoders.
-    /// In `estop` the state stays `estop` (e-stop wins, docs/CONTRACT.md §6.1), the command stops where it
-    /// is and the reset re-seeds all the same.
+    /// In `estop` the state stays `estop` (e-stop wins, docs/CONTRACT.md §6.1), the command stops
+    /// where it is and the reset re-seeds all the same.
     pub fn fault(&mut self, reason: FaultReason, now_ns: u64) -> Option<PipelineEvent> {
         if self.state == SiteState::Fault || (self.state == SiteState::Estop && self.faulted) {
             return None;
@@ -585,9 +587,10 @@ impl Pipeline {
         Some(self.event(EventCode::Fault(reason), now_ns))
     }
 
-    /// Emergency stop, from every state (docs/CONTRACT.md §6.1): brake to rest within the joint limits,
-    /// then stay until reset. In `fault` there is nothing to brake (the controller has stopped):
-    /// the command stays at the last one sent and is not sent ([`Pipeline::command_is_live`]).
+    /// Emergency stop, from every state (docs/CONTRACT.md §6.1): brake to rest within the joint
+    /// limits, then stay until reset. In `fault` there is nothing to brake (the controller has
+    /// stopped): the command stays at the last one sent and is not sent
+    /// ([`Pipeline::command_is_live`]).
     pub fn estop(&mut self, now_ns: u64) -> Option<PipelineEvent> {
         match self.state {
             SiteState::Estop => return None,

@@ -1,5 +1,5 @@
 //! The edge guard: at the boundary of what the arm can do, slow and stop — never wander, never
-//! reverse (issue 12 item 9).
+//! reverse.
 //!
 //! Owns: the decision, per engaged cycle, how much of the IK's joint step may be sent, and why
 //! not all of it ([`EdgeLimit`]). Pure: a function of this cycle's inputs only.
@@ -551,7 +551,7 @@ mod tests {
             d_prev: &[0.0; 6],
             fk_sent,
             manipulability: manipulability(&chain.jacobian(q_sent)),
-            // Tests only: a leaked Jacobian keeps the helper's signature short.
+            // Tests only: a leaked Jacobian keeps this function's signature short.
             jacobian: Box::leak(Box::new(chain.jacobian(q_sent))),
             damping: 0.0,
             x_des,

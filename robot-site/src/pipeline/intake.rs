@@ -2,10 +2,10 @@
 //!
 //! Owns: the per-operator "last accepted `seq`" table (a fixed array of [`MAX_OPERATORS`] slots
 //! holding the operator id inline, least-recently-used eviction), the age checks (relative to the
-//! link's one-way latency, docs/CONTRACT.md §6.2) and the epoch-origin test (docs/CONTRACT.md §6.1).
-//! Must never: allocate, read a clock (the caller passes the [`CmdAge`] judged on arrival, on the
-//! site clock after the clock-offset correction, and `now_ns`), or trust the sender's stamp for a
-//! timeout. State-dependent rejects (epoch rules, unsynced, fault/e-stop) are decided by the
+//! link's one-way latency, docs/CONTRACT.md §6.2) and the epoch-origin test (docs/CONTRACT.md
+//! §6.1). Must never: allocate, read a clock (the caller passes the [`CmdAge`] judged on arrival,
+//! on the site clock after the clock-offset correction, and `now_ns`), or trust the sender's stamp
+//! for a timeout. State-dependent rejects (epoch rules, unsynced, fault/e-stop) are decided by the
 //! pipeline core, which owns the state machine; they are listed here so every reject has one
 //! stable code.
 
@@ -165,7 +165,8 @@ pub struct Intake {
     origin_max_rad: f64,
 }
 
-/// Above this age a command is always stale, whatever the link (the latency hold, docs/CONTRACT.md §6.2).
+/// Above this age a command is always stale, whatever the link (the latency hold, docs/CONTRACT.md
+/// §6.2).
 const ALWAYS_STALE_NS: i64 = (HOLD_LATENCY_S * 1e9) as i64;
 
 /// Seconds → ns, saturating.
@@ -205,8 +206,8 @@ impl Intake {
         Ok(())
     }
 
-    /// Epoch-origin test for the first engaged command of an epoch (docs/CONTRACT.md §6.1): `Ok` iff
-    /// `|Δp| ≤ epoch_origin_max_m` and `|Δr| ≤ epoch_origin_max_rad` (a non-finite norm fails).
+    /// Epoch-origin test for the first engaged command of an epoch (docs/CONTRACT.md §6.1): `Ok`
+    /// iff `|Δp| ≤ epoch_origin_max_m` and `|Δr| ≤ epoch_origin_max_rad` (a non-finite norm fails).
     pub fn check_origin(&self, epoch: u64, delta: &Delta) -> Result<(), Reject> {
         let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let (dp_m, dr_rad) = (norm(&delta.p), norm(&delta.r));

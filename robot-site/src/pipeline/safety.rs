@@ -49,7 +49,8 @@ impl Clamps {
 /// the box may move back in but never further out), **along the line from `p_last` to `p`**:
 /// `p ← p_last + k·(p − p_last)` with the largest `k ∈ [0, 1]` that stays inside. So a motion
 /// into a face stops at the face instead of sliding along it (sliding would leave the
-/// commanded line: the edge rule of issue 12 item 9). Returns true if `p` changed.
+/// commanded line: the workspace-edge rule of `tests/robot_site/edge_props.rs`). Returns true
+/// if `p` changed.
 pub fn clamp_workspace(p: &mut Vector3<f64>, p_last: &Vector3<f64>, b: &WorkspaceBox) -> bool {
     let mut k: f64 = 1.0;
     for i in 0..3 {

@@ -16,16 +16,16 @@
 //! used once per clutch epoch (the anchor, in the core) and the reference is re-synced to the
 //! command actually sent whenever the safety layer changed it, so it cannot wind up.
 //!
-//! # Where the lag was, and what was cut (issue 16 item 4)
-//! Session 5's `smooth` trailed the operator's target by 154 ms best-fit lag (eval, 8 tasks ×
-//! 5 seeds, LAN) against 85 ms for `none` (servo and shaper alone). Each stage's share was
-//! measured by taking it out in one `eval` run on the same loop and simulator (`--filters
+//! # Where the lag was, and what was cut
+//! The slower parameter set (`smooth~slow`) trailed the operator's target by 154 ms best-fit lag
+//! (eval, 8 tasks × 5 seeds, LAN) against 85 ms for `none` (servo and shaper alone). Each stage's
+//! share was measured by taking it out in one `eval` run on the same loop and simulator (`--filters
 //! smooth,smooth~no-euro,smooth~no-deadband,smooth~no-gate,smooth~no-tracker,smooth~no-otg`,
 //! 8 tasks × 1 seed: 167 ms with everything; −5 ms without One Euro, −10 ms without the
 //! deadband, 0 without the glitch gate, +1 ms with a stiff tracker, +70 ms without the OTG's
 //! limits): none of the conditioning stages holds the lag. It sat in the velocity law's
-//! saturation, `v_max` = 0.25 m/s clipping ordinary hand motions, and in the gain. What ships
-//! (session 7), with `smooth~s5` (session 5's set) beside it in the same 8 × 5 run:
+//! saturation, `v_max` = 0.25 m/s clipping ordinary hand motions, and in the gain. The defaults,
+//! with `smooth~slow` beside them in the same 8 × 5 run:
 //! - `v_max` 0.25 → **0.35 m/s**: the lowest limit that no longer clips the eval's hands
 //!   (measured with k 6: 0.4 and 0.5 m/s give the same lag within 0.5 ms, 0.3 leaves 78 ms
 //!   against 62). A limit above what the hand needs buys no lag and costs stopping distance:
@@ -41,7 +41,7 @@
 //!   j_max 15 or 17; k 5.5 and k 5 pass): why a stiffer law wanders at that edge is not
 //!   understood yet, so the gain stays where the property holds.
 //! - `j_max` 20 → **15 m/s³**: the faster motion raised executed jerk by 3 % (v 0.5, k 5:
-//!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below session 5's.
+//!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below the slower set's.
 //!
 //! Result (LAN): lag 154 → 77 ms, RMS 17.7 → 10.7 mm, lag-compensated 10.9 → 7.7 mm, executed
 //! jerk 8.72e-6 → 7.63e-6, 0 faults (WAN 186 → 106 ms, Wi-Fi: README "Latency"). Rejected in
@@ -60,7 +60,7 @@
 //!    right after a gap can still pass) is held back; if the new place persists for
 //!    `glitch_confirm_s` (site clock) it is accepted as a real move, if the stream returns it was
 //!    a tracking glitch and never reaches the arm.
-//!    *1a. Tremor notch* (issue 18, session 10), after the gate: `x − G(ẋ)`, a second-order
+//!    *1a. Tremor notch*, after the gate: `x − G(ẋ)`, a second-order
 //!    band-stop at `tremor_notch_hz` (10 Hz, Q 0.8: −3 dB from ≈ 5.5 to 18 Hz; 3 Hz passes
 //!    at 0.92) on the position and, as a small rotation, on the orientation; see
 //!    [`TremorNotch`]. Without it the 9–11 Hz tremor
@@ -68,13 +68,13 @@
 //!    on the reference, where the servo-lag lead (stage 8) multiplies it by `|1 + jωL|` ≈ 4 at
 //!    10 Hz, and on the feed-forward, flipping its still-speed fade: a 6 mm/s placement went
 //!    down in bursts and met the support at 13–15 mm/s. Measured (eval, 8 tasks × 5 seeds,
-//!    LAN, `smooth~no-notch` beside `smooth`): docs/CONTACT.md §5 "Session 10".
+//!    LAN, `smooth~no-notch` beside `smooth`): docs/CONTACT.md §5 "The tremor notch".
 //! 2. One Euro (Casiez 2012) on position (one cutoff from the speed norm) and on orientation in
 //!    the tangent space: `α(f_c) = 1/(1 + 1/(2π f_c Tₑ))`, `d̂ ← α(d_c)·(x − x̂)/Tₑ + (1−α(d_c))·d̂`,
 //!    `f_c = f_min + β‖d̂‖`, `x̂ ← x̂ + α(f_c)·(x − x̂)`. `Tₑ` is the spacing of the sender's stamps
 //!    (clamped to [1, 100] ms): only a spacing, never compared with site time.
 //! 3. Feed-forward velocity `v_ff`: finite difference of `x̂`, low-passed at `ff_cutoff_hz`
-//!    (6 Hz since session 10, 4 Hz before: with the tremor out ahead of it the low-pass no
+//!    (6 Hz; 4 Hz without the notch: with the tremor out ahead of it the low-pass no
 //!    longer has to reject it, and its delay is most of the filter's lag).
 //!
 //! # Stages, per controller cycle (rate f′, T = cycle)
@@ -486,7 +486,7 @@ impl MotionFilter for SmoothFilter {
         // The gate allows the hand's motion over one sample spacing, from the previous sample
         // received: measured from the last *accepted* one, its allowance grew with every
         // glitch sample it held back, so a glitch's second frame passed (a 25 mm, two-frame
-        // glitch reached the arm in the session-8 fixtures eval).
+        // glitch reached the arm in a fixtures eval).
         let gate_te_s = match self.gate_t_ns {
             Some(prev) if sample_t_ns > prev => {
                 ((sample_t_ns - prev) as f64 * 1e-9).clamp(1e-3, 0.1)

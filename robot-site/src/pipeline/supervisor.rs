@@ -1,8 +1,8 @@
 //! Supervisor vocabulary: hold and fault reasons, the fixed-size [`PipelineEvent`], and the
 //! joint-space [`Brake`] that takes the arm smoothly to rest in `holding` / `estop`.
 //!
-//! The transitions themselves (docs/CONTRACT.md §6.1) live in [`crate::pipeline::Pipeline`], which owns the
-//! state; this module owns what they emit and how a hold decelerates.
+//! The transitions themselves (docs/CONTRACT.md §6.1) live in [`crate::pipeline::Pipeline`], which
+//! owns the state; this module owns what they emit and how a hold decelerates.
 //! Must never: allocate (events are `Copy`, codes are `&'static str`), log, or read a clock.
 //!
 //! ```text

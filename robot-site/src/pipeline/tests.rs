@@ -1116,7 +1116,7 @@ fn peak_speed_after(log: &[(f64, Vector3<f64>)], from_s: f64) -> f64 {
 /// eval's slow final descent). Without the tremor notch the tremor rode on the reference (the
 /// servo-lag lead multiplies it by ≈ 4 at 10 Hz) and on the feed-forward (flipping its
 /// still-speed fade), and the command went down in bursts at several times the hand's speed;
-/// what meets a surface at that speed sets the contact force (docs/CONTACT.md §5, session 10).
+/// what meets a surface at that speed sets the contact force (docs/CONTACT.md §5).
 #[test]
 fn smooth_takes_a_slow_trembling_descent_steadily() {
     let w = 2.0 * std::f64::consts::PI * 9.0;

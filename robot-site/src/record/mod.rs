@@ -1,5 +1,5 @@
-//! MCAP recorder (docs/CONTRACT.md §9): the channels `metrics` reads, JSON messages with JSON schemas,
-//! poses in the `foxglove.PoseInFrame` shape, `/tf` (one transform per URDF link from the
+//! MCAP recorder (docs/CONTRACT.md §9): the channels `metrics` reads, JSON messages with JSON
+//! schemas, poses in the `foxglove.PoseInFrame` shape, `/tf` (one transform per URDF link from the
 //! measured joints, plus the target and commanded frames) at the feedback rate and the latched
 //! `/robot_description` at the start, so Foxglove shows the arm in 3D. Topics, schemas and
 //! message bytes come from `teleop_viz` (its one channel table and encoders), the same the live
@@ -128,7 +128,7 @@ pub enum JsonTopic {
     Status,
     /// `/site/events`.
     Events,
-    /// `/site/ledger`: one latency-ledger entry per command (issue 16, `site::ledger`).
+    /// `/site/ledger`: one latency-ledger entry per command (`site::ledger`).
     Ledger,
 }
 

@@ -1,6 +1,6 @@
-//! Per-operator clock sync (docs/CONTRACT.md §3, §6.2): NTP-style exchanges with the operator's clock
-//! queryable; the minimum-RTT sample of a sliding window gives the offset, the median RTT/2 of
-//! the window gives the link's one-way latency, and the one-way latency of each command is
+//! Per-operator clock sync (docs/CONTRACT.md §3, §6.2): NTP-style exchanges with the operator's
+//! clock queryable; the minimum-RTT sample of a sliding window gives the offset, the median RTT/2
+//! of the window gives the link's one-way latency, and the one-way latency of each command is
 //! judged on the site clock with the offset.
 //!
 //! Owns: [`ClockSync`] (one session's estimate), [`ClockBook`] (the sessions of the operators
@@ -129,7 +129,7 @@ struct Session {
     op: OperatorId,
     /// Live liveliness tokens of this id (0: a lease holder without a token).
     tokens: u32,
-    /// Distinguishes this session from an earlier one of the same id.
+    /// Distinguishes it from an earlier session of the same id.
     generation: u64,
     sync: ClockSync,
 }

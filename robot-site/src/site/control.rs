@@ -215,7 +215,7 @@ impl ControlShared {
         }
     }
 
-    /// The late steps and the margin histogram so far (issue 16 item 3's measured margin).
+    /// The late steps and the margin histogram so far (the measured margin of [`PHASE_NUM`]).
     pub fn step_margins(&self) -> (u64, [u64; MARGIN_BUCKETS]) {
         (
             self.late_steps.load(Ordering::Relaxed),
@@ -429,8 +429,8 @@ impl Control {
         &self.shared
     }
 
-    /// Starts the controlled stop without waiting (docs/CONTRACT.md §6.1, "stopping the process is a
-    /// hold"): from the next cycle the pipeline holds, operators' commands are discarded, and
+    /// Starts the controlled stop without waiting (docs/CONTRACT.md §6.1, "stopping the process is
+    /// a hold"): from the next cycle the pipeline holds, operators' commands are discarded, and
     /// the loop keeps braking until the commanded joints are at rest. Idempotent.
     pub fn begin_stop(&self) {
         self.shared.request_stop();
@@ -471,8 +471,8 @@ impl Drop for Control {
     }
 }
 
-/// Where in the driver's cycle the control thread runs: 70 % after a MOVE went out (issue 16
-/// item 3: as late as is safe, so a command that arrived before the step reaches the next MOVE
+/// Where in the driver's cycle the control thread runs: 70 % after a MOVE went out (as late
+/// as is safe, so a command that arrived before the step reaches the next MOVE
 /// 30 % of a cycle later instead of 60 %), leaving 1.05 ms of a 3.5 ms cycle for the step (tens
 /// of µs in a release build) and the thread's wake-up before the next send takes the set-point.
 /// The margin is measured ([`ControlShared::step_margins`]) and benchmarked (BENCHMARKS.md,
@@ -516,8 +516,8 @@ fn sleep_until_ns(deadline_ns: u64) {
 }
 
 /// Offers one admitted command to the pipeline; a refusal is reported (`/site/rejects`) and,
-/// when it must be announced (`epoch_not_at_origin`, docs/CONTRACT.md §6.1), announced as a pipeline event
-/// (a `SiteEvent`).
+/// when it must be announced (`epoch_not_at_origin`, docs/CONTRACT.md §6.1), announced as a
+/// pipeline event (a `SiteEvent`).
 pub(crate) fn offer_inbound(
     pipeline: &mut Pipeline,
     inb: &Inbound,
@@ -539,10 +539,10 @@ pub(crate) fn offer_inbound(
     r.is_ok()
 }
 
-/// The e-stop latch as the control thread keeps it (docs/CONTRACT.md §6.1): every e-stop message adds one
-/// to [`ControlShared::raise_estop`]'s counter; the thread acts on it first every cycle, and only
-/// a reset requested *after* the newest e-stop clears it. Pure (the counter is passed in), so
-/// the decisions are unit-tested without threads.
+/// The e-stop latch as the control thread keeps it (docs/CONTRACT.md §6.1): every e-stop message
+/// adds one to [`ControlShared::raise_estop`]'s counter; the thread acts on it first every cycle,
+/// and only a reset requested *after* the newest e-stop clears it. Pure (the counter is passed in),
+/// so the decisions are unit-tested without threads.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub(crate) struct EstopLatch {
     /// E-stops acted on (the counter when last observed).
@@ -605,7 +605,8 @@ impl EstopLatch {
     }
 }
 
-/// The controlled stop gives up after this long and ENDs anyway (docs/CONTRACT.md §6.1: bounded, 2 s).
+/// The controlled stop gives up after this long and ENDs anyway (docs/CONTRACT.md §6.1: bounded, 2
+/// s).
 pub const STOP_BOUND_NS: u64 = 2_000_000_000;
 /// The commanded joint speed below which the arm counts as at rest, rad/s (every joint). The
 /// jerk-limited brake ends at exactly zero; this only absorbs rounding.

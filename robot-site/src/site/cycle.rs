@@ -1,13 +1,13 @@
-//! One control cycle (issue 13 item 1): the whole per-cycle step of the control thread, pure,
+//! One control cycle: the whole per-cycle step of the control thread, pure,
 //! with the clock injected and the controller behind a [`ControllerPort`]. The live site's
 //! control thread (`site::control`) wakes, calls [`ControlCycle::step`] and sleeps; `eval` calls
 //! the same step on its own clock against an in-process port (`eval::plant`), so what is
 //! measured is what ships.
 //!
-//! Order inside a cycle (docs/CONTRACT.md §6.1, §6.2): the e-stop latch first; driver events; requests;
-//! forgotten operators; encoder feedback (a deferred reset acts on the first fresh reading);
-//! while stopping, commands are discarded; admitted commands are offered to the pipeline; the
-//! link watch (lease expiry, latency hold, speed scale: `site::watch::decide`); the wrench's
+//! Order inside a cycle (docs/CONTRACT.md §6.1, §6.2): the e-stop latch first; driver events;
+//! requests; forgotten operators; encoder feedback (a deferred reset acts on the first fresh
+//! reading); while stopping, commands are discarded; admitted commands are offered to the pipeline;
+//! the link watch (lease expiry, latency hold, speed scale: `site::watch::decide`); the wrench's
 //! age; the pipeline step; the set-point to the driver (only while the command is live); the
 //! snapshot and the recorder sample; the controlled stop's verdict.
 //!
@@ -143,7 +143,7 @@ pub struct ControlCycle {
     connected: bool,
     /// Consecutive cycles without an encoder reading.
     cycles_stale: u32,
-    /// The latency ledger's pending stamps (issue 16).
+    /// The latency ledger's pending stamps.
     ledger: Ledger,
 }
 
@@ -229,7 +229,7 @@ impl ControlCycle {
                 .fetch_add(1, Ordering::Relaxed);
             // The driver coasts once replies stop; stepping on stale feedback would run the
             // command ahead of the arm, to be caught up at the shaper's bounds if replies came
-            // back (session 4 review). Hold instead (also forbids engaging meanwhile).
+            // back. Hold instead (also forbids engaging meanwhile).
             if self.cycles_stale >= FEEDBACK_STALE_AFTER_CYCLES
                 && let Some(e) = self.pipeline.hold(HoldReason::FeedbackStale, now)
             {
@@ -336,8 +336,8 @@ impl ControlCycle {
         }
     }
 
-    /// The controlled stop, once per cycle after the step (docs/CONTRACT.md §6.1): on the first cycle
-    /// after a stop request, hold ([`HoldReason::Shutdown`]; `hold` acts only while engaged —
+    /// The controlled stop, once per cycle after the step (docs/CONTRACT.md §6.1): on the first
+    /// cycle after a stop request, hold ([`HoldReason::Shutdown`]; `hold` acts only while engaged —
     /// in holding / e-stop the brake already runs, idle / stopped are at rest); then judge the
     /// commanded joints with [`stop_verdict`]. `Some` ends the loop.
     fn stop_step(
@@ -374,10 +374,10 @@ impl ControlCycle {
         }
     }
 
-    /// Judges the wrench's age (docs/CONTRACT.md §6.2, force limit): with an F/T source, a sample older
-    /// than [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]), since
-    /// the force watchdog would be blind. Without one, force monitoring is off (reported, never
-    /// a hold: the site still runs without an F/T monitor).
+    /// Judges the wrench's age (docs/CONTRACT.md §6.2, force limit): with an F/T source, a sample
+    /// older than [`wrench_stale_after_ns`] while engaged holds ([`HoldReason::WrenchStale`]),
+    /// since the force watchdog would be blind. Without one, force monitoring is off (reported,
+    /// never a hold: the site still runs without an F/T monitor).
     fn watch_wrench(
         &mut self,
         now: u64,
@@ -399,7 +399,7 @@ impl ControlCycle {
     }
 
     /// The lease-expiry hold, the latency hold and the latency speed scale, from the atomics
-    /// the Zenoh side writes (`site::watch::decide`; issue 12 item 8): decided here every cycle,
+    /// the Zenoh side writes (`site::watch::decide`): decided here every cycle,
     /// where no publisher can stall them.
     fn watch_link(&mut self, now: u64, shared: &ControlShared) {
         let d = super::watch::decide(

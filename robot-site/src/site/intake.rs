@@ -26,8 +26,8 @@ use super::lease::{Lease, LeaseOutcome, parse_query};
 use crate::pipeline::intake::CmdAge;
 use crate::pipeline::latency::LatencyWindow;
 
-/// The command-latency window for the speed scale and the latency hold, ns (docs/CONTRACT.md §6.2: p95
-/// over 1 s).
+/// The command-latency window for the speed scale and the latency hold, ns (docs/CONTRACT.md §6.2:
+/// p95 over 1 s).
 pub const LATENCY_WINDOW_NS: u64 = 1_000_000_000;
 
 /// Longest reason text kept from a decoding error (serde echoes offending strings, which an

@@ -1,6 +1,6 @@
-//! The operator lease (docs/CONTRACT.md §4, issue "robot-site"): one operator at a time, TTL renewed by
-//! accepted commands or an explicit renew; released on `release`, on the holder's liveliness
-//! loss, or by an e-stop.
+//! The operator lease (docs/CONTRACT.md §4): one operator at a time, TTL
+//! renewed by accepted commands or an explicit renew; released on `release`, on the holder's
+//! liveliness loss, or by an e-stop.
 //!
 //! Owns: the holder and its deadline ([`Lease::deadline_ns`], which the Zenoh side copies into
 //! `ControlShared::set_lease_deadline` after every change so the control thread holds on expiry),
@@ -12,8 +12,8 @@ use teleop_protocol::keys::{LeaseAction, LeaseForm, parse_lease_params};
 use teleop_protocol::{Keys, OperatorId};
 
 /// Who asks for what in a lease query on `key` with `params` in `form`, or why the query is
-/// refused before the lease is looked at. `legacy_selector`: whether the docs/CONTRACT.md §4 selector form
-/// (`…/site/lease?op=ID;action=…`) is honoured at this site.
+/// refused before the lease is looked at. `legacy_selector`: whether the docs/CONTRACT.md §4
+/// selector form (`…/site/lease?op=ID;action=…`) is honoured at this site.
 pub fn parse_query(
     keys: &Keys,
     legacy_selector: bool,

@@ -1,4 +1,4 @@
-//! The latency ledger (issue 16 item 1): where the time from the hand to the arm goes, per
+//! The latency ledger: where the time from the hand to the arm goes, per
 //! command, stage by stage.
 //!
 //! Stamps, each taken on one machine's clock:
@@ -18,7 +18,7 @@
 //! `(Δp, ρ·Δθ)` with `ρ` = [`ROT_LENGTH_M`] (a set-point that stopped has reached wherever the
 //! filter settled). Without this `filter` stage the ledger ended at the servo's answer to the
 //! first set-point after the command, which carries only the first cycle of the filter's way
-//! there, and missed the filter's lag (the largest stage of all with `smooth`; issue 16's WAN
+//! there, and missed the filter's lag (the largest stage of all with `smooth`; the WAN ledger
 //! check measured it: see `eval::ledger_check`).
 //!
 //! The operator's stamps reach the site clock through the command's judged age (the clock

@@ -1,5 +1,5 @@
-//! The robot-site agent (docs/CONTRACT.md §1, §6): wires the controller (embedded simulator or a real
-//! MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
+//! The robot-site agent (docs/CONTRACT.md §1, §6): wires the controller (embedded simulator or a
+//! real MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
 //!
 //! Start order: simulator → driver (NULL handshake, seeded from the encoders) → control thread
 //! → recorder → Zenoh. Stop order is the reverse, except that the control thread starts its
@@ -117,8 +117,8 @@ pub async fn start(
         };
     let mut dcfg = DriverConfig::new(robot).with_cycle(cfg.cycle());
     // The cycle-keeping thread asks for SCHED_FIFO + mlockall per `controller.realtime`
-    // (docs/CONTRACT.md §6.4); the control thread asks for the same policy one priority below it (the
-    // driver still coasts when the step is late, but the step is no longer starved by the
+    // (docs/CONTRACT.md §6.4); the control thread asks for the same policy one priority below it
+    // (the driver still coasts when the step is late, but the step is no longer starved by the
     // process's own bursts, e.g. at a shutdown).
     dcfg.realtime = cfg.controller.realtime;
     let control_rt = (
@@ -240,7 +240,7 @@ impl RunningSite {
         self.live.as_deref()
     }
 
-    /// The control thread's late steps and step-margin histogram (issue 16 item 3; see
+    /// The control thread's late steps and step-margin histogram (see
     /// [`control::ControlShared::step_margins`]).
     pub fn step_margins(&self) -> (u64, [u64; control::MARGIN_BUCKETS]) {
         self.control.shared().step_margins()
@@ -251,10 +251,10 @@ impl RunningSite {
         self.net.session()
     }
 
-    /// Stops everything in order (docs/CONTRACT.md §6.1, stopping the process is a hold): the control
-    /// thread holds first (brake to rest; commands are no longer read), then Zenoh closes, the
-    /// control thread ends once the arm is at rest (at most 2 s), the driver sends END, then the
-    /// recorder and the simulator stop. Returns the entries recorded.
+    /// Stops everything in order (docs/CONTRACT.md §6.1, stopping the process is a hold): the
+    /// control thread holds first (brake to rest; commands are no longer read), then Zenoh closes,
+    /// the control thread ends once the arm is at rest (at most 2 s), the driver sends END, then
+    /// the recorder and the simulator stop. Returns the entries recorded.
     pub async fn shutdown(self) -> Result<u64, SiteError> {
         Ok(self.shutdown_report().await?.recorded)
     }
@@ -282,8 +282,8 @@ impl RunningSite {
         }
         control.begin_stop();
         // The Zenoh side stays up while the arm brakes (bounded, 2 s), so an e-stop during the
-        // controlled stop is still heard (docs/CONTRACT.md §6.1: e-stop wins); the wait runs off the async
-        // threads so the Zenoh tasks keep running on any runtime.
+        // controlled stop is still heard (docs/CONTRACT.md §6.1: e-stop wins); the wait runs off
+        // the async threads so the Zenoh tasks keep running on any runtime.
         let driver = tokio::task::spawn_blocking(move || control.stop())
             .await
             .ok()

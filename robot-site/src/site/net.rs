@@ -1,5 +1,5 @@
-//! The site's Zenoh side (docs/CONTRACT.md §4): declares the entities and spawns the tasks; every decision
-//! is made by a pure handler elsewhere, with the time passed in.
+//! The site's Zenoh side (docs/CONTRACT.md §4): declares the entities and spawns the tasks; every
+//! decision is made by a pure handler elsewhere, with the time passed in.
 //!
 //! - commands, e-stops, lease queries, liveliness and clock replies → [`Desk`]
 //!   (`site::intake`), under one short lock; after each, the values the control thread needs
@@ -113,7 +113,7 @@ pub(super) struct Inner {
     events: tokio::sync::mpsc::Sender<Outgoing>,
     clock_wake: tokio::sync::Notify,
     log_limit: AtomicU64,
-    /// The latency ledger's window for the status (issue 16; fed by the publisher task).
+    /// The latency ledger's window for the status (fed by the publisher task).
     pub(super) ledger: Mutex<super::ledger::LedgerWindow>,
 }
 
@@ -387,9 +387,9 @@ impl std::fmt::Debug for Net {
 }
 
 /// The largest message the site's Zenoh session reassembles, bytes (Zenoh's own default is
-/// 1 GiB). Nothing the site receives is legitimately larger than a command (64 KiB, docs/CONTRACT.md §5);
-/// without this a peer could make Zenoh buffer a huge fragmented message before our size check
-/// sees it (issue 12 item 7). Larger messages are dropped by Zenoh. A site in router mode drops
+/// 1 GiB). Nothing the site receives is legitimately larger than a command (64 KiB,
+/// docs/CONTRACT.md §5); without this a peer could make Zenoh buffer a huge fragmented message
+/// before our size check sees it. Larger messages are dropped by Zenoh. A site in router mode drops
 /// them for everyone it routes; a `config_file` sets its own value.
 pub const ZENOH_MAX_MESSAGE_BYTES: usize = 1 << 20;
 
@@ -670,7 +670,8 @@ async fn serve_lease(i: Arc<Inner>, q_lease: Queryable, form: LeaseForm) {
     }
 }
 
-/// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to docs/CONTRACT.md §4).
+/// `teleop/{cell}/site/reset`: queryable that clears a fault or e-stop (addition to
+/// docs/CONTRACT.md §4).
 pub fn reset_key(k: &Keys) -> String {
     format!("{}/reset", k.site_all().trim_end_matches("/*"))
 }

@@ -23,7 +23,8 @@ use crate::melfa::mono_now_ns;
 use crate::pipeline::supervisor::{EventCode, PipelineEvent};
 use crate::record::JsonTopic;
 
-/// Pipeline event code of an epoch refused because it began far from its origin (docs/CONTRACT.md §6.1).
+/// Pipeline event code of an epoch refused because it began far from its origin (docs/CONTRACT.md
+/// §6.1).
 pub const EPOCH_NOT_AT_ORIGIN: &str = "epoch_not_at_origin";
 
 /// Everything a `SiteStatus` is built from.

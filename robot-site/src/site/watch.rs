@@ -1,4 +1,4 @@
-//! The control thread's link watch (docs/CONTRACT.md §6.2, issue 12 item 8): the lease-expiry hold, the
+//! The control thread's link watch (docs/CONTRACT.md §6.2): the lease-expiry hold, the
 //! latency hold and the latency speed scale, decided every cycle from the values the Zenoh side
 //! writes into `ControlShared` atomics (lease deadline, command-latency p95, link one-way
 //! latency). Nothing here can be stalled by a publisher.
@@ -6,7 +6,7 @@
 //! Owns: [`decide`], the pure map from those values to a hold reason and a speed scale. The
 //! reason is given in every state: engaged, the pipeline holds; otherwise `Pipeline::hold` only
 //! forbids an epoch to engage in that cycle (a new epoch must not engage for one cycle into a
-//! gone lease or a 500 ms link — session 4 review).
+//! gone lease or a 500 ms link).
 //! Must never: read a clock (`now_ns` is passed in), allocate, lock or log.
 
 use crate::pipeline::latency::{LatencyAction, MIN_SCALE, speed_scale};

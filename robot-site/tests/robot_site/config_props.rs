@@ -257,7 +257,7 @@ fn robot_flag() -> Overrides {
     }
 }
 
-/// Site files that a simulator may run but a real controller must never (issue 12 item 3).
+/// Site files that a simulator may run but a real controller must never.
 const UNSAFE_FOR_A_ROBOT: [(&str, &str); 3] = [
     ("[pipeline]\nfilter = \"none\"\n", "pipeline.filter"),
     (

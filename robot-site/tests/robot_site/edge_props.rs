@@ -1,4 +1,4 @@
-//! The workspace edge (issue 12 item 9): slow ramps toward targets the arm cannot reach, on the
+//! The workspace edge: slow ramps toward targets the arm cannot reach, on the
 //! pure pipeline and the simulator core in lockstep on one injected clock (as `eval` drives
 //! them: 90 Hz commands judged 5 ms old, one real Mxt MOVE datagram per 3.5 ms cycle, the reply's
 //! FB_JOINT as the next feedback). Everything is measured on the **joint commands** through FK:
@@ -234,7 +234,7 @@ fn home_z() -> f64 {
     Chain::rv5as().unwrap().fk_tool(&HOME).translation.z
 }
 
-/// The deterministic edge ramps of issue 12 item 9. Returns `(name, result, commanded_m)`.
+/// The deterministic edge ramps. Returns `(name, result, commanded_m)`.
 fn edge_ramps() -> Vec<(&'static str, Ramp, f64)> {
     let floor_m = PipelineConfig::default()
         .safety
@@ -495,13 +495,11 @@ proptest! {
 
 // ---------------------------------------------------------------- eval tasks
 
-/// Tracking RMS (target vs measured, mm) of each eval task, `smooth`, seed 0. Session 4 measured
-/// the guard against these tasks with the guard switched off (old eval loop: every task within
-/// 5 % + 0.5 mm of its guard-off figure). Since issue 13 the eval runs the live control cycle and
-/// the driver's step shaper against the strict simulator, which moved every figure (block
-/// destacking 15.98 → 17.45 mm); the guard cannot be switched off on its own, so these are the
-/// unified loop's figures with the guard, re-measured in session 5: a regression bound, so
-/// normal driving cannot get worse unnoticed.
+/// Tracking RMS (target vs measured, mm) of each eval task, `smooth`, seed 0, with the guard on:
+/// the eval runs the live control cycle and the driver's step shaper against the strict
+/// simulator, where the guard cannot be switched off on its own (on a simpler loop that could,
+/// every task came within 5 % + 0.5 mm of its guard-off figure). A regression bound, so normal
+/// driving cannot get worse unnoticed.
 const RMS_BEFORE_MM: [(&str, f64); 8] = [
     ("bandu", 39.30),
     ("block-stacking", 21.49),
@@ -527,8 +525,8 @@ fn eval_tasks_do_not_fault_or_wander() {
             max_s: None,
             latency_ns: LATENCY_NS,
             contact: Default::default(),
-            // The motion's faults, in the empty world of before issue 18: contact faults are
-            // judged by the contact tests and reported in README "Contact".
+            // The motion's faults, in the empty world (no fixtures): contact faults are judged
+            // by the contact tests and reported in docs/CONTACT.md.
             fixtures: false,
         };
         let (m, series) = run_one(&spec, &base).unwrap();
@@ -581,8 +579,8 @@ fn eval_tasks_do_not_fault_or_wander() {
         max_s: None,
         latency_ns: LATENCY_NS,
         contact: Default::default(),
-        // The motion's faults, in the empty world of before issue 18: contact faults are
-        // judged by the contact tests and reported in README "Contact".
+        // The motion's faults, in the empty world (no fixtures): contact faults are judged
+        // by the contact tests and reported in docs/CONTACT.md.
         fixtures: false,
     };
     let mut unshaped = eval_driver_config();

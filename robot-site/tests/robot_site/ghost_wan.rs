@@ -1,7 +1,7 @@
-//! The predictive ghost (issue 17) through the eval's WAN profile (50 ± 20 ms one way): the
+//! The predictive ghost through the eval's WAN profile (50 ± 20 ms one way): the
 //! predicted pose at operator time t against the measured pose at t + L has well under the
 //! error of the plain delayed measured pose. The benchmark (`benches/ghost.rs`, all eight tasks,
-//! BENCHMARKS.md) holds the issue's 40 %; this test is looser (60 %) on two tasks, one of them
+//! BENCHMARKS.md) holds the target of 40 %; this test is looser (60 %) on two tasks, one of them
 //! (flipping) the hardest of the eight, and also checks the baseline is a real motion, so a
 //! ghost that does nothing cannot pass.
 

@@ -1,4 +1,4 @@
-//! The operator's keep-alive against the site's watchdog (issue 16 item 2, docs/CONTRACT.md §7): the
+//! The operator's keep-alive against the site's watchdog (docs/CONTRACT.md §7): the
 //! operator agent's own input mapper feeds the site's own pipeline on one injected clock. A hand
 //! that moves, comes to rest, and then whose stream stalls for 200 ms keeps the site engaged
 //! without motion; after 250 ms of stall the operator clutches out and the site holds. With the
@@ -154,7 +154,7 @@ fn without_the_keep_alive_the_same_stall_trips_the_watchdog() {
 
 /// The lease lapses 50 ms into the stall (renewals lost: the site's watch holds every cycle
 /// while it is gone) and comes back 100 ms later, while the operator, not noticing, keeps
-/// re-sending the engaged epoch's last delta (issue 16 item 2). The hold ended the epoch: the
+/// re-sending the engaged epoch's last delta. The hold ended the epoch: the
 /// keep-alive's commands are refused as of an ended epoch, the site never engages again and
 /// the command does not move once stopped. (A lapse is not a stall the keep-alive may bridge.)
 #[test]
@@ -231,8 +231,9 @@ fn the_keep_alive_does_not_keep_a_lapsed_leases_epoch_driving() {
         }
     }
     // The hold took effect at the lapse: holding (braking), or at once stopped when the arm was
-    // already at rest (it has been still for 650 ms: session 10's filter settles exactly there,
-    // session 9's still crept and held for one cycle).
+    // already at rest (it has been still for 650 ms: the default filter settles exactly there;
+    // without the tremor notch and with a 4 Hz feed-forward it still creeps and holds for one
+    // cycle).
     assert!(
         matches!(
             states.first(),

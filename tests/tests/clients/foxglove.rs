@@ -1,4 +1,4 @@
-//! The Foxglove view against the official Foxglove clients (issue 14, docs/CONTRACT.md §9), run by node
+//! The Foxglove view against the official Foxglove clients (docs/CONTRACT.md §9), run by node
 //! from tests/js (installed by `scripts/test` with `npm ci`):
 //! - `@foxglove/ws-protocol`'s `FoxgloveClient` connects to the site's `--foxglove` server and
 //!   to the operator's, gets `serverInfo` and the advertised channels, subscribes and decodes

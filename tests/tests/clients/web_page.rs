@@ -1,4 +1,4 @@
-//! The operator's browser page (issue 17) in a real headless Chromium (Debian's `chromium`,
+//! The operator's browser page in a real headless Chromium (Debian's `chromium`,
 //! which `scripts/test` installs) driven by playwright-core from web/ (`npm ci`, built by
 //! `npm run build`; both run by `scripts/test`), its WebXR emulated by Meta's iwer. A real site
 //! (embedded simulator) and a real operator with `--web` run in-process; this test watches the

@@ -1,6 +1,6 @@
 //! A short one-command demo whose recording `metrics` and the independent Python `mcap` reader
 //! both accept; and the demo on a busy machine (one process spinning on a core) keeping the
-//! controller's cycle with `realtime = "auto"` (issue 13 item 4). Its own test binary, so it does
+//! controller's cycle with `realtime = "auto"`. Its own test binary, so it does
 //! not share the 2 cores with the CPU-heavy eval tests; its two tests run one at a time (the
 //! second is a load test: a parallel demo would be a second, uncontrolled load).
 
@@ -79,8 +79,9 @@ fn spinner() -> ChildGuard {
     )
 }
 
-/// The README's first command on a busy machine: before issue 13 the demo faulted under load
-/// (link lost after 20 missed replies, then the acceleration alarm). With `realtime = "auto"`
+/// The README's first command on a busy machine: with the cycle threads on normal scheduling
+/// the demo faults under load (link lost after 20 missed replies, then the acceleration alarm).
+/// With `realtime = "auto"`
 /// (root may here; elsewhere it warns and runs normally) an 8 s demo with one core spinning ends
 /// with no fault and no link loss. Counts only, no timings (those are tests/benches/busy.rs).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

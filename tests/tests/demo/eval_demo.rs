@@ -1,4 +1,5 @@
-//! The offline evaluator: determinism, the docs/CONTRACT.md §9 JSON fields, and a fault model that bites.
+//! The offline evaluator: determinism, the docs/CONTRACT.md §9 JSON fields, and a fault model that
+//! bites.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -18,8 +19,8 @@ fn spec(filter: FilterKind, safety: bool, seed: u64) -> RunSpec {
         max_s: Some(8.0),
         latency_ns: 5_000_000,
         contact: Default::default(),
-        // The motion's faults, in the empty world of before issue 18: contact faults are
-        // judged by the contact tests and reported in README "Contact".
+        // The motion's faults, in the empty world (no fixtures): contact faults are judged
+        // by the contact tests and reported in docs/CONTACT.md.
         fixtures: false,
     }
 }

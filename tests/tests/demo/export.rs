@@ -1,4 +1,4 @@
-//! Demonstrations become datasets (issue 15): two short demo recordings exported by
+//! Demonstrations become datasets: two short demo recordings exported by
 //! `demo --export lerobot`, then read back by an independent reader (Python pyarrow, pandas and
 //! `mcap`, tests/interop/check_lerobot.py): schema and dtypes, contiguous frame_index per episode
 //! and global index, timestamps = frame_index / fps, info.json totals, episode ranges, stats

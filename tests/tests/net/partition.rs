@@ -1,4 +1,4 @@
-//! Network partitions, stalls and resets between the operator and the site (issue 7): the
+//! Network partitions, stalls and resets between the operator and the site: the
 //! operator is a Zenoh client whose only link to the site runs through the fault proxy; the
 //! site runs in this process on its embedded simulator and records every channel.
 //!

@@ -1,4 +1,4 @@
-//! Security (issue 7, docs/SECURITY.md): a Zenoh router with TLS and an ACL between a real
+//! Security (docs/SECURITY.md): a Zenoh router with TLS and an ACL between a real
 //! site and the test's operator and observer sessions, certificates made at test time
 //! (rcgen). The router, site and client configurations are the files of configs/secure/ with
 //! only the host directory (`/etc/teleop/`), the addresses and the credentials substituted,
@@ -10,15 +10,15 @@
 //! lease holder's id), lease queries, clock answers and liveliness tokens never reach the
 //! site; a second operator cannot take the lease: his `acquire` is refused naming the holder,
 //! and his attempts to release or acquire it under the holder's id — on her keyed lease key
-//! `teleop/cell1/site/lease/alice` or with the docs/CONTRACT.md §4 selector `…/site/lease?op=alice` —
-//! get no reply (the ACL grants each operator only its own lease key), so the holder keeps it;
+//! `teleop/cell1/site/lease/alice` or with the docs/CONTRACT.md §4 selector `…/site/lease?op=alice`
+//! — get no reply (the ACL grants each operator only its own lease key), so the holder keeps it;
 //! the operator does move the arm.
 //!
 //! Controls, so each of those can fail: without the ACL the same forgery drives the arm, the
-//! site's `lease.legacy_selector = false` alone refuses the docs/CONTRACT.md §4 selector (naming the
-//! keyed form), and a query on the holder's keyed lease key does release her lease — so the
-//! ACL is what stops that; and a site with the docs/CONTRACT.md §4 default (`legacy_selector = true`)
-//! lets any operator release the holder's lease with `?op=alice;action=release` and take it.
+//! site's `lease.legacy_selector = false` alone refuses the docs/CONTRACT.md §4 selector (naming
+//! the keyed form), and a query on the holder's keyed lease key does release her lease — so the
+//! ACL is what stops that; and a site with the docs/CONTRACT.md §4 default (`legacy_selector =
+//! true`) lets any operator release the holder's lease with `?op=alice;action=release` and take it.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -371,9 +371,9 @@ async fn drive(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
     }
 }
 
-/// `n` commands of one epoch ramping from the origin to `p` (docs/CONTRACT.md §6.1: an epoch that begins
-/// far from its origin is refused whoever sends it, so a forgery must ramp to be a real threat,
-/// and only the defence under test may stop it).
+/// `n` commands of one epoch ramping from the origin to `p` (docs/CONTRACT.md §6.1: an epoch that
+/// begins far from its origin is refused whoever sends it, so a forgery must ramp to be a real
+/// threat, and only the defence under test may stop it).
 async fn drive_ramp(op: &mut ScriptedOperator, n: usize, p: [f64; 3]) {
     for k in 1..=n {
         let f = k as f64 / n as f64;
@@ -557,7 +557,7 @@ async fn token_seen(s: &zenoh::Session, key: &str, within: Duration) -> bool {
     false
 }
 
-/// One router (with its ACL) and one site; the assertions of the issue's security tests.
+/// One router (with its ACL) and one site; the assertions of the security tests below.
 ///
 /// Everything that carries a stream runs over quic/: in Zenoh 1.10.2 a tls/ link that reads
 /// and writes at the same time can fail with "handshake not complete" and reconnect
@@ -693,16 +693,16 @@ async fn only_the_operator_drives_and_anyone_stops(auth: Auth) {
     drive_ramp(&mut bob, 20, [0.05, 0.0, 0.0]).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let s = site.status();
-    // Commands go with congestion control Drop (docs/CONTRACT.md §4): on a loaded machine the router
-    // may drop one, so not all 20 need arrive; every one that does is refused.
+    // Commands go with congestion control Drop (docs/CONTRACT.md §4): on a loaded machine the
+    // router may drop one, so not all 20 need arrive; every one that does is refused.
     let refused = s.counters.unauthorized - before.unauthorized;
     assert!((15..=20).contains(&refused), "{:?}", s.counters);
     assert_eq!(s.counters.accepted, before.accepted, "{:?}", s.counters);
     assert!(dist(w.measured(), start) < 1e-4, "bob moved the arm");
 
     // (c') bob tries to take the lease by naming alice: release it on her lease key and with
-    // the docs/CONTRACT.md §4 selector, acquire on both forms. The ACL lets him query only his own key:
-    // everything else gets no reply, and the site refuses what reaches it.
+    // the docs/CONTRACT.md §4 selector, acquire on both forms. The ACL lets him query only his own
+    // key: everything else gets no reply, and the site refuses what reaches it.
     let attempts = lease_gets(
         &bob.session,
         &[
@@ -891,8 +891,8 @@ async fn without_the_acl_an_authenticated_observer_could_drive() {
     r.session.close().await.unwrap();
 }
 
-/// Control for the lease: a site with the docs/CONTRACT.md §4 default (`lease.legacy_selector = true`)
-/// and no ACL in the way (a peer site, no router). `bob` releases `alice`'s lease with
+/// Control for the lease: a site with the docs/CONTRACT.md §4 default (`lease.legacy_selector =
+/// true`) and no ACL in the way (a peer site, no router). `bob` releases `alice`'s lease with
 /// `?op=alice;action=release` and takes it: the theft that configs/secure/ stops.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn with_the_legacy_selector_any_operator_takes_the_lease() {

@@ -1,4 +1,4 @@
-//! Topologies with every agent a separate OS process (issue 7), all on loopback with explicit
+//! Topologies with every agent a separate OS process, all on loopback with explicit
 //! endpoints and multicast off. In each, the synthetic operator (`teleop-operator --task`)
 //! takes the lease and moves the arm, which an observer session of this test sees on
 //! `ee_pose` and `status`; then SIGTERM ends every process cleanly.

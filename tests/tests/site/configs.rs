@@ -1,8 +1,8 @@
 //! Every example configuration in configs/ loads and validates; unknown keys are named; and
 //! the `teleop-robot-site` binary, given `--robot` over a file a real controller must never run
 //! (no filter, no safety layer), refuses on every entry path naming the key and sends the
-//! controller nothing (issue 12 item 3). `print-config` prints what loads back to the same
-//! configuration, and a failed handshake is reported once (issue 13).
+//! controller nothing. `print-config` prints what loads back to the same
+//! configuration, and a failed handshake is reported once.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -227,7 +227,7 @@ fn robot_flag_over_a_safe_file_goes_on_to_the_handshake() {
 
 /// `print-config` prints what loads back: its TOML as a `--config` file, and its JSON read into
 /// the file's tables (unknown keys still refused), each give the effective configuration the
-/// same file and flags give (issue 13: the pipeline was a Rust debug string).
+/// same file and flags give (the pipeline is TOML too, not a Rust debug string).
 #[test]
 fn print_config_loads_back_to_the_effective_configuration() {
     use teleop_robot_site::config::{Overrides, RawSiteConfig};
@@ -296,8 +296,8 @@ fn print_config_loads_back_to_the_effective_configuration() {
 }
 
 /// A controller that never answers: `run --robot` fails the NULL handshake and says so once,
-/// its fix list included (issue 13: the error and its source carried the same text, and the
-/// whole list was printed twice). `check --robot` prints its fix once too.
+/// its fix list included (not once in the error and again in its source). `check --robot`
+/// prints its fix once too.
 #[test]
 fn a_failed_handshake_is_reported_once() {
     let robot = FakeRobot::bind();

@@ -1,4 +1,4 @@
-//! Issue 18 end to end: a real site on the embedded simulator with a table 10 mm below the tool,
+//! Contact end to end: a real site on the embedded simulator with a table 10 mm below the tool,
 //! pressed on by an independent operator (tests/interop/contact_operator.py, Python
 //! eclipse-zenoh) that ramps its target 30 mm straight down. In stiffness mode the published
 //! wrench settles at the configured stiffness times the 20 mm the target lies beyond the table

@@ -1,4 +1,4 @@
-//! The latency ledger end to end (issue 16 item 1): a WebSocket client (a VR headset's
+//! The latency ledger end to end: a WebSocket client (a VR headset's
 //! rosbridge client) streams stamped poses into the real operator agent, which drives the real
 //! site on its embedded simulator over Zenoh. The site's status carries the ledger's seven stages,
 //! its recording has one `/site/ledger` entry per command, and `metrics` prints the ledger. Each

@@ -18,7 +18,7 @@ use teleop_protocol::messages::Delta;
 use teleop_protocol::time::unix_now_ns;
 use teleop_tests::{ChildGuard, ScriptedOperator, free_port, run_python};
 
-/// Largest acceptable loss of recorded time at a SIGKILL (issue 7).
+/// Largest acceptable loss of recorded time at a SIGKILL.
 const MAX_LOSS_MS: f64 = 1000.0;
 
 /// Starts the site on the embedded simulator, recording to `record`; returns it with its

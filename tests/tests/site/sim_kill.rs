@@ -5,7 +5,7 @@
 //! Each of three rounds asserts: the site reaches `fault` and publishes a fault event; commands
 //! sent meanwhile move nothing; after the simulator is restarted and a reset is requested over
 //! Zenoh, the site is `idle` again and a new clutch epoch moves the arm. Across the rounds the
-//! fastest detection (kill → fault event, on the site's clock) must be within 100 ms (issue 7) —
+//! fastest detection (kill → fault event, on the site's clock) must be within 100 ms —
 //! the driver declares the link lost after 20 missed 3.5 ms cycles — and every round within 1 s.
 //! The best of three, not each: a kill lands at a random point of a loaded CI machine's
 //! schedule, and what is under test is the site's logic, not the scheduler.

@@ -365,7 +365,7 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     }
 }
 
-// ---- Issue 12: independent (Python eclipse-zenoh) operators at the transitions. Each runs
+// ---- Independent (Python eclipse-zenoh) operators at the transitions. Each runs
 // tests/interop/rogue_operator.py against a site on the embedded simulator; the script
 // measures the arm itself from `site/ee_pose`.
 
@@ -397,7 +397,7 @@ fn f(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
 
-/// Issue 12 item 1: a leased operator that serves no clock queryable sends engaged commands
+/// A leased operator that serves no clock queryable sends engaged commands
 /// stamped 2 s in the past, a ramp to 30 mm. No judged age, no motion.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn python_operator_without_a_clock_moves_nothing() {
@@ -428,7 +428,7 @@ async fn python_operator_without_a_clock_moves_nothing() {
     site.shutdown().await.unwrap();
 }
 
-/// Issue 12 item 2: a synced operator whose epoch starts 200 mm from the origin moves nothing,
+/// A synced operator whose epoch starts 200 mm from the origin moves nothing,
 /// and the refusal is counted, announced (naming the operator) and recorded; an epoch from the
 /// origin before it (the control) and after it moves the arm.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -485,12 +485,12 @@ async fn python_operator_far_epoch_is_refused_and_a_proper_epoch_moves() {
     );
 }
 
-/// Issue 12 item 7: mallory floods her cmd key with 60 KiB payloads for 10 s while alice
+/// Mallory floods her cmd key with 60 KiB payloads for 10 s while alice
 /// drives. The site (a child process, so its RSS is its own) stays bounded in memory, counts
 /// every flood message, and alice's driving is unaffected.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn python_flood_of_large_payloads_leaves_rss_bounded_and_the_driver_unaffected() {
-    /// RSS growth allowed over the flood. Unbounded before issue 12: the recorder queue held
+    /// RSS growth allowed over the flood. A recorder queue bounded by entries alone would hold
     /// 4096 entries of any size (240 MiB of 60 KiB payloads) whenever the disk fell behind.
     /// `TELEOP_FLOOD_HZ` (default 500: 30 MB/s of incompressible payloads) sets the rate.
     const MAX_GROWTH_KIB: u64 = 48 * 1024;
@@ -631,7 +631,7 @@ async fn python_flood_of_large_payloads_leaves_rss_bounded_and_the_driver_unaffe
     drop(site);
 }
 
-/// Issue 12 item 5: an e-stop while moving at 0.1 m/s: `estop` in status, the arm stops
+/// An e-stop while moving at 0.1 m/s: `estop` in status, the arm stops
 /// within its braking distance, and nothing moves again — same epoch, new epoch, re-acquired
 /// lease — until a reset requested after the e-stop (one requested just before it does not
 /// count); after that reset the site is idle and a new lease and epoch move (the control).

@@ -2,10 +2,10 @@
 //! event; a reset over Zenoh clears it, the arm re-seeds from its encoders, and a new clutch epoch
 //! drives it again without a jump.
 //!
-//! Stopping the process is a hold (docs/CONTRACT.md §6.1): with the arm moving at 0.1 m/s, SIGTERM to a
-//! `teleop-robot-site` process (against the simulator's core) and `RunningSite::shutdown` (against
-//! a controller that only records packets) brake the joint command to rest before END, asserted on
-//! every packet the controller received.
+//! Stopping the process is a hold (docs/CONTRACT.md §6.1): with the arm moving at 0.1 m/s, SIGTERM
+//! to a `teleop-robot-site` process (against the simulator's core) and `RunningSite::shutdown`
+//! (against a controller that only records packets) brake the joint command to rest before END,
+//! asserted on every packet the controller received.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -164,8 +164,9 @@ impl FakeController {
                 // It stands for hardware, as the simulator's cycle thread does: real-time where
                 // the test may (root), so a busy test machine does not make it skip cycles.
                 let _ = enter_realtime("fake-controller", RtPolicy::Auto, SIM_CYCLE_PRIORITY);
-                // A controller keeps its own cycle (docs/reference/melfa.md §1.2, docs/CONTRACT.md §6.4): it
-                // answers the newest datagram received since its previous cycle, at the cycle.
+                // A controller keeps its own cycle (docs/reference/melfa.md §1.2, docs/CONTRACT.md
+                // §6.4): it answers the newest datagram received since its previous cycle, at the
+                // cycle.
                 const CYCLE: Duration = Duration::from_micros(3_500);
                 let t0 = Instant::now();
                 let mut next = t0 + CYCLE;
@@ -390,13 +391,13 @@ where
     // request is seen), never above the speed at the request.
     //
     // While it ramps in, the site's control thread may miss a cycle on a busy machine (seen
-    // while it ran with normal scheduling, before session 10; it now asks for SCHED_FIFO one
-    // step below the driver, and where that is refused it is as before): the driver's shaper then coasts one cycle and catches the next set-point up within
-    // its own per-joint acceleration bound (`DriverConfig::max_acc_rad_s2`, 2 × the URDF's), which
-    // makes one or two steps up to ≈ 1.7 × the step at speed (seen in CI and in 5 of 6 runs beside
-    // two busy loops; 0 of 12 alone). That is the shaper doing its job, so in that window each
-    // joint's step may change only within the shaper's bound; a step the shaper could not have
-    // produced still fails.
+    // with normal scheduling; it asks for SCHED_FIFO one step below the driver, and where that
+    // is refused it runs with normal scheduling): the driver's shaper then coasts one cycle and
+    // catches the next set-point up within its own per-joint acceleration bound
+    // (`DriverConfig::max_acc_rad_s2`, 2 × the URDF's), which makes one or two steps up to ≈ 1.7 ×
+    // the step at speed (seen in CI and in 5 of 6 runs beside two busy loops; 0 of 12 alone). That
+    // is the shaper doing its job, so in that window each joint's step may change only within the
+    // shaper's bound; a step the shaper could not have produced still fails.
     let ramp_s = SiteConfig::defaults()
         .unwrap()
         .pipeline
@@ -664,8 +665,8 @@ fn thread_sched(name: &str) -> Option<(u32, u32)> {
 }
 
 /// The control thread asks for SCHED_FIFO one priority below the driver's under
-/// `controller.realtime = "auto"` (session 10: with normal scheduling, a shutdown's own work made
-/// the step late right at the brake's start). Where this process may not have SCHED_FIFO (a
+/// `controller.realtime = "auto"` (with normal scheduling, a shutdown's own work makes the step
+/// late right at the brake's start). Where this process may not have SCHED_FIFO (a
 /// probe thread is refused), it runs normally instead.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_control_thread_runs_real_time_one_below_the_driver_where_allowed() {

@@ -79,8 +79,8 @@ async fn a_restarted_operator_drives_again() {
     assert!((p2[1] - p1[1] - 0.02).abs() < 0.004, "{p1:?} → {p2:?}");
     let st = site.status();
     assert_eq!(site.sim().unwrap().alarm(), None);
-    // Until the site has synced each session's clock its commands move nothing (docs/CONTRACT.md §6.2):
-    // they are counted `unsynced`, the rest `accepted`.
+    // Until the site has synced each session's clock its commands move nothing (docs/CONTRACT.md
+    // §6.2): they are counted `unsynced`, the rest `accepted`.
     assert!(
         st.counters.accepted + st.counters.unsynced > 300,
         "{:?}",

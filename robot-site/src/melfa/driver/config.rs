@@ -84,8 +84,8 @@ pub struct DriverConfig {
     /// Consecutive missed replies that declare the link lost (20 × 3.5 ms = 70 ms).
     pub link_lost_after: u32,
     /// Consecutive missed replies after which the driver stops following set-points and coasts
-    /// the arm down at `max_acc_rad_s2` (docs/reference/melfa.md §4: never stop at speed). Default 2:
-    /// one missed reply on a loaded PC is usually a late one (it is drained next cycle); two in
+    /// the arm down at `max_acc_rad_s2` (docs/reference/melfa.md §4: never stop at speed). Default
+    /// 2: one missed reply on a loaded PC is usually a late one (it is drained next cycle); two in
     /// a row mean the replies stopped. When replies resume, set-points are followed again.
     pub coast_after_missed: u32,
     /// SCHED_FIFO + mlockall on the driver thread ([`RtPolicy`]; a refusal warns, never fails).

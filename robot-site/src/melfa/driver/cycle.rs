@@ -21,8 +21,8 @@
 //!    stops following set-points until [`Streamer::at_rest`]; END ([`Streamer::end_packet`])
 //!    only then (docs/reference/melfa.md §4: never stop at speed).
 //!
-//! Pacing (docs/CONTRACT.md §6.4). The controller runs its own cycle of period `T`, consumes the newest
-//! datagram that arrived since its previous cycle and replies to it at its cycle
+//! Pacing (docs/CONTRACT.md §6.4). The controller runs its own cycle of period `T`, consumes the
+//! newest datagram that arrived since its previous cycle and replies to it at its cycle
 //! (docs/reference/melfa.md §1.1, §1.3). [`Pacing::Reply`] sends the next MOVE on the reply to the
 //! previous one: the reply leaves the controller at its cycle `k`, so a MOVE sent on it arrives
 //! during cycle window `k+1` whenever the round trip plus our wake-up delay is below `T` —

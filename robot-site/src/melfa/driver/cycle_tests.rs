@@ -268,8 +268,9 @@ fn reply_pacing_puts_one_move_in_every_cycle_with_half_a_percent_drift() {
 
 #[test]
 fn the_timer_baseline_holds_and_overwrites_against_another_period() {
-    // The former mode against a controller whose period is not the configured one: the harness
-    // sees what the issue measured (held and overwritten cycles), so the tests above can fail.
+    // The timer mode against a controller whose period is not the configured one: the harness
+    // sees what a mismatched period does (held and overwritten cycles), so the tests above can
+    // fail.
     let mut h = Harness::new(Controller::cr800_32_9(), Pacing::Timer);
     h.sim.set_acc_limit_rad_s2(None);
     h.run_until(20_000_000_000);

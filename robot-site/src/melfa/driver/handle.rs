@@ -175,7 +175,8 @@ impl DriverHandle {
     }
 
     /// The controller's real cycle, ms, as measured from its reply times; `None` until enough
-    /// replies were seen (docs/CONTRACT.md §6.4: compare with the configured `cycle_ms`, warn past 2 %).
+    /// replies were seen (docs/CONTRACT.md §6.4: compare with the configured `cycle_ms`, warn past
+    /// 2 %).
     pub fn cycle_ms_measured(&self) -> Option<f64> {
         let ns = self.shared.cycle_measured_ns.load(Ordering::Relaxed);
         if ns == 0 {

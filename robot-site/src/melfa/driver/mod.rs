@@ -16,10 +16,10 @@
 //! against the simulator core), `thread` (the `melfa-rt` shell: socket, waits, clock, hand-over),
 //! `handle` ([`DriverHandle`] and the shared lock-free state).
 //!
-//! Cycle (docs/CONTRACT.md §6.4; details and the timing argument in `cycle`): the controller's clock is
-//! the master. With [`Pacing::Reply`] (default) the thread waits for a datagram or the core's
-//! deadline; each reply is decoded into [`Feedback`], feeds the period estimate, and makes the
-//! next MOVE due; the newest command is shaped relative to the last command *sent* (speed bound
+//! Cycle (docs/CONTRACT.md §6.4; details and the timing argument in `cycle`): the controller's
+//! clock is the master. With [`Pacing::Reply`] (default) the thread waits for a datagram or the
+//! core's deadline; each reply is decoded into [`Feedback`], feeds the period estimate, and makes
+//! the next MOVE due; the newest command is shaped relative to the last command *sent* (speed bound
 //! `max_step_rad`, acceleration bound `max_acc_rad_s2`, coast when no fresh command came: see
 //! [`super::shaper`]) and sent in joint mode, echoing j7/j8, with the hand IO window. No reply
 //! by 1.5 periods after the previous send counts `missed` and sends anyway (then every period),

@@ -985,9 +985,9 @@ impl SimCore {
         }
     }
 
-    /// R3 `RUN`: start the Mxt program again, in the states the model allows (docs/reference/melfa.md
-    /// §3.2, §4): no active alarm, key switch in AUTOMATIC, the program not already running, and
-    /// the servo on — or switched on by the program's own first line
+    /// R3 `RUN`: start the Mxt program again, in the states the model allows
+    /// (docs/reference/melfa.md §3.2, §4): no active alarm, key switch in AUTOMATIC, the program
+    /// not already running, and the servo on — or switched on by the program's own first line
     /// ([`SimConfig::program_servo_on`]). The command is re-seeded from the encoder position; the
     /// `MXTTOUT` clock and `TCount` restart.
     pub fn try_run(&mut self) -> Result<(), R3Refusal> {
@@ -1534,7 +1534,7 @@ mod tests {
 
     #[test]
     fn a_3_5_ms_pc_timer_against_a_32_9_ms_controller_overwrites_and_the_reverse_holds() {
-        // The issue-13 observation on an injected clock: 32/9 ms (melfa.md §1.2, the possible
+        // The cycle mismatch on an injected clock: 32/9 ms (melfa.md §1.2, the possible
         // real CR800 value) against a 3.5 ms PC timer: the PC sends 1.59 % more datagrams than
         // the controller has cycles, so about 16 in 1000 cycles are overwritten.
         let ctl = Duration::from_nanos(3_555_556);

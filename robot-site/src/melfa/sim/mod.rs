@@ -8,9 +8,9 @@
 //!   controller's own cycle clock (a thread on absolute deadlines, optional drift), the R3 TCP
 //!   text port for state/reset, and a UDP F/T monitor port — with network fault injection.
 //!
-//! The strict model (docs/CONTRACT.md §6.4, docs/reference/melfa.md §1.1–§1.3): datagrams are only *received*
-//! between cycles; at each of its cycles the controller takes the newest one, applies it and
-//! replies with the state of that cycle; a cycle without one reuses the previous command
+//! The strict model (docs/CONTRACT.md §6.4, docs/reference/melfa.md §1.1–§1.3): datagrams are only
+//! *received* between cycles; at each of its cycles the controller takes the newest one, applies it
+//! and replies with the state of that cycle; a cycle without one reuses the previous command
 //! (`held`), a datagram replaced before a cycle took it is lost (`overwritten`).
 //!
 //! Fault thresholds, one model: where the real CR800-D value is known it is used (joint limits,

@@ -52,7 +52,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 /// Largest accepted clock drift (ppm): ±2 %, far beyond a crystal's ±100 ppm, so a test can
-/// exaggerate it (issue 13 asks for ±0.5 %); the site warns past 2 % (docs/CONTRACT.md §6.4).
+/// exaggerate it (the pacing bench runs ±0.5 %); the site warns past 2 % (docs/CONTRACT.md §6.4).
 pub const MAX_DRIFT_PPM: f64 = 20_000.0;
 
 /// SCHED_FIFO priority of `melfa-sim-cycle` when real-time is asked for (our choice: above the
