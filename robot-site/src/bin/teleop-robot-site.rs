@@ -101,9 +101,8 @@ enum Cmd {
         /// Also export the recordings as a dataset: `lerobot` or `lerobot-v2.1` (in OUT/<format>).
         #[arg(long)]
         export: Option<teleop_robot_site::export::Format>,
-        /// Put the task's fixtures in the simulator's world (contact tasks make contact; the
-        /// synthetic operator meets them at approach speed, so runs may end in force holds and
-        /// collision alarms: docs/CONTACT.md). Off: an empty world.
+        /// Put the task's fixtures in the simulator's world (contact tasks make contact:
+        /// docs/CONTACT.md). Off: an empty world.
         #[arg(long)]
         fixtures: bool,
     },
@@ -116,7 +115,8 @@ enum Cmd {
         /// Seeds per task.
         #[arg(long, default_value_t = 5)]
         seeds: u64,
-        /// Comma-separated: none, paper, paper+safety, smooth.
+        /// Comma-separated: none, paper, paper+safety, smooth, smooth-safety, smooth~TUNE
+        /// (docs/EVAL.md).
         #[arg(long, default_value = "none,paper,paper+safety,smooth")]
         filters: String,
         /// Print JSON instead of tables.
@@ -134,9 +134,8 @@ enum Cmd {
         /// `[contact] mode` of every run: stiffness (default) or off (docs/CONTACT.md).
         #[arg(long, default_value = "stiffness")]
         contact: String,
-        /// Run in the tasks' worlds (their fixtures) instead of an empty one (docs/CONTACT.md:
-        /// with fixtures, the synthetic operator's approaches end in force holds and collision
-        /// alarms today, so the default stays the empty world).
+        /// Run in the tasks' worlds (their fixtures) instead of an empty one (docs/CONTACT.md;
+        /// opt-in, so the motion figures stay comparable with the empty world's).
         #[arg(long)]
         fixtures: bool,
     },

@@ -64,8 +64,8 @@ pub enum EvalError {
     /// A filter variant name is unknown.
     #[error(
         "unknown filter variant {0:?}; expected none, paper, paper+safety, smooth, smooth-safety, \
-         or smooth~TUNE with TUNE one of s5, s9, no-euro, no-deadband, no-gate, no-tracker, \
-         no-otg, no-notch"
+         or smooth~TUNE with TUNE one of slow, no-notch-4hz, no-notch, no-euro, no-deadband, \
+         no-gate, no-tracker, no-otg"
     )]
     Variant(String),
     /// A link profile name is unknown.
@@ -114,18 +114,19 @@ pub struct Variant {
     pub tune: SmoothTune,
 }
 
-/// `smooth` parameter sets for before/after and per-stage comparisons in one run (issue 16
-/// item 4): `smooth~s5` is the filter as session 5 shipped it, `smooth~s9` as session 9 did
-/// (no tremor notch, 4 Hz feed-forward); the `no-*` sets take one stage of today's filter out
-/// (`no-notch`: the tremor notch; its share of the lag or of the contact force is what they
-/// change).
+/// `smooth` parameter sets for comparisons in one run: `smooth~slow` is a slower set
+/// ([`SmoothConfig::slow`]), `smooth~no-notch-4hz` the filter without its tremor notch and with
+/// the feed-forward low-passed at 4 Hz; the other `no-*` sets take one stage of today's filter
+/// out (`no-notch`: the tremor notch alone; its share of the lag or of the contact force is what
+/// they change).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SmoothTune {
     /// Today's defaults ([`SmoothConfig::default`]).
     #[default]
     Current,
-    /// Session 5's defaults (before the lag cut).
-    Session5,
+    /// The slower set, [`SmoothConfig::slow`]: gain 5 /s, `v_max` 0.25 m/s, jerk 20 m/s³, a
+    /// 30 mm glitch gate, no tremor notch, 4 Hz feed-forward.
+    Slow,
     /// One Euro off (cut-offs far above the sample rate: the filter passes the samples).
     NoEuro,
     /// Deadband off (zero radius, no hysteresis).
@@ -136,16 +137,16 @@ pub enum SmoothTune {
     NoTracker,
     /// The OTG's jerk and acceleration limits lifted (1e6).
     NoOtg,
-    /// Session 9's defaults (before the tremor notch and the 6 Hz feed-forward).
-    Session9,
+    /// The tremor notch off and the feed-forward low-passed at 4 Hz instead of 6 Hz.
+    NoNotch4Hz,
     /// The tremor notch off (everything else as today).
     NoNotch,
 }
 
 impl SmoothTune {
     const NAMES: [(&'static str, SmoothTune); 8] = [
-        ("s5", SmoothTune::Session5),
-        ("s9", SmoothTune::Session9),
+        ("slow", SmoothTune::Slow),
+        ("no-notch-4hz", SmoothTune::NoNotch4Hz),
         ("no-notch", SmoothTune::NoNotch),
         ("no-euro", SmoothTune::NoEuro),
         ("no-deadband", SmoothTune::NoDeadband),
@@ -167,8 +168,8 @@ impl SmoothTune {
         let mut c = base.clone();
         match self {
             SmoothTune::Current => {}
-            SmoothTune::Session5 => c = SmoothConfig::session5(),
-            SmoothTune::Session9 => {
+            SmoothTune::Slow => c = SmoothConfig::slow(),
+            SmoothTune::NoNotch4Hz => {
                 c.tremor_notch_hz = 0.0;
                 c.ff_cutoff_hz = 4.0;
             }
@@ -212,7 +213,7 @@ impl Variant {
         }
     }
 
-    /// Label used in tables: `paper`, `paper+safety`, `smooth`, `smooth~s5`, …
+    /// Label used in tables: `paper`, `paper+safety`, `smooth`, `smooth~slow`, …
     pub fn label(&self) -> String {
         let f = match (self.filter, self.tune.name()) {
             (FilterKind::Smooth, Some(t)) => format!("smooth~{t}"),
@@ -813,8 +814,53 @@ pub fn run_eval_contact(
 mod tests {
     use super::*;
 
+    /// Every `smooth~TUNE` name parses to its own set and labels back to the same name, with the
+    /// safety layer on unless `-safety` says otherwise; the two named sets that are not a single
+    /// stage taken out differ from today's defaults in what their docs say, and nothing else.
+    #[test]
+    fn smooth_tune_names_round_trip_and_the_sets_change_what_they_say() {
+        for (name, tune) in SmoothTune::NAMES {
+            let label = format!("smooth~{name}");
+            let v = parse_variants(&label).unwrap();
+            assert_eq!(
+                (v.len(), v[0].tune, v[0].safety),
+                (1, tune, true),
+                "{label}"
+            );
+            assert_eq!(v[0].label(), label);
+            let off = parse_variants(&format!("{label}-safety")).unwrap();
+            assert!(!off[0].safety, "{label}-safety");
+            assert_eq!(off[0].label(), format!("{label}-safety"));
+        }
+        assert!(matches!(
+            parse_variants("smooth~unknown"),
+            Err(EvalError::Variant(_))
+        ));
+
+        let base = SmoothConfig::default();
+        let slow = SmoothTune::Slow.apply(&base);
+        assert_eq!(slow, SmoothConfig::slow());
+        assert_eq!(
+            (slow.k_pos_per_s, slow.v_max_m_s, slow.j_max_m_s3),
+            (5.0, 0.25, 20.0)
+        );
+        assert_eq!(
+            (slow.glitch_jump_m, slow.tremor_notch_hz, slow.ff_cutoff_hz),
+            (0.03, 0.0, 4.0)
+        );
+        let n4 = SmoothTune::NoNotch4Hz.apply(&base);
+        assert_eq!((n4.tremor_notch_hz, n4.ff_cutoff_hz), (0.0, 4.0));
+        let back = SmoothConfig {
+            tremor_notch_hz: base.tremor_notch_hz,
+            ff_cutoff_hz: base.ff_cutoff_hz,
+            ..n4
+        };
+        assert_eq!(back, base);
+        assert_ne!(base.ff_cutoff_hz, 4.0);
+    }
+
     /// bandu seed 3 with its fixtures: at its last regrasp the arm stood 4.6 mm below where the
-    /// script wants it; with the old 5 mm re-aim threshold the hand went on with that offset, the
+    /// script wants it; with a 5 mm re-aim threshold the hand went on with that offset, the
     /// next approach ran onto the support at 86 mm/s and the run ended in the collision alarm at
     /// 133 N (world.rs, `REAIM_MIN_M`). Aimed out, that placement touches like the others.
     #[test]

@@ -610,7 +610,7 @@ pub fn rms_error_at_lag(
 /// τ, so it is interpolated once; per τ only the executed side is, over the grid times whose
 /// `t_k + τ` is inside the executed range (a contiguous run when the grid is sorted, found by
 /// binary search). The lag search evaluates ~500 lags per run, which made it 40 % of the eval's
-/// CPU when each lag re-interpolated both sides (BENCHMARKS.md, eval throughput).
+/// CPU (`perf`) when each lag re-interpolated both sides.
 struct LagProbe<'a> {
     /// Grid times inside the commanded range, in grid order.
     t_s: Vec<f64>,

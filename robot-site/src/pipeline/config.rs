@@ -343,11 +343,11 @@ impl Default for SmoothConfig {
             still_speed_rad_s: 0.03,
             // smooth.rs, "Where the lag was": 5.5 /s, 0.35 m/s and 15 m/s³ instead of the
             // slower set's 5 /s, 0.25 m/s and 20 m/s³ (`smooth~slow`): lag 154 → 77 ms in the
-            // eval with less executed jerk. 0.35 m/s is the lowest limit that no longer clips the
-            // eval's hand motions (0.4 and 0.5 give the same lag); the stop after a link loss is
-            // bounded by v_max·(hold_after + 1 cycle) plus the joint brake's distance (README,
-            // "Latency"). A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1,
-            // T1).
+            // eval with less executed jerk, both without the tremor notch (62 ms with it).
+            // 0.35 m/s is the lowest limit that no longer clips the eval's hand motions (0.4 and
+            // 0.5 give the same lag); the stop after a link loss is bounded by
+            // v_max·(hold_after + 1 cycle) plus the joint brake's distance (docs/SAFETY.md §3).
+            // A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1, T1).
             k_pos_per_s: 5.5,
             k_rot_per_s: 5.0,
             v_max_m_s: 0.35,
@@ -364,9 +364,11 @@ impl Default for SmoothConfig {
 }
 
 impl SmoothConfig {
-    /// The parameters session 5 shipped (before issue 16's lag cut), kept so `eval` can run
-    /// `smooth~s5` beside today's `smooth` on the same loop and simulator.
-    pub fn session5() -> Self {
+    /// A slower parameter set: gain 5 /s, `v_max` 0.25 m/s, jerk 20 m/s³, a 30 mm glitch gate,
+    /// no tremor notch and a 4 Hz feed-forward (154 ms lag in the eval against the defaults'
+    /// 62 ms; smooth.rs, "Where the lag was"). `eval` runs it as `smooth~slow` beside `smooth` on
+    /// the same loop and simulator.
+    pub fn slow() -> Self {
         SmoothConfig {
             euro_mincutoff_pos_hz: 1.0,
             euro_beta_pos_s_per_m: 60.0,

@@ -31,10 +31,11 @@
 //!   against 62). A limit above what the hand needs buys no lag and costs stopping distance:
 //!   after a link loss the arm covers at most `v_max·(hold_after + T)` before the watchdog's
 //!   hold, then the joint brake's `v·(t_ramp + t_b/2)`, `t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i)` (the
-//!   partition test checks exactly this against the recording; README "Latency" has numbers). 0.25 m/s is ISO 10218-1's
-//!   reduced speed for *manual* mode, a person inside the safeguarded space with a pendant; the
-//!   teleoperator is outside it, so the cell's safeguarding and its stopping-distance budget
-//!   decide. A cell where a person may stand inside sets `v_max_m_s = 0.25`.
+//!   partition test checks exactly this against the recording; docs/SAFETY.md §3 has numbers).
+//!   0.25 m/s is ISO 10218-1's reduced speed for *manual* mode, a person inside the safeguarded
+//!   space with a pendant; the teleoperator is outside it, so the cell's safeguarding and its
+//!   stopping-distance budget decide. A cell where a person may stand inside sets
+//!   `v_max_m_s = 0.25`.
 //! - `k` 5 → **5.5 /s** (position): the proportional law's time constant 200 → 182 ms. 6 /s
 //!   gave 62 ms, but the edge property test (`random_ramps_never_wander`, 400 fixed-seed ramps)
 //!   then found a ramp into the reach limit that ends 81 mm off the commanded line (k 6 with
@@ -43,8 +44,9 @@
 //! - `j_max` 20 → **15 m/s³**: the faster motion raised executed jerk by 3 % (v 0.5, k 5:
 //!   8.97e-6 against 8.72e-6); the lower jerk limit takes it below the slower set's.
 //!
-//! Result (LAN): lag 154 → 77 ms, RMS 17.7 → 10.7 mm, lag-compensated 10.9 → 7.7 mm, executed
-//! jerk 8.72e-6 → 7.63e-6, 0 faults (WAN 186 → 106 ms, Wi-Fi: README "Latency"). Rejected in
+//! Result (LAN, both without the tremor notch of stage 1a, which takes the defaults to 62 ms:
+//! docs/EVAL.md): lag 154 → 77 ms, RMS 17.7 → 10.7 mm, lag-compensated 10.9 → 7.7 mm, executed
+//! jerk 8.72e-6 → 7.63e-6, 0 faults (WAN 186 → 106 ms, Wi-Fi 172 → 106 ms). Rejected in
 //! the same kind of runs: k 7 /s (44 ms, peak joint speed 0.44 of the limit), k 6 (the edge
 //! wander above), j_max 12 with k 6 (70 ms, jerk 6.6e-6), v 0.5 with k 5 and j_max 20 (88 ms,
 //! jerk +3 %), v 0.3 with k 6 (78 ms against 62 at 0.35). A stiffer k 8 /s with j_max 15

@@ -475,8 +475,8 @@ impl Drop for Control {
 /// as is safe, so a command that arrived before the step reaches the next MOVE
 /// 30 % of a cycle later instead of 60 %), leaving 1.05 ms of a 3.5 ms cycle for the step (tens
 /// of µs in a release build) and the thread's wake-up before the next send takes the set-point.
-/// The margin is measured ([`ControlShared::step_margins`]) and benchmarked (BENCHMARKS.md,
-/// hand → first MOVE); a step that misses it is not a fault, the driver re-sends the previous
+/// The margin is measured ([`ControlShared::step_margins`]) and benchmarked
+/// (`tests/benches/latency.rs`, hand → first MOVE); a step that misses it is not a fault, the driver re-sends the previous
 /// set-point (the shaper's coast) and the next send takes the newer one.
 pub(crate) const PHASE_NUM: u64 = 7;
 /// See [`PHASE_NUM`].

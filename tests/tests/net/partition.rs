@@ -740,7 +740,7 @@ async fn partition_mid_motion_holds_and_heal_needs_a_new_epoch() {
     // speeds q̇ at the hold, deceleration at brake_acc_frac·q̈_max ramped in over brake_ramp_s,
     // the slowest joint taking t_b = maxᵢ q̇ᵢ/(f_a·q̈_max,i) and all joints scaled alike, the arm
     // covers at most v·(t_ramp + t_b/2) (+ 2 cycles for the ease-out) after it. Whatever the
-    // speed at the partition, this is what bounds the stopping distance (README, "Latency").
+    // speed at the partition, this is what bounds the stopping distance (docs/SAFETY.md §3).
     assert!(
         brake_after_mm <= brake_model_mm + 0.5,
         "{brake_after_mm:.1} mm after the hold, the braking model allows {brake_model_mm:.1} mm"
