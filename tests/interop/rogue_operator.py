@@ -1,5 +1,5 @@
-"""Independent operators (Python eclipse-zenoh) that try a running site at its transitions
-(issue 12). Driven by tests/tests/site/site_e2e.rs; each scenario takes seconds.
+"""Independent operators (Python eclipse-zenoh) that try a running site at its transitions.
+Driven by tests/tests/site/site_e2e.rs; each scenario takes seconds.
 
 usage: rogue_operator.py ENDPOINT SCENARIO [ARG]
 
@@ -112,7 +112,7 @@ class Site:
 
 
 class Operator:
-    """An operator that speaks DESIGN §4-§5 itself: liveliness, lease, optional clock, cmds."""
+    """An operator that speaks docs/CONTRACT.md §4-§5 itself: liveliness, lease, optional clock, cmds."""
 
     def __init__(self, session, op, serve_clock):
         self.session, self.op, self.seq = session, op, 0
