@@ -1,5 +1,6 @@
 """Independent Zenoh observer (Python eclipse-zenoh): subscribes to teleop/** on a running site,
-decodes every payload as JSON and checks the docs/CONTRACT.md §5 fields of each site key.
+decodes every payload as JSON (a camera frame, the one binary payload, has a JSON attachment
+instead and encoding video/h264) and checks the docs/CONTRACT.md §5 fields of each site key.
 
 usage: zenoh_observer.py ENDPOINT SECONDS
 Prints {"keys": {key: count}, "errors": [...]}; exits non-zero on failure.
@@ -29,6 +30,18 @@ def main(endpoint, seconds):
 
     def on_sample(s):
         k = str(s.key_expr)
+        if "/site/camera/" in k:
+            try:
+                att = json.loads(s.attachment.to_bytes()) if s.attachment is not None else None
+            except ValueError as e:
+                att = None
+            with lock:
+                keys[k] = keys.get(k, 0) + 1
+                if str(s.encoding) != "video/h264" or not isinstance(att, dict) \
+                        or not all(f in att for f in ("seq", "t_ns", "keyframe", "codec")):
+                    errors.append(f"{k}: a camera frame needs encoding video/h264 and a JSON "
+                                  f"attachment, got {s.encoding} / {att}")
+            return
         try:
             msg = json.loads(s.payload.to_bytes())
         except ValueError as e:

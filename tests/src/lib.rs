@@ -355,7 +355,7 @@ pub async fn wait_state(
     anyhow::bail!("never reached {want:?}; last status {last:?}")
 }
 
-/// Starts `bin run --sim --realtime auto --listen <free port> <extra…>` as a child process (stderr
+/// Starts `bin run --sim --no-camera --realtime auto --listen <free port> <extra…>` as a child process (stderr
 /// to `log`; a later `--realtime` in `extra` wins);
 /// returns it with its endpoint once the endpoint accepts connections. A site that exits before
 /// listening (its free port was taken meanwhile) is started again on another port, twice at
@@ -370,7 +370,15 @@ pub fn spawn_site_process(
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let mut site = ChildGuard(
             std::process::Command::new(bin)
-                .args(["run", "--sim", "--realtime", "auto", "--listen", &endpoint])
+                .args([
+                    "run",
+                    "--sim",
+                    "--no-camera",
+                    "--realtime",
+                    "auto",
+                    "--listen",
+                    &endpoint,
+                ])
                 .args(extra)
                 .env("RUST_LOG", "info,zenoh=warn")
                 .stdin(std::process::Stdio::null())

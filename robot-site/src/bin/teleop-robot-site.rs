@@ -64,6 +64,10 @@ struct RunArgs {
     /// Live Foxglove WebSocket view on this address, e.g. 127.0.0.1:8765 (`foxglove.bind`).
     #[arg(long)]
     foxglove: Option<std::net::SocketAddr>,
+    /// No camera at all: neither the file's `[[camera]]` tables nor, with the simulator, the
+    /// default `sim` camera (docs/CAMERA.md).
+    #[arg(long)]
+    no_camera: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -126,6 +130,10 @@ enum Cmd {
         /// `[contact]` acts (docs/CONTACT.md). Off: an empty world.
         #[arg(long)]
         fixtures: bool,
+        /// No camera: without it the demo's site streams (and records) the default `sim` camera
+        /// unless the file has `[[camera]]` tables (docs/CAMERA.md).
+        #[arg(long)]
+        no_camera: bool,
     },
     /// Offline lockstep evaluation, faster than real time.
     #[cfg(feature = "lab")]
@@ -232,6 +240,8 @@ fn load(args: &RunArgs) -> anyhow::Result<SiteConfig> {
         mode: args.mode,
         realtime: args.realtime,
         foxglove: args.foxglove,
+        default_camera: true,
+        no_camera: args.no_camera,
     };
     Ok(SiteConfig::effective(args.config.as_deref(), &overrides)?)
 }
@@ -371,10 +381,13 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             max_s,
             export,
             fixtures,
+            no_camera,
         } => {
             let overrides = Overrides {
                 filter,
                 realtime,
+                default_camera: true,
+                no_camera,
                 ..Overrides::default()
             };
             let spec = teleop_robot_site::demo::DemoSpec {

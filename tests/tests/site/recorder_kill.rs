@@ -33,6 +33,7 @@ fn spawn_site(bin: &Path, record: &Path, cell: &str, log: &Path) -> (ChildGuard,
                 .args([
                     "run",
                     "--sim",
+                    "--no-camera",
                     "--realtime",
                     "off",
                     "--cell",

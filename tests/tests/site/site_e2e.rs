@@ -129,7 +129,19 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
     let port = free_port();
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("e2e.mcap");
-    let site = teleop_robot_site::site::start(&site_cfg(port, Some(rec.clone())), BTreeMap::new())
+    let mut cfg = site_cfg(port, Some(rec.clone()));
+    // A small pattern camera: the one binary payload among the site's keys, for the observer.
+    cfg.cameras =
+        teleop_robot_site::camera::config::check_all(&[teleop_robot_site::camera::CameraConfig {
+            name: "tiny".into(),
+            source: "pattern".into(),
+            width: 160,
+            height: 120,
+            fps: 5,
+            ..teleop_robot_site::camera::CameraConfig::sim_default()
+        }])
+        .unwrap();
+    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
         .await
         .expect("site starts");
     let ep = format!("tcp/127.0.0.1:{port}");
@@ -167,6 +179,12 @@ async fn scripted_operator_moves_the_arm_and_the_site_reports_every_state() {
             .unwrap()
             > 50,
         "{py}"
+    );
+    assert!(
+        py["keys"]["teleop/cell1/site/camera/tiny"]
+            .as_u64()
+            .is_some_and(|n| n >= 5),
+        "the camera's frames, checked as binary with a JSON attachment: {py}"
     );
 
     let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice")
