@@ -32,7 +32,10 @@ async fn a_missing_camera_is_reported_and_retried_while_the_other_streams_and_th
         source: "v4l2:/dev/video97".into(),
         ..pattern("gone")
     };
-    let cfg = super::site_with(port, vec![gone, pattern("ok")]);
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("faults.mcap");
+    let mut cfg = super::site_with(port, vec![gone, pattern("ok")]);
+    cfg.record = Some(rec.clone());
     let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
         .await
         .unwrap();
@@ -102,10 +105,32 @@ async fn a_missing_camera_is_reported_and_retried_while_the_other_streams_and_th
     assert!((2..=6).contains(&failures), "{failures} attempts");
     assert!(ok.error.is_none() && ok.fps > 5.0, "{ok:?}");
     assert!(*frames.lock().unwrap() > 20, "the healthy camera streamed");
-    let ev = events.lock().unwrap();
-    let failed: Vec<_> = ev.iter().filter(|e| e.code == "camera_failed").collect();
-    assert_eq!(failed.len(), 1, "announced once per failure streak: {ev:?}");
+    // The failure is announced once per streak, at the start, before this test's subscriber
+    // could hear it: the recording has every event.
+    let bytes = std::fs::read(&rec).unwrap();
+    let mut failed = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/site/events" {
+            let e: SiteEvent = decode(&m.data).unwrap();
+            if e.code == "camera_failed" {
+                failed.push(e);
+            }
+        }
+    }
+    assert_eq!(
+        failed.len(),
+        1,
+        "announced once per failure streak: {failed:?}"
+    );
     assert!(failed[0].message.contains("gone"), "{:?}", failed[0]);
+    assert!(
+        events
+            .lock()
+            .unwrap()
+            .iter()
+            .all(|e| e.code != "camera_recovered")
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
