@@ -43,6 +43,8 @@ pub const TOPIC_EVENTS: &str = "/site/events";
 pub const TOPIC_STATUS: &str = "/site/status";
 /// Topic of the latency ledger (read by [`read_ledger_bytes`]).
 pub const TOPIC_LEDGER: &str = "/site/ledger";
+/// The camera delay ledger channel (`camera::ledger`).
+pub const TOPIC_CAMERA_LEDGER: &str = "/site/camera_ledger";
 /// Wrist wrench (`teleop.Wrench`, tool frame).
 pub const TOPIC_WRENCH: &str = "/site/wrench";
 /// Name of the metadata record.
@@ -528,6 +530,44 @@ pub fn read_ledger_bytes(buf: &[u8]) -> Result<Vec<LedgerRow>, ReadError> {
         let r: LedgerRow = ctx.json(m.data)?;
         if !r.whole_ms.is_finite() || r.stages_ms.values().flatten().any(|v| !v.is_finite()) {
             return Err(ctx.bad("a ledger time is not finite"));
+        }
+        rows.push(r);
+        Ok(())
+    })?;
+    Ok(rows)
+}
+
+/// One `/site/camera_ledger` entry of a recording (`camera::ledger`), ms.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct CameraLedgerRow {
+    /// The camera.
+    pub name: String,
+    /// The frame's `seq`.
+    pub seq: u64,
+    /// Each stage by name, ms (`None`: not judgeable without the viewer's clock offset).
+    pub stages_ms: BTreeMap<String, Option<f64>>,
+    /// Capture → drawn on the site clock, ms (`None` without the clock offset).
+    pub whole_ms: Option<f64>,
+}
+
+/// Every `/site/camera_ledger` entry of an in-memory recording, in file order (empty for a
+/// recording without the channel).
+pub fn read_camera_ledger_bytes(buf: &[u8]) -> Result<Vec<CameraLedgerRow>, ReadError> {
+    let mut rows = Vec::new();
+    walk(buf, false, |m: &RawMessage<'_>| {
+        if m.topic != TOPIC_CAMERA_LEDGER {
+            return Ok(());
+        }
+        let ctx = Ctx {
+            topic: m.topic,
+            sequence: m.sequence,
+            log_time_ns: m.log_time_ns,
+        };
+        let r: CameraLedgerRow = ctx.json(m.data)?;
+        if r.whole_ms.is_some_and(|w| !w.is_finite())
+            || r.stages_ms.values().flatten().any(|v| !v.is_finite())
+        {
+            return Err(ctx.bad("a camera ledger time is not finite"));
         }
         rows.push(r);
         Ok(())

@@ -71,8 +71,11 @@ pub fn run_metrics_with_limits(
     out: &mut impl Write,
 ) -> Result<MetricsOutput, MetricsError> {
     let series = read_file(path)?;
-    let ledger = match std::fs::read(path) {
-        Ok(buf) => mcap_read::read_ledger_bytes(&buf)?,
+    let (ledger, camera_ledger) = match std::fs::read(path) {
+        Ok(buf) => (
+            mcap_read::read_ledger_bytes(&buf)?,
+            mcap_read::read_camera_ledger_bytes(&buf)?,
+        ),
         Err(source) => {
             return Err(MetricsError::Read(ReadError::Io {
                 path: path.to_path_buf(),
@@ -91,6 +94,7 @@ pub fn run_metrics_with_limits(
     } else {
         write_table(runs, out)?;
         write_ledger(&ledger, out)?;
+        write_camera_ledger(&camera_ledger, out)?;
         for p in &plots {
             writeln!(out, "wrote {}", p.display())?;
         }
@@ -104,6 +108,61 @@ pub fn write_ledger(rows: &[mcap_read::LedgerRow], out: &mut impl Write) -> std:
     if rows.is_empty() {
         return Ok(());
     }
+    let title = format!("Latency ledger ({} commands, ms)", rows.len());
+    let entries: Vec<_> = rows
+        .iter()
+        .map(|r| (&r.stages_ms, Some(r.whole_ms)))
+        .collect();
+    write_stage_table(
+        &title,
+        &crate::site::ledger::STAGES,
+        &entries,
+        "whole (sample → end)",
+        out,
+    )
+}
+
+/// The camera delay ledger of a recording (`/site/camera_ledger`): per camera, per stage from
+/// capture to a viewer's draw, p50 / p99 / mean; nothing for a recording without one.
+pub fn write_camera_ledger(
+    rows: &[mcap_read::CameraLedgerRow],
+    out: &mut impl Write,
+) -> std::io::Result<()> {
+    let names: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    for name in names {
+        let entries: Vec<_> = rows
+            .iter()
+            .filter(|r| r.name == name)
+            .map(|r| (&r.stages_ms, r.whole_ms))
+            .collect();
+        let title = format!(
+            "Camera {name}: capture → drawn ({} frames, ms)",
+            entries.len()
+        );
+        write_stage_table(
+            &title,
+            &teleop_protocol::camera::CAMERA_STAGES,
+            &entries,
+            "whole (capture → drawn)",
+            out,
+        )?;
+    }
+    Ok(())
+}
+
+type StageEntry<'a> = (
+    &'a std::collections::BTreeMap<String, Option<f64>>,
+    Option<f64>,
+);
+
+/// A table of p50 / p99 / mean per stage of `stages` and of the whole, over `entries`.
+fn write_stage_table(
+    title: &str,
+    stages: &[&str],
+    entries: &[StageEntry<'_>],
+    whole: &str,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     let stats = |mut v: Vec<f64>| -> Option<(f64, f64, f64, usize)> {
         if v.is_empty() {
             return None;
@@ -113,7 +172,7 @@ pub fn write_ledger(rows: &[mcap_read::LedgerRow], out: &mut impl Write) -> std:
         let mean = v.iter().sum::<f64>() / v.len() as f64;
         Some((at(0.5), at(0.99), mean, v.len()))
     };
-    writeln!(out, "\nLatency ledger ({} commands, ms)\n", rows.len())?;
+    writeln!(out, "\n{title}\n")?;
     writeln!(out, "| stage | n | p50 | p99 | mean |")?;
     writeln!(out, "|---|---|---|---|---|")?;
     let mut line = |name: &str, v: Vec<f64>| -> std::io::Result<()> {
@@ -122,25 +181,58 @@ pub fn write_ledger(rows: &[mcap_read::LedgerRow], out: &mut impl Write) -> std:
         }
         Ok(())
     };
-    for stage in crate::site::ledger::STAGES {
+    for stage in stages {
         line(
             stage,
-            rows.iter()
-                .filter_map(|r| r.stages_ms.get(stage).copied().flatten())
+            entries
+                .iter()
+                .filter_map(|(s, _)| s.get(*stage).copied().flatten())
                 .collect(),
         )?;
     }
-    line(
-        "whole (sample → end)",
-        rows.iter().map(|r| r.whole_ms).collect(),
-    )?;
-    Ok(())
+    line(whole, entries.iter().filter_map(|(_, w)| *w).collect())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use mcap_read::tests::{Fixture, write_fixture};
+
+    #[test]
+    fn the_camera_ledger_table_has_each_camera_and_stage() {
+        let row = |name: &str, drawn_ms: f64, whole: Option<f64>| mcap_read::CameraLedgerRow {
+            name: name.into(),
+            seq: 1,
+            stages_ms: [
+                ("capture_to_encoded".to_owned(), Some(4.0)),
+                ("published_to_operator".to_owned(), whole.map(|_| 2.0)),
+                ("operator_to_drawn".to_owned(), Some(drawn_ms)),
+            ]
+            .into_iter()
+            .collect(),
+            whole_ms: whole,
+        };
+        let rows = [
+            row("sim", 10.0, Some(17.0)),
+            row("sim", 30.0, Some(37.0)),
+            row("wrist", 5.0, None),
+        ];
+        let mut out = Vec::new();
+        write_camera_ledger(&rows, &mut out).unwrap();
+        let t = String::from_utf8(out).unwrap();
+        assert!(
+            t.contains("Camera sim: capture → drawn (2 frames, ms)"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| operator_to_drawn | 2 | 30.00 | 30.00 | 20.00 |"),
+            "{t}"
+        );
+        assert!(t.contains("Camera wrist"), "{t}");
+        // The wrist viewer's clock offset was unknown: no whole row for it.
+        let wrist = t.split("Camera wrist").nth(1).unwrap();
+        assert!(!wrist.contains("whole"), "{t}");
+    }
 
     #[test]
     fn run_metrics_end_to_end() {
