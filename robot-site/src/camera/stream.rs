@@ -269,7 +269,7 @@ impl CameraThreads {
                 let encoder = enc.thread().clone();
                 std::thread::Builder::new()
                     .name(format!("cam-{}", cam.name))
-                    .spawn(move || capture_loop(&cam, &slot, &encoder, &stop, &deps))?
+                    .spawn(move || capture_guarded(&cam, &slot, &encoder, &stop, &deps))?
             };
             threads.push(enc);
             threads.push(cap);
@@ -322,6 +322,36 @@ fn sleep_until(deadline_ns: u64, stop: &AtomicBool) -> bool {
         }
         let d = (deadline_ns - now).min(STEP_NS);
         std::thread::sleep(std::time::Duration::from_nanos(d));
+    }
+}
+
+/// [`capture_loop`], restarted after a panic in a device layer (reported like any other
+/// failure, after the first back-off), so a camera never goes quiet unannounced.
+fn capture_guarded(
+    cam: &CameraShared,
+    slot: &ArrayQueue<Captured>,
+    encoder: &std::thread::Thread,
+    stop: &AtomicBool,
+    deps: &StreamDeps,
+) {
+    while !stop.load(Ordering::Acquire) {
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            capture_loop(cam, slot, encoder, stop, deps)
+        }));
+        if run.is_ok() {
+            return;
+        }
+        cam.failures.fetch_add(1, Ordering::Relaxed);
+        let error = "the capture panicked; restarting the source".to_owned();
+        *lock(&cam.error) = Some(error.clone());
+        (deps.notices)(CameraNotice::Failed {
+            name: cam.name.to_string(),
+            error,
+            retry_ms: super::core::BACKOFF_FIRST_NS / 1_000_000,
+        });
+        if !sleep_until(mono_now_ns() + super::core::BACKOFF_FIRST_NS, stop) {
+            return;
+        }
     }
 }
 
