@@ -87,6 +87,8 @@ pub struct RawConfig {
     pub foxglove: teleop_viz::FoxgloveConfig,
     /// `[web]`: the browser page (`bind`, `--web`), off unless set.
     pub web: crate::web::WebConfig,
+    /// `[camera]`: the site's cameras for the page and rosbridge (`jpeg_hz`, `max_frame_bytes`).
+    pub camera: crate::camera::CameraConfig,
 }
 
 /// `[operator]`.
@@ -171,7 +173,7 @@ pub struct RawInput {
     /// Further rotation VR → base after the axis map (roll, pitch, yaw), degrees.
     pub rotation_rpy_deg: [f64; 3],
     /// A pose older than this counts as lost tracking, ms: the keep-alive stops and the agent
-    /// clutches out (DESIGN §7: at most 250 ms).
+    /// clutches out (docs/CONTRACT.md §7: at most 250 ms).
     pub stale_ms: u64,
     /// `engaged=false` commands sent at clutch-out.
     pub release_repeats: u32,
@@ -286,9 +288,10 @@ pub struct RawLease {
     pub renew_ms: u64,
     /// Timeout of lease queries, ms.
     pub query_timeout_ms: u64,
-    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the DESIGN §4
-    /// selector `teleop/{cell}/site/lease?op=ID;action=…` (default false). Needed behind a
-    /// router whose ACL binds each operator to its own lease key (docs/SECURITY.md).
+    /// Query the keyed lease `teleop/{cell}/site/lease/{op}?action=…` instead of the
+    /// docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default false).
+    /// Needed behind a router whose ACL binds each operator to its own lease key
+    /// (docs/SECURITY.md).
     pub keyed: bool,
 }
 
@@ -347,6 +350,8 @@ pub struct Config {
     pub foxglove: Option<std::net::SocketAddr>,
     /// The browser page, if enabled (`[web]`, `--web`).
     pub web: Option<crate::web::WebSettings>,
+    /// The cameras, if enabled (`[camera]`).
+    pub camera: Option<crate::camera::CameraSettings>,
     /// What was validated (for `print-config`).
     pub raw: RawConfig,
 }
@@ -569,6 +574,10 @@ impl Config {
             .web
             .settings()
             .map_err(|(key, message)| invalid(key, message))?;
+        let camera = raw
+            .camera
+            .settings()
+            .map_err(|(key, message)| invalid(key, message))?;
         if web.is_some() && rosbridge.is_none() {
             return Err(invalid(
                 "web.bind",
@@ -581,6 +590,7 @@ impl Config {
             zenoh,
             rosbridge,
             web,
+            camera,
             input,
             rate_hz,
             link,
@@ -631,6 +641,26 @@ mod tests {
                 .unwrap()
                 .web
                 .is_none()
+        );
+    }
+
+    #[test]
+    fn camera_section_is_validated_and_rejects_unknown_keys() {
+        let raw = RawConfig::from_toml("[camera]\njpeg_hz = 5\n", Path::new("op.toml")).unwrap();
+        let c = Config::from_raw(raw).unwrap();
+        assert_eq!(c.camera.unwrap().jpeg_period_ns, 200_000_000);
+        let e = RawConfig::from_toml("[camera]\njpeg_hzz = 5\n", Path::new("op.toml")).unwrap_err();
+        assert!(e.to_string().contains("jpeg_hzz"), "{e}");
+        let raw = RawConfig::from_toml("[camera]\njpeg_hz = 0\n", Path::new("op.toml")).unwrap();
+        let e = Config::from_raw(raw).unwrap_err().to_string();
+        assert!(e.starts_with("camera.jpeg_hz"), "{e}");
+        assert_eq!(
+            Config::from_raw(RawConfig::default())
+                .unwrap()
+                .camera
+                .unwrap()
+                .max_frame_bytes,
+            1 << 20
         );
     }
 

@@ -1,5 +1,5 @@
-//! Site configuration (DESIGN §8): TOML parsed into raw structs that reject unknown keys by
-//! name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
+//! Site configuration (docs/CONTRACT.md §8): TOML parsed into raw structs that reject unknown keys
+//! by name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
 //! ([`SiteConfig::effective`]). The only place configuration is checked, and it checks what
 //! will run, after every override; it does no I/O beyond reading the file it is given.
 
@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use teleop_protocol::CellId;
 use teleop_protocol::messages::FilterKind;
 
+use crate::camera::config::{CameraConfig, CameraSpec};
 use crate::melfa::realtime::RtPolicy;
 use crate::melfa::sim::SimSection;
 use crate::pipeline::admittance::{ContactConfig, ContactConfigError};
@@ -69,6 +70,9 @@ pub enum ConfigError {
     /// The `[contact]` section is invalid.
     #[error("config: {0}")]
     Contact(#[from] ContactConfigError),
+    /// A `[[camera]]` table is invalid (the message names the table and the key).
+    #[error("config: {0}")]
+    Camera(#[from] crate::camera::config::CameraConfigError),
 }
 
 /// Zenoh session mode.
@@ -161,7 +165,7 @@ pub struct ControllerConfig {
     /// SCHED_FIFO + mlockall on the cycle-keeping threads (the driver's and the embedded
     /// simulator's): `"auto"` (default: when the process may, else one warning line), `"on"`
     /// (`check` fails when not permitted), `"off"`. The old booleans still load (`true` = on,
-    /// `false` = off). DESIGN §6.4, docs/DEPLOY.md.
+    /// `false` = off). docs/CONTRACT.md §6.4, docs/DEPLOY.md.
     #[serde(deserialize_with = "realtime_policy")]
     pub realtime: RtPolicy,
     /// First bit of the gripper's hand-output window (900 on CR800).
@@ -246,8 +250,8 @@ pub struct LeaseConfig {
     pub ttl_ms: u64,
     /// Clock-sync queries per second to the lease holder.
     pub clock_sync_hz: f64,
-    /// Answer the DESIGN §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
-    /// The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
+    /// Answer the docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default
+    /// true). The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
     /// false behind a router whose ACL grants each operator its own lease key
     /// (docs/SECURITY.md), and the legacy key then answers `granted: false` naming the keyed
     /// form.
@@ -284,10 +288,13 @@ pub struct RawSiteConfig {
     pub record: Option<PathBuf>,
     /// `[foxglove] bind`: the live Foxglove view (off unless set).
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world (used with `controller.kind = "sim"`).
     pub sim: SimSection,
+    /// `[[camera]]` tables; absent: none, or the default `sim` camera where the command line
+    /// asks for it ([`Overrides::default_camera`]); `camera = []` is none at all.
+    pub camera: Option<Vec<CameraConfig>>,
 }
 
 /// Validated configuration.
@@ -309,18 +316,20 @@ pub struct SiteConfig {
     pub record: Option<PathBuf>,
     /// The live Foxglove view.
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world.
     pub sim: SimSection,
+    /// The cameras, checked (their tables are in `CameraSpec::table`).
+    pub cameras: Vec<CameraSpec>,
 }
 
-/// What the command line sets over the file (DESIGN §8): `--cell`, `--robot` / `--sim`,
+/// What the command line sets over the file (docs/CONTRACT.md §8): `--cell`, `--robot` / `--sim`,
 /// `--filter`, `--record`, `--listen`, `--connect`, `--mode`, `--realtime`. The site reads no environment
 /// variable for its configuration (`RUST_LOG` only sets the log filter).
 ///
 /// Applied by [`SiteConfig::effective`] *before* the one validation, so a flag can never
-/// bring in a combination the file alone would be refused for (issue 12 item 3).
+/// bring in a combination the file alone would be refused for.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Overrides {
     /// `--cell`.
@@ -343,6 +352,11 @@ pub struct Overrides {
     pub realtime: Option<RtPolicy>,
     /// `--foxglove ADDR` (`foxglove.bind`).
     pub foxglove: Option<SocketAddr>,
+    /// With the embedded simulator and no `[[camera]]` key in the file, stream the default
+    /// `sim` camera (`run --sim` and `demo` set it).
+    pub default_camera: bool,
+    /// `--no-camera`: no camera at all, whatever the file says.
+    pub no_camera: bool,
 }
 
 /// Which values came from the command line, so a refusal can say where they came from.
@@ -477,6 +491,15 @@ impl SiteConfig {
             pipeline.filter = f;
         }
         pipeline.cycle_s = raw.controller.cycle_ms * 1e-3;
+        let tables = match (o.no_camera, raw.camera) {
+            (true, _) => Vec::new(),
+            (false, Some(t)) => t,
+            (false, None) if o.default_camera && raw.controller.kind == ControllerChoice::Sim => {
+                vec![CameraConfig::sim_default()]
+            }
+            (false, None) => Vec::new(),
+        };
+        let cameras = crate::camera::config::check_all(&tables)?;
         let cfg = Self {
             cell,
             zenoh: raw.zenoh,
@@ -488,6 +511,7 @@ impl SiteConfig {
             foxglove: raw.foxglove,
             contact: raw.contact,
             sim: raw.sim,
+            cameras,
         };
         cfg.check(Origins::of(o))?;
         Ok(cfg)
@@ -553,7 +577,7 @@ impl SiteConfig {
         if self.publish.status_hz < 5.0 {
             return Err(ConfigError::Invalid {
                 key: "publish.status_hz",
-                problem: "must be at least 5 Hz (DESIGN §4)".into(),
+                problem: "must be at least 5 Hz (docs/CONTRACT.md §4)".into(),
             });
         }
         if self.lease.clock_sync_hz < 2.0 {
@@ -600,7 +624,21 @@ impl SiteConfig {
             "foxglove": self.foxglove,
             "contact": self.contact,
             "sim": self.sim,
+            "camera": self.camera_tables(),
         })
+    }
+
+    /// The cameras as `[[camera]]` tables, their poses resolved (so a printed configuration
+    /// loads back to the same cameras).
+    pub fn camera_tables(&self) -> Vec<CameraConfig> {
+        self.cameras
+            .iter()
+            .map(|c| CameraConfig {
+                pose_m: Some(c.pose_m),
+                rpy_rad: Some(c.rpy_rad),
+                ..c.table.clone()
+            })
+            .collect()
     }
 
     /// The effective configuration as a file: every key with the value it resolved to (unset
@@ -621,6 +659,7 @@ impl SiteConfig {
             foxglove: self.foxglove.clone(),
             contact: self.contact.clone(),
             sim: self.sim.clone(),
+            camera: Some(self.camera_tables()),
         })
     }
 

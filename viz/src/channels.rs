@@ -1,6 +1,6 @@
-//! The channels of a session (DESIGN §9): topic, schema name and JSON schema of each, one table
-//! for the recorder and both live servers, so a Foxglove layout made on a recording works live
-//! and the other way round.
+//! The channels of a session (docs/CONTRACT.md §9): topic, schema name and JSON schema of each, one
+//! table for the recorder and both live servers, so a Foxglove layout made on a recording works
+//! live and the other way round.
 //!
 //! Owns: the topic names, schema names and schemas, and which channels each producer serves.
 //! Must never: differ between the recording and a live view (there is one table, [`ALL`]).
@@ -35,8 +35,10 @@ pub enum Topic {
     Tf,
     /// `/robot_description`: the URDF text, latched.
     RobotDescription,
-    /// `/site/ledger`: one latency-ledger entry per command (issue 16, recorded only).
+    /// `/site/ledger`: one latency-ledger entry per command (recorded only).
     Ledger,
+    /// `/site/camera_ledger`: one camera draw report judged on the site clock (recorded only).
+    CameraLedger,
 }
 
 /// One channel: what Foxglove is told about it.
@@ -71,7 +73,7 @@ const fn ch(
 }
 
 /// Every channel, in [`Topic`] order. Message encoding `json`, schema encoding `jsonschema`.
-pub static ALL: [ChannelSpec; 13] = [
+pub static ALL: [ChannelSpec; 14] = [
     ch(
         Topic::Target,
         "/site/target",
@@ -152,6 +154,12 @@ pub static ALL: [ChannelSpec; 13] = [
         "/site/ledger",
         "teleop.LedgerEntry",
         schemas::LEDGER_ENTRY,
+    ),
+    ch(
+        Topic::CameraLedger,
+        "/site/camera_ledger",
+        "teleop.CameraLedgerEntry",
+        crate::camera::CAMERA_LEDGER_ENTRY,
     ),
 ];
 

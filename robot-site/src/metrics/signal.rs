@@ -2,9 +2,9 @@
 //! tracking error. No I/O; everything works on `f64` slices (positions as `[f64; 3]` in m,
 //! quaternions as `[x, y, z, w]`, times in s, strictly increasing where a function says so).
 //!
-//! Formulas follow `reference/filtering.md` §4; each function states its own in its doc comment.
-//! Functions that cannot produce a meaningful number for their input (too few samples, zero
-//! peak speed, …) return `None` rather than `NaN`, so the JSON output never carries a NaN.
+//! Formulas follow `docs/reference/filtering.md` §4; each function states its own in its doc
+//! comment. Functions that cannot produce a meaningful number for their input (too few samples,
+//! zero peak speed, …) return `None` rather than `NaN`, so the JSON output never carries a NaN.
 
 use std::ops::Range;
 
@@ -610,7 +610,7 @@ pub fn rms_error_at_lag(
 /// τ, so it is interpolated once; per τ only the executed side is, over the grid times whose
 /// `t_k + τ` is inside the executed range (a contiguous run when the grid is sorted, found by
 /// binary search). The lag search evaluates ~500 lags per run, which made it 40 % of the eval's
-/// CPU when each lag re-interpolated both sides (BENCHMARKS.md, eval throughput).
+/// CPU (`perf`) when each lag re-interpolated both sides.
 struct LagProbe<'a> {
     /// Grid times inside the commanded range, in grid order.
     t_s: Vec<f64>,

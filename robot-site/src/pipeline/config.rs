@@ -116,7 +116,7 @@ impl PipelineConfig {
     }
 }
 
-/// Intake gates (DESIGN §6.2).
+/// Intake gates (docs/CONTRACT.md §6.2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntakeConfig {
@@ -126,7 +126,7 @@ pub struct IntakeConfig {
     /// A command stamped further than this in the site's future is dropped (clock sync broken).
     pub max_future_s: f64,
     /// The first engaged command of a clutch epoch must lie within this distance of the epoch's
-    /// origin (`|Δp|`, m), or the epoch is refused (DESIGN §6.1).
+    /// origin (`|Δp|`, m), or the epoch is refused (docs/CONTRACT.md §6.1).
     pub epoch_origin_max_m: f64,
     /// The same for the rotation (`|Δr|`, rad).
     pub epoch_origin_max_rad: f64,
@@ -209,7 +209,7 @@ pub struct PaperConfig {
     pub n_p_m: f64,
     /// `n_o`: orientation noise threshold (deadband on `‖Δr‖`), rad.
     pub n_o_rad: f64,
-    /// `f`: the operator command rate the linspace is sized for, Hz (DESIGN §7: 90 Hz).
+    /// `f`: the operator command rate the linspace is sized for, Hz (docs/CONTRACT.md §7: 90 Hz).
     pub command_rate_hz: f64,
 }
 
@@ -288,8 +288,8 @@ pub struct SmoothConfig {
     pub k_pos_per_s: f64,
     /// Proportional gain on the orientation error, 1/s (DROID: 2).
     pub k_rot_per_s: f64,
-    /// Cartesian speed limit `v_max`, m/s (before the latency scale). 0.5 since issue 16 (0.25
-    /// before: the largest share of the lag, the law saturated on ordinary hand motions); the
+    /// Cartesian speed limit `v_max`, m/s (before the latency scale). Default 0.35 (at 0.25 it
+    /// was the largest share of the lag: the law saturated on ordinary hand motions); the
     /// configuration-aware joint limit and the safety layer still bound every joint.
     pub v_max_m_s: f64,
     /// Angular speed limit, rad/s.
@@ -328,10 +328,10 @@ impl Default for SmoothConfig {
             euro_lag_comp: 0.0,
             euro_lag_comp_max_s: 0.0,
             // 5 mm + 1 m/s·Tₑ = 16 mm between 90 Hz samples (a hand at 1.45 m/s, four times the
-            // arm's v_max): the tracker's 2–5 cm glitches are held back (reference/filtering.md
-            // stage 1: a 2 cm floor). At 30 mm (session 7) the gate let the 2–4 cm ones through;
-            // one at a placement's slow descent drove the command 3 mm below the target into
-            // the support (session 8, fixtures eval: 143 N).
+            // arm's v_max): the tracker's 2–5 cm glitches are held back
+            // (docs/reference/filtering.md stage 1: a 2 cm floor). A 30 mm gate lets the 2–4 cm
+            // ones through: one at a placement's slow descent drove the command 3 mm below the
+            // target into the support (fixtures eval: 143 N).
             glitch_jump_m: 0.005,
             glitch_jump_rad: 0.3,
             glitch_confirm_s: 0.15,
@@ -341,11 +341,12 @@ impl Default for SmoothConfig {
             deadband_off_rad: 0.003,
             still_speed_m_s: 0.004,
             still_speed_rad_s: 0.03,
-            // Issue 16 (smooth.rs, "Where the lag was"): 5.5 /s, 0.35 m/s and 15 m/s³ instead of
-            // session 5's 5 /s, 0.25 m/s and 20 m/s³: lag 154 → 77 ms in the eval with less
-            // executed jerk. 0.35 m/s is the lowest limit that no longer clips the eval's hand
-            // motions (0.4 and 0.5 give the same lag); the stop after a link loss is bounded by
-            // v_max·(hold_after + 1 cycle) plus the joint brake's distance (README, "Latency").
+            // smooth.rs, "Where the lag was": 5.5 /s, 0.35 m/s and 15 m/s³ instead of the
+            // slower set's 5 /s, 0.25 m/s and 20 m/s³ (`smooth~slow`): lag 154 → 77 ms in the
+            // eval with less executed jerk, both without the tremor notch (62 ms with it).
+            // 0.35 m/s is the lowest limit that no longer clips the eval's hand motions (0.4 and
+            // 0.5 give the same lag); the stop after a link loss is bounded by
+            // v_max·(hold_after + 1 cycle) plus the joint brake's distance (docs/SAFETY.md §3).
             // A cell with a person inside the safeguarded space sets 0.25 (ISO 10218-1, T1).
             k_pos_per_s: 5.5,
             k_rot_per_s: 5.0,
@@ -363,9 +364,11 @@ impl Default for SmoothConfig {
 }
 
 impl SmoothConfig {
-    /// The parameters session 5 shipped (before issue 16's lag cut), kept so `eval` can run
-    /// `smooth~s5` beside today's `smooth` on the same loop and simulator.
-    pub fn session5() -> Self {
+    /// A slower parameter set: gain 5 /s, `v_max` 0.25 m/s, jerk 20 m/s³, a 30 mm glitch gate,
+    /// no tremor notch and a 4 Hz feed-forward (154 ms lag in the eval against the defaults'
+    /// 62 ms; smooth.rs, "Where the lag was"). `eval` runs it as `smooth~slow` beside `smooth` on
+    /// the same loop and simulator.
+    pub fn slow() -> Self {
         SmoothConfig {
             euro_mincutoff_pos_hz: 1.0,
             euro_beta_pos_s_per_m: 60.0,
@@ -476,7 +479,7 @@ pub struct WorkspaceBox {
     pub max_m: [f64; 3],
 }
 
-/// Safety layer (DESIGN §6.3), after any filter.
+/// Safety layer (docs/CONTRACT.md §6.3), after any filter.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {

@@ -962,7 +962,7 @@ fn huge_target_step_is_capped_every_cycle() {
     let mut t = 0;
     for k in 0..300u64 {
         if k % 3 == 0 {
-            // The epoch begins at its origin (DESIGN §6.1), then jumps.
+            // The epoch begins at its origin (docs/CONTRACT.md §6.1), then jumps.
             let d = if k == 0 { [0.0; 3] } else { [0.3, 0.2, -0.2] };
             p.offer(&cmd(k + 1, 1, true, d), J0, t).unwrap();
         }
@@ -1146,7 +1146,7 @@ fn peak_speed_after(log: &[(f64, Vector3<f64>)], from_s: f64) -> f64 {
 /// eval's slow final descent). Without the tremor notch the tremor rode on the reference (the
 /// servo-lag lead multiplies it by ≈ 4 at 10 Hz) and on the feed-forward (flipping its
 /// still-speed fade), and the command went down in bursts at several times the hand's speed;
-/// what meets a surface at that speed sets the contact force (docs/CONTACT.md §5, session 10).
+/// what meets a surface at that speed sets the contact force (docs/CONTACT.md §5).
 #[test]
 fn smooth_takes_a_slow_trembling_descent_steadily() {
     let w = 2.0 * std::f64::consts::PI * 9.0;

@@ -1,5 +1,5 @@
-//! The robot-site agent (DESIGN §1, §6): wires the controller (embedded simulator or a real
-//! MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
+//! The robot-site agent (docs/CONTRACT.md §1, §6): wires the controller (embedded simulator or a
+//! real MELFA over UDP), the control thread with the pipeline, the recorder and the Zenoh side.
 //!
 //! Start order: simulator → driver (NULL handshake, seeded from the encoders) → control thread
 //! → recorder → Zenoh. Stop order is the reverse, except that the control thread starts its
@@ -25,6 +25,10 @@ use std::sync::Arc;
 use teleop_protocol::Keys;
 use teleop_protocol::messages::{ControllerKind, SiteStatus};
 
+use crate::camera::output::SiteOutput;
+use crate::camera::source::SourceContext;
+use crate::camera::stream::StreamDeps;
+use crate::camera::{CameraHub, CameraThreads};
 use crate::config::{ControllerChoice, SiteConfig};
 use crate::kinematics::Chain;
 use crate::melfa::driver::{Driver, DriverConfig, HandIo};
@@ -76,6 +80,8 @@ pub struct RunningSite {
     sim: Option<SimHandle>,
     keys: Keys,
     live: Option<Arc<live::SiteLive>>,
+    cameras: Option<CameraThreads>,
+    camera_hub: Option<Arc<CameraHub>>,
 }
 
 impl std::fmt::Debug for RunningSite {
@@ -117,8 +123,8 @@ pub async fn start(
         };
     let mut dcfg = DriverConfig::new(robot).with_cycle(cfg.cycle());
     // The cycle-keeping thread asks for SCHED_FIFO + mlockall per `controller.realtime`
-    // (DESIGN §6.4); the control thread asks for the same policy one priority below it (the
-    // driver still coasts when the step is late, but the step is no longer starved by the
+    // (docs/CONTRACT.md §6.4); the control thread asks for the same policy one priority below it
+    // (the driver still coasts when the step is late, but the step is no longer starved by the
     // process's own bursts, e.g. at a shutdown).
     dcfg.realtime = cfg.controller.realtime;
     let control_rt = (
@@ -154,9 +160,11 @@ pub async fn start(
         .or_insert_with(|| cfg.pipeline.safety.enabled.to_string());
     metadata.insert("config".into(), cfg.to_json().to_string());
     metadata.insert("version".into(), env!("CARGO_PKG_VERSION").into());
+    let camera_models: Vec<_> = cfg.cameras.iter().map(crate::camera::model_of).collect();
     let record_options = RecordOptions {
         urdf: chain.urdf_text().to_owned(),
         tf_period_ns: (1e9 / cfg.publish.feedback_hz) as u64,
+        cameras: camera_models.clone(),
     };
     let recorder = match &cfg.record {
         Some(p) => Some(Recorder::start_with(p, metadata, record_options)?),
@@ -193,12 +201,13 @@ pub async fn start(
         Some(addr) => {
             let t_ns = wall_clock.wall_ns(crate::melfa::mono_now_ns());
             Some(Arc::new(
-                live::SiteLive::start(addr, chain.urdf_text(), t_ns).await?,
+                live::SiteLive::start(addr, chain.urdf_text(), t_ns, camera_models).await?,
             ))
         }
         None => None,
     };
-    let net = Net::start(
+    let camera_hub = (!cfg.cameras.is_empty()).then(|| CameraHub::new(&cfg.cameras));
+    let mut net = Net::start(
         net::zenoh_config(&cfg.zenoh)?,
         keys.clone(),
         info,
@@ -206,8 +215,32 @@ pub async fn start(
         recorder.as_ref().map(|r| r.sink()),
         wall_clock,
         live.clone(),
+        camera_hub.clone(),
     )
     .await?;
+    // The cameras last: their threads read the control thread's snapshots and feed Zenoh, the
+    // recorder and the live view, which are all up now.
+    let cameras = match &camera_hub {
+        Some(hub) => {
+            let output = SiteOutput {
+                publishers: net.take_camera_publishers(),
+                recorder: recorder.as_ref().map(|r| r.sink()),
+                live: live.clone(),
+            };
+            let deps = StreamDeps {
+                ctx: SourceContext {
+                    urdf: chain.urdf_text().to_owned(),
+                    world: cfg.sim.world.clone(),
+                    joints: Some(control.shared().clone()),
+                },
+                clock: wall_clock,
+                output: Arc::new(output),
+                notices: net.camera_notices(),
+            };
+            Some(CameraThreads::start(hub, deps).map_err(SiteError::Thread)?)
+        }
+        None => None,
+    };
     tracing::info!(
         "site up: cell {}, controller {:?} at {robot}, filter {}, state idle",
         cfg.cell,
@@ -221,6 +254,8 @@ pub async fn start(
         sim,
         keys,
         live,
+        cameras,
+        camera_hub,
     })
 }
 
@@ -235,12 +270,18 @@ impl RunningSite {
         self.sim.as_ref()
     }
 
+    /// The cameras' shared state (counters, keyframe requests, the delay ledger), when the site
+    /// has cameras.
+    pub fn cameras(&self) -> Option<&Arc<CameraHub>> {
+        self.camera_hub.as_ref()
+    }
+
     /// The live Foxglove view, when `foxglove.bind` is set.
     pub fn live(&self) -> Option<&live::SiteLive> {
         self.live.as_deref()
     }
 
-    /// The control thread's late steps and step-margin histogram (issue 16 item 3; see
+    /// The control thread's late steps and step-margin histogram (see
     /// [`control::ControlShared::step_margins`]).
     pub fn step_margins(&self) -> (u64, [u64; control::MARGIN_BUCKETS]) {
         self.control.shared().step_margins()
@@ -251,10 +292,10 @@ impl RunningSite {
         self.net.session()
     }
 
-    /// Stops everything in order (DESIGN §6.1, stopping the process is a hold): the control
-    /// thread holds first (brake to rest; commands are no longer read), then Zenoh closes, the
-    /// control thread ends once the arm is at rest (at most 2 s), the driver sends END, then the
-    /// recorder and the simulator stop. Returns the entries recorded.
+    /// Stops everything in order (docs/CONTRACT.md §6.1, stopping the process is a hold): the
+    /// control thread holds first (brake to rest; commands are no longer read), then Zenoh closes,
+    /// the control thread ends once the arm is at rest (at most 2 s), the driver sends END, then
+    /// the recorder and the simulator stop. Returns the entries recorded.
     pub async fn shutdown(self) -> Result<u64, SiteError> {
         Ok(self.shutdown_report().await?.recorded)
     }
@@ -268,8 +309,13 @@ impl RunningSite {
             recorder,
             sim,
             live,
+            cameras,
             ..
         } = self;
+        // The cameras first: they read the control thread and feed Zenoh and the recorder.
+        if let Some(c) = cameras {
+            tokio::task::spawn_blocking(move || c.stop()).await.ok();
+        }
         if let Some(l) = &live {
             let s = l.stats();
             tracing::info!(
@@ -283,8 +329,8 @@ impl RunningSite {
         let shared = control.shared().clone();
         control.begin_stop();
         // The Zenoh side stays up while the arm brakes (bounded, 2 s), so an e-stop during the
-        // controlled stop is still heard (DESIGN §6.1: e-stop wins); the wait runs off the async
-        // threads so the Zenoh tasks keep running on any runtime.
+        // controlled stop is still heard (docs/CONTRACT.md §6.1: e-stop wins); the wait runs off
+        // the async threads so the Zenoh tasks keep running on any runtime.
         let driver = tokio::task::spawn_blocking(move || control.stop())
             .await
             .ok()
