@@ -6,6 +6,9 @@
 //! - `@mcap/core`'s indexed reader (what Foxglove opens files with) reads the same session's
 //!   recording: summary, chunk indexes, every channel's schema, every message decoded; its
 //!   channels have the live view's topic and schema names (live = recorded);
+//! - with a camera, the same two clients find its channels: `/camera/{name}`
+//!   (`foxglove.CompressedVideo`, H.264 Annex B access units in base64, stamped with the capture
+//!   time), its latched `/camera/{name}/calibration` and its frame on `/tf`;
 //! - four viewers, one stalled (connected and subscribed, never reading): the stalled one's
 //!   frames are dropped and counted, the others receive at the feedback rate (judged on the
 //!   site's stamps, not wall time), the controller link is untouched. The 30 s version with
@@ -103,15 +106,28 @@ fn site_cfg(
 /// The advertised channels: every served topic once, with the channel table's schema name and
 /// encodings.
 fn check_channels(v: &Value, served: &[Topic]) {
+    check_channels_with(v, served, &[]);
+}
+
+/// [`check_channels`] for a view that also serves `extra` (topic, schema name) channels, the
+/// cameras'.
+fn check_channels_with(v: &Value, served: &[Topic], extra: &[(&str, &str)]) {
     let chans = v["channels"].as_array().unwrap();
     let got: BTreeSet<&str> = chans.iter().map(|c| c["topic"].as_str().unwrap()).collect();
-    let want: BTreeSet<&str> = served.iter().map(|t| t.name()).collect();
+    let want: BTreeSet<&str> = served
+        .iter()
+        .map(|t| t.name())
+        .chain(extra.iter().map(|(t, _)| *t))
+        .collect();
     assert_eq!(got, want, "{v}");
+    assert_eq!(chans.len(), want.len(), "each topic once: {v}");
     for c in chans {
-        let spec = Topic::from_name(c["topic"].as_str().unwrap())
-            .unwrap()
-            .spec();
-        assert_eq!(c["schemaName"], spec.schema_name, "{c}");
+        let topic = c["topic"].as_str().unwrap();
+        let schema_name = match Topic::from_name(topic) {
+            Some(t) => t.spec().schema_name,
+            None => extra.iter().find(|(t, _)| *t == topic).unwrap().1,
+        };
+        assert_eq!(c["schemaName"], schema_name, "{c}");
         assert_eq!(
             (c["encoding"].as_str(), c["schemaEncoding"].as_str()),
             (Some("json"), Some("jsonschema"))
@@ -262,6 +278,152 @@ async fn site_live_view_and_its_recording_through_the_official_clients() {
             .iter()
             .any(|n| n == "teleop")
     );
+}
+
+/// The test camera: the `pattern` source at 320×240 and 15 fps (light on a shared machine), an
+/// IDR every 0.5 s so a short viewing window holds several.
+fn pattern_camera() -> teleop_robot_site::camera::CameraConfig {
+    teleop_robot_site::camera::CameraConfig {
+        name: "front".into(),
+        source: "pattern".into(),
+        width: 320,
+        height: 240,
+        fps: 15,
+        keyframe_s: 0.5,
+        ..teleop_robot_site::camera::CameraConfig::sim_default()
+    }
+}
+
+/// One camera channel's tallies from video.cjs: every message a `foxglove.CompressedVideo` of
+/// the camera's frame, its `data` an Annex B access unit, stamped with the log time; every
+/// keyframe with SPS, PPS and an IDR slice; at least `min` messages and `keyframes` keyframes.
+fn check_video(v: &Value, frame_id: &str, min: u64, keyframes: u64) {
+    let n = v["messages"].as_u64().unwrap();
+    assert!(n >= min, "{n} messages: {v}");
+    assert_eq!(v["formats"], serde_json::json!(["h264"]), "{v}");
+    assert_eq!(v["frame_ids"], serde_json::json!([frame_id]), "{v}");
+    assert_eq!(v["annexb"], n, "base64 Annex B access units: {v}");
+    assert_eq!(v["stamped"], n, "timestamp = the message's log time: {v}");
+    let k = v["keyframes"].as_u64().unwrap();
+    assert!(k >= keyframes && k < n, "{k} keyframes of {n}: {v}");
+    assert_eq!(
+        v["idr_complete"], k,
+        "every keyframe with SPS, PPS, IDR: {v}"
+    );
+    assert_eq!(v["flag_mismatches"], 0, "{v}");
+    assert_eq!(v["seq_backwards"], 0, "{v}");
+    let sample = &v["sample"];
+    assert!(sample["data_bytes"].as_u64().unwrap() > 4, "{v}");
+    assert!(
+        sample["timestamp"]["sec"].as_u64().unwrap() > 1_600_000_000,
+        "wall clock: {v}"
+    );
+}
+
+/// A `foxglove.CameraCalibration` of the 320×240 test camera: K is 9 finite numbers, fx > 0.
+fn check_calibration(c: &Value, frame_id: &str) {
+    assert_eq!(c["frame_id"], frame_id, "{c}");
+    assert_eq!(
+        (c["width"].as_u64(), c["height"].as_u64()),
+        (Some(320), Some(240))
+    );
+    let k: Vec<f64> = c["K"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(k.len(), 9, "{c}");
+    assert!(
+        k.iter().all(|x| x.is_finite()) && k[0] > 0.0 && k[8] == 1.0,
+        "{c}"
+    );
+    assert_eq!(c["P"].as_array().unwrap().len(), 12, "{c}");
+}
+
+fn has_tf_pair(v: &Value, parent: &str, child: &str) -> bool {
+    v["tf_frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|p| p[0] == parent && p[1] == child)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_through_the_official_clients_live_and_in_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("camera.mcap");
+    let (port, fox) = (free_port(), free_port());
+    let mut cfg = site_cfg(port, fox, Some(&rec));
+    cfg.cameras = teleop_robot_site::camera::config::check_all(&[pattern_camera()]).unwrap();
+    let site = teleop_robot_site::site::start(&cfg, BTreeMap::new())
+        .await
+        .unwrap();
+    let addr = site.live().unwrap().local_addr();
+    let (video, calibration, frame) =
+        ("/camera/front", "/camera/front/calibration", "camera_front");
+    let cams = [
+        (video, "foxglove.CompressedVideo"),
+        (calibration, "foxglove.CameraCalibration"),
+    ];
+
+    // Two seconds of the video, its calibration and /tf, with at least two keyframes.
+    let mut args = viewer_args(addr, &["/tf", video, calibration], 10, 2);
+    args.extend(["--keyframes".into(), "2".into()]);
+    let (ok, v) = node("foxglove_view.cjs", args).await;
+    assert!(ok, "{v}");
+    check_channels_with(&v, SITE_LIVE, &cams);
+    assert!(v["decode_errors"].as_array().unwrap().is_empty(), "{v}");
+    eprintln!("live {video}: {}", v["video"][video]);
+    check_video(&v["video"][video], frame, 10, 2);
+    assert_eq!(v["counts"][video], v["video"][video]["messages"], "{v}");
+    // Latched: sent once, at once, on subscribing (the site published it at start).
+    assert_eq!(v["counts"][calibration], 1, "{v}");
+    check_calibration(&v["samples"][calibration], frame);
+    assert!(has_tf_pair(&v, "base", frame), "{}", v["tf_frames"]);
+    assert!(has_tf_pair(&v, "base", "shoulder"), "{}", v["tf_frames"]);
+
+    // A second viewer gets the calibration again, and still the robot's own channels.
+    let mut topics = FOUR.to_vec();
+    topics.push(calibration);
+    let (ok, again) = node("foxglove_view.cjs", viewer_args(addr, &topics, 3, 0)).await;
+    assert!(ok, "{again}");
+    assert_eq!(again["counts"][calibration], 1, "{again}");
+    check_calibration(&again["samples"][calibration], frame);
+    assert!(
+        again["video"].as_object().unwrap().is_empty(),
+        "not subscribed: {again}"
+    );
+    check_samples(&again);
+    site.shutdown().await.unwrap();
+
+    let (ok, m) = node("mcap_check.cjs", vec![rec.display().to_string()]).await;
+    assert!(ok, "{m}");
+    let recorded: BTreeMap<&str, &str> = m["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            (
+                c["topic"].as_str().unwrap(),
+                c["schemaName"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    for (t, schema) in cams {
+        assert_eq!(recorded.get(t), Some(&schema), "{m}");
+    }
+    // The recording holds the whole run, the live viewer saw two seconds of it.
+    let n = m["counts"][video].as_u64().unwrap();
+    let live = v["counts"][video].as_u64().unwrap();
+    assert!(n > 0 && n >= live, "{n} recorded, {live} seen live: {m}");
+    eprintln!("recorded {video}: {}", m["video"][video]);
+    check_video(&m["video"][video], frame, 10, 2);
+    assert_eq!(m["video"][video]["first_keyframe"], true, "{m}");
+    assert_eq!(m["counts"][calibration], 1, "{m}");
+    check_calibration(&m["samples"][calibration], frame);
+    assert!(has_tf_pair(&m, "base", frame), "{}", m["tf_frames"]);
+    assert_eq!(m["samples"]["/tf"][0][0], "base", "{m}");
 }
 
 /// Waits (up to 10 s) until the site's Foxglove server counts `n` viewers connected.
