@@ -237,8 +237,35 @@ mod tests {
 mod layout_tests {
     use super::*;
 
-    /// Every channel the shipped layout (docs/foxglove/teleop-layout.json) reads is one of ours,
-    /// or an output of its own user script.
+    /// A camera's channel (`/camera/{name}`, `/camera/{name}/calibration`, docs/CONTRACT.md §9)
+    /// with a valid camera name.
+    fn is_camera_topic(topic: &str) -> bool {
+        let Some(rest) = topic.strip_prefix("/camera/") else {
+            return false;
+        };
+        let name = rest.strip_suffix("/calibration").unwrap_or(rest);
+        let t = crate::camera::CameraTopics::of(name);
+        teleop_protocol::camera::CameraName::new(name).is_ok()
+            && (topic == t.video || topic == t.calibration)
+    }
+
+    #[test]
+    fn camera_topics_are_told_from_others() {
+        assert!(is_camera_topic("/camera/sim"));
+        assert!(is_camera_topic("/camera/front_2/calibration"));
+        for t in [
+            "/camera/",
+            "/camera/Sim",
+            "/camera/a/b",
+            "/camera/sim/calib",
+            "/site/camera",
+        ] {
+            assert!(!is_camera_topic(t), "{t}");
+        }
+    }
+
+    /// Every channel the shipped layout (docs/foxglove/teleop-layout.json) reads is one of ours
+    /// (a camera's for the default `sim` camera), or an output of its own user script.
     #[test]
     fn the_layout_reads_only_our_channels() {
         let text = include_str!("../../docs/foxglove/teleop-layout.json");
@@ -248,7 +275,10 @@ mod layout_tests {
             match v {
                 serde_json::Value::Object(m) => {
                     for (k, x) in m {
-                        if matches!(k.as_str(), "value" | "topicPath" | "topic") {
+                        if matches!(
+                            k.as_str(),
+                            "value" | "topicPath" | "topic" | "imageTopic" | "calibrationTopic"
+                        ) {
                             if let Some(s) = x.as_str() {
                                 out.push(s.to_owned());
                             }
@@ -268,9 +298,20 @@ mod layout_tests {
         for p in paths {
             let topic = p.split('.').next().unwrap();
             assert!(
-                Topic::from_name(topic).is_some() || topic.starts_with("/studio_script/"),
+                Topic::from_name(topic).is_some()
+                    || is_camera_topic(topic)
+                    || topic.starts_with("/studio_script/"),
                 "the layout reads {p}, not a channel of ours"
             );
         }
+        // The Image panel shows the default `sim` camera with its calibration, and is placed.
+        let sim = crate::camera::CameraTopics::of("sim");
+        let image = &v["configById"]["Image!camera"]["imageMode"];
+        assert_eq!(image["imageTopic"], sim.video.as_str(), "{image}");
+        assert_eq!(image["calibrationTopic"], sim.calibration.as_str());
+        assert!(
+            text.contains("\"first\": \"Image!camera\""),
+            "in the layout tree"
+        );
     }
 }
