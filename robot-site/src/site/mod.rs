@@ -212,10 +212,12 @@ pub async fn start(
         keys.clone(),
         info,
         control.shared().clone(),
-        recorder.as_ref().map(|r| r.sink()),
         wall_clock,
-        live.clone(),
-        camera_hub.clone(),
+        net::NetSinks {
+            recorder: recorder.as_ref().map(|r| r.sink()),
+            live: live.clone(),
+            cameras: camera_hub.clone(),
+        },
     )
     .await?;
     // The cameras last: their threads read the control thread's snapshots and feed Zenoh, the

@@ -438,6 +438,18 @@ impl Inner {
     }
 }
 
+/// What the Zenoh side feeds besides Zenoh: the recording, the live Foxglove view, the cameras'
+/// status and delay ledger.
+#[derive(Default)]
+pub struct NetSinks {
+    /// The recorder's queue.
+    pub recorder: Option<RecordSink>,
+    /// The live Foxglove view.
+    pub live: Option<Arc<SiteLive>>,
+    /// The cameras.
+    pub cameras: Option<Arc<CameraHub>>,
+}
+
 /// A running Zenoh side. Dropping it undeclares everything.
 pub struct Net {
     inner: Arc<Inner>,
@@ -505,11 +517,14 @@ impl Net {
         keys: Keys,
         info: NetInfo,
         shared: Arc<ControlShared>,
-        recorder: Option<RecordSink>,
         clock: WallClock,
-        live: Option<Arc<SiteLive>>,
-        cameras: Option<Arc<CameraHub>>,
+        sinks: NetSinks,
     ) -> Result<Self, NetError> {
+        let NetSinks {
+            recorder,
+            live,
+            cameras,
+        } = sinks;
         let session = zenoh::open(zcfg).await.map_err(zerr)?;
         let (ev_tx, ev_rx) = tokio::sync::mpsc::channel::<Outgoing>(256);
         let inner = Arc::new(Inner {

@@ -3,6 +3,8 @@
 //! it to MCAP, and keeps driving when a camera fails. One binary for the area; `scripts/test` runs
 //! one module at a time.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
+
 mod faults;
 mod stream;
 
