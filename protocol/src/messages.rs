@@ -1,4 +1,5 @@
-//! The messages of DESIGN §5. Field names are the external contract: add fields, never rename.
+//! The messages of docs/CONTRACT.md §5. Field names are the external contract: add fields, never
+//! rename.
 //!
 //! Units are SI (m, rad, s, N, N·m); quaternions are `[x, y, z, w]`; rotation deltas are rotation
 //! vectors (axis × angle, rad) in the base frame; `t_ns` is nanoseconds since the Unix epoch on
@@ -40,7 +41,7 @@ pub struct DeltaCommand {
     /// Gripper command, 0 open … 1 closed; absent means unchanged.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gripper: Option<f64>,
-    /// The operator's latency-ledger stamps (extension, issue 16; absent from older operators).
+    /// The operator's latency-ledger stamps (extension; absent from older operators).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stamps: Option<CmdStamps>,
 }
@@ -109,7 +110,7 @@ pub struct EePose {
     pub commanded: Option<Pose>,
 }
 
-/// The robot site's state (DESIGN §6.1).
+/// The robot site's state (docs/CONTRACT.md §6.1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SiteState {
@@ -141,7 +142,7 @@ impl SiteState {
     }
 }
 
-/// The motion filter selected at the site (DESIGN §6.3).
+/// The motion filter selected at the site (docs/CONTRACT.md §6.3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FilterKind {
@@ -253,11 +254,11 @@ pub struct Counters {
     /// Faults entered.
     pub faults: u64,
     /// Commands from the lease holder that could not move the arm because its clock offset was
-    /// unknown (extension, DESIGN §6.2; absent from older sites).
+    /// unknown (extension, docs/CONTRACT.md §6.2; absent from older sites).
     #[serde(default)]
     pub unsynced: u64,
     /// Epochs refused because their first command was far from the origin (`epoch_not_at_origin`,
-    /// extension, DESIGN §6.1).
+    /// extension, docs/CONTRACT.md §6.1).
     #[serde(default)]
     pub epoch_not_at_origin: u64,
     /// Recorder entries dropped because its byte budget was full (extension).
@@ -298,11 +299,12 @@ pub struct SiteStatus {
     /// (extension): `singularity`, `reach`, `joint_limit`, `workspace`, `branch`; `null` when not.
     #[serde(default)]
     pub limit: Option<String>,
-    /// The latency ledger over the last seconds (extension, issue 16): p50/p99 per stage from the
+    /// The latency ledger over the last seconds (extension): p50/p99 per stage from the
     /// VR sample to the measured motion; `null` when no command went through.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ledger_ms: Option<LedgerMs>,
-    /// The contact mode (extension, DESIGN §6.3a): `off` or `stiffness`; absent from older sites.
+    /// The contact mode (extension, docs/CONTRACT.md §6.3a): `off` or `stiffness`; absent from
+    /// older sites.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contact: Option<String>,
     /// One entry per configured camera (extension; empty when the site has none).
@@ -380,6 +382,8 @@ pub enum EventKind {
     State,
     /// Fault or e-stop cleared.
     Reset,
+    /// A camera failed or came back (extension; the site keeps driving either way).
+    Camera,
 }
 
 /// Site → all, `teleop/{cell}/site/events`.

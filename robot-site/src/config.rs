@@ -1,5 +1,5 @@
-//! Site configuration (DESIGN §8): TOML parsed into raw structs that reject unknown keys by
-//! name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
+//! Site configuration (docs/CONTRACT.md §8): TOML parsed into raw structs that reject unknown keys
+//! by name, the command line's [`Overrides`] applied, then validated once into [`SiteConfig`]
 //! ([`SiteConfig::effective`]). The only place configuration is checked, and it checks what
 //! will run, after every override; it does no I/O beyond reading the file it is given.
 
@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use teleop_protocol::CellId;
 use teleop_protocol::messages::FilterKind;
 
+use crate::camera::config::{CameraConfig, CameraSpec};
 use crate::melfa::realtime::RtPolicy;
 use crate::melfa::sim::SimSection;
 use crate::pipeline::admittance::{ContactConfig, ContactConfigError};
@@ -52,12 +53,26 @@ pub enum ConfigError {
         /// The serializer's message.
         message: String,
     },
+    /// A key the subcommand cannot use (it sets that value itself, or has nothing it applies
+    /// to): refused by name rather than ignored.
+    #[error("config: {key} is not used by `{by}`: {why}; remove it from the file for `{by}`")]
+    NotUsed {
+        /// Dotted key.
+        key: String,
+        /// The subcommand.
+        by: &'static str,
+        /// What that subcommand does instead.
+        why: &'static str,
+    },
     /// The pipeline section is invalid.
     #[error("config: pipeline: {0}")]
     Pipeline(#[from] crate::pipeline::config::ConfigError),
     /// The `[contact]` section is invalid.
     #[error("config: {0}")]
     Contact(#[from] ContactConfigError),
+    /// A `[[camera]]` table is invalid (the message names the table and the key).
+    #[error("config: {0}")]
+    Camera(#[from] crate::camera::config::CameraConfigError),
 }
 
 /// Zenoh session mode.
@@ -150,7 +165,7 @@ pub struct ControllerConfig {
     /// SCHED_FIFO + mlockall on the cycle-keeping threads (the driver's and the embedded
     /// simulator's): `"auto"` (default: when the process may, else one warning line), `"on"`
     /// (`check` fails when not permitted), `"off"`. The old booleans still load (`true` = on,
-    /// `false` = off). DESIGN §6.4, docs/DEPLOY.md.
+    /// `false` = off). docs/CONTRACT.md §6.4, docs/DEPLOY.md.
     #[serde(deserialize_with = "realtime_policy")]
     pub realtime: RtPolicy,
     /// First bit of the gripper's hand-output window (900 on CR800).
@@ -235,8 +250,8 @@ pub struct LeaseConfig {
     pub ttl_ms: u64,
     /// Clock-sync queries per second to the lease holder.
     pub clock_sync_hz: f64,
-    /// Answer the DESIGN §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default true).
-    /// The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
+    /// Answer the docs/CONTRACT.md §4 selector `teleop/{cell}/site/lease?op=ID;action=…` (default
+    /// true). The keyed form `teleop/{cell}/site/lease/{op}?action=…` is always served; set this to
     /// false behind a router whose ACL grants each operator its own lease key
     /// (docs/SECURITY.md), and the legacy key then answers `granted: false` naming the keyed
     /// form.
@@ -273,10 +288,13 @@ pub struct RawSiteConfig {
     pub record: Option<PathBuf>,
     /// `[foxglove] bind`: the live Foxglove view (off unless set).
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world (used with `controller.kind = "sim"`).
     pub sim: SimSection,
+    /// `[[camera]]` tables; absent: none, or the default `sim` camera where the command line
+    /// asks for it ([`Overrides::default_camera`]); `camera = []` is none at all.
+    pub camera: Option<Vec<CameraConfig>>,
 }
 
 /// Validated configuration.
@@ -298,18 +316,20 @@ pub struct SiteConfig {
     pub record: Option<PathBuf>,
     /// The live Foxglove view.
     pub foxglove: teleop_viz::FoxgloveConfig,
-    /// Contact behaviour (DESIGN §6.3a).
+    /// Contact behaviour (docs/CONTRACT.md §6.3a).
     pub contact: ContactConfig,
     /// The embedded simulator's world.
     pub sim: SimSection,
+    /// The cameras, checked (their tables are in `CameraSpec::table`).
+    pub cameras: Vec<CameraSpec>,
 }
 
-/// What the command line sets over the file (DESIGN §8): `--cell`, `--robot` / `--sim`,
+/// What the command line sets over the file (docs/CONTRACT.md §8): `--cell`, `--robot` / `--sim`,
 /// `--filter`, `--record`, `--listen`, `--connect`, `--mode`, `--realtime`. The site reads no environment
 /// variable for its configuration (`RUST_LOG` only sets the log filter).
 ///
 /// Applied by [`SiteConfig::effective`] *before* the one validation, so a flag can never
-/// bring in a combination the file alone would be refused for (issue 12 item 3).
+/// bring in a combination the file alone would be refused for.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Overrides {
     /// `--cell`.
@@ -332,6 +352,11 @@ pub struct Overrides {
     pub realtime: Option<RtPolicy>,
     /// `--foxglove ADDR` (`foxglove.bind`).
     pub foxglove: Option<SocketAddr>,
+    /// With the embedded simulator and no `[[camera]]` key in the file, stream the default
+    /// `sim` camera (`run --sim` and `demo` set it).
+    pub default_camera: bool,
+    /// `--no-camera`: no camera at all, whatever the file says.
+    pub no_camera: bool,
 }
 
 /// Which values came from the command line, so a refusal can say where they came from.
@@ -400,8 +425,9 @@ impl SiteConfig {
         Self::from_raw_with(raw, &Overrides::default())
     }
 
-    /// The effective configuration of every entry path (`run`, `check`, `print-config`): the
-    /// file (or the defaults), then every override, then one validation of the result.
+    /// The effective configuration of every entry path (`run`, `check`, `print-config`, and
+    /// `demo` and `eval`, which then refuse by name what they cannot use): the file (or the
+    /// defaults), then every override, then one validation of the result.
     pub fn effective(file: Option<&Path>, overrides: &Overrides) -> Result<Self, ConfigError> {
         let raw = match file {
             Some(p) => RawSiteConfig::load(p)?,
@@ -465,6 +491,15 @@ impl SiteConfig {
             pipeline.filter = f;
         }
         pipeline.cycle_s = raw.controller.cycle_ms * 1e-3;
+        let tables = match (o.no_camera, raw.camera) {
+            (true, _) => Vec::new(),
+            (false, Some(t)) => t,
+            (false, None) if o.default_camera && raw.controller.kind == ControllerChoice::Sim => {
+                vec![CameraConfig::sim_default()]
+            }
+            (false, None) => Vec::new(),
+        };
+        let cameras = crate::camera::config::check_all(&tables)?;
         let cfg = Self {
             cell,
             zenoh: raw.zenoh,
@@ -476,6 +511,7 @@ impl SiteConfig {
             foxglove: raw.foxglove,
             contact: raw.contact,
             sim: raw.sim,
+            cameras,
         };
         cfg.check(Origins::of(o))?;
         Ok(cfg)
@@ -541,7 +577,7 @@ impl SiteConfig {
         if self.publish.status_hz < 5.0 {
             return Err(ConfigError::Invalid {
                 key: "publish.status_hz",
-                problem: "must be at least 5 Hz (DESIGN §4)".into(),
+                problem: "must be at least 5 Hz (docs/CONTRACT.md §4)".into(),
             });
         }
         if self.lease.clock_sync_hz < 2.0 {
@@ -588,7 +624,21 @@ impl SiteConfig {
             "foxglove": self.foxglove,
             "contact": self.contact,
             "sim": self.sim,
+            "camera": self.camera_tables(),
         })
+    }
+
+    /// The cameras as `[[camera]]` tables, their poses resolved (so a printed configuration
+    /// loads back to the same cameras).
+    pub fn camera_tables(&self) -> Vec<CameraConfig> {
+        self.cameras
+            .iter()
+            .map(|c| CameraConfig {
+                pose_m: Some(c.pose_m),
+                rpy_rad: Some(c.rpy_rad),
+                ..c.table.clone()
+            })
+            .collect()
     }
 
     /// The effective configuration as a file: every key with the value it resolved to (unset
@@ -609,7 +659,40 @@ impl SiteConfig {
             foxglove: self.foxglove.clone(),
             contact: self.contact.clone(),
             sim: self.sim.clone(),
+            camera: Some(self.camera_tables()),
         })
+    }
+
+    /// The dotted keys (`zenoh.listen`, `pipeline.smooth.k_pos_per_s`, `record`, …) whose
+    /// values differ from the defaults, sorted. A key written with its default value is not
+    /// listed: it changes nothing.
+    pub fn keys_set(&self) -> Result<Vec<String>, ConfigError> {
+        let table = |c: &SiteConfig| {
+            toml::Value::try_from(c.to_raw()?).map_err(|e| ConfigError::Print {
+                section: "the file",
+                message: e.to_string(),
+            })
+        };
+        let mut keys = Vec::new();
+        differing_keys("", &table(self)?, &table(&Self::defaults()?)?, &mut keys);
+        keys.sort();
+        Ok(keys)
+    }
+
+    /// Refuses, by name, the first key set in this configuration ([`SiteConfig::keys_set`]) for
+    /// which `unused` gives a reason: a subcommand that honours only part of the file says so
+    /// instead of running without the rest. The reason says what `by` does instead.
+    pub fn refuse_unused(
+        &self,
+        by: &'static str,
+        unused: impl Fn(&str) -> Option<&'static str>,
+    ) -> Result<(), ConfigError> {
+        for key in self.keys_set()? {
+            if let Some(why) = unused(&key) {
+                return Err(ConfigError::NotUsed { key, by, why });
+            }
+        }
+        Ok(())
     }
 
     /// [`SiteConfig::to_raw`] as TOML text.
@@ -618,6 +701,37 @@ impl SiteConfig {
             section: "the file",
             message: e.to_string(),
         })
+    }
+}
+
+/// Whether dotted `key` is `section` or lies inside it (`zenoh.listen` in `zenoh`).
+pub fn key_in(key: &str, section: &str) -> bool {
+    key.strip_prefix(section)
+        .is_some_and(|rest| rest.is_empty() || rest.starts_with('.'))
+}
+
+/// Appends to `out` the dotted keys where `a` and `b` differ: tables are compared key by key,
+/// anything else (arrays included) as a whole.
+fn differing_keys(prefix: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+    let join = |k: &str| {
+        if prefix.is_empty() {
+            k.to_owned()
+        } else {
+            format!("{prefix}.{k}")
+        }
+    };
+    match (a, b) {
+        (toml::Value::Table(ta), toml::Value::Table(tb)) => {
+            for (k, va) in ta {
+                match tb.get(k) {
+                    Some(vb) => differing_keys(&join(k), va, vb, out),
+                    None => out.push(join(k)),
+                }
+            }
+            out.extend(tb.keys().filter(|k| !ta.contains_key(*k)).map(|k| join(k)));
+        }
+        _ if a != b => out.push(prefix.to_owned()),
+        _ => {}
     }
 }
 
@@ -743,6 +857,50 @@ mod tests {
             let e = SiteConfig::parse(bad, "t").unwrap_err().to_string();
             assert!(e.contains(key), "{e} should name {key}");
         }
+    }
+
+    #[test]
+    fn keys_set_names_what_differs_from_the_defaults() {
+        assert!(
+            SiteConfig::defaults()
+                .unwrap()
+                .keys_set()
+                .unwrap()
+                .is_empty()
+        );
+        // A default value written out changes nothing and is not listed.
+        let c = SiteConfig::parse(
+            "cell = \"cell1\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:7999\"]\n\
+             [pipeline]\nfilter = \"smooth\"\n[pipeline.smooth]\nk_pos_per_s = 9.0\n\
+             [sim.world]\ntable_z_m = 0.0\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            c.keys_set().unwrap(),
+            [
+                "pipeline.smooth.k_pos_per_s",
+                "sim.world.table_z_m",
+                "zenoh.listen"
+            ]
+        );
+        let e = c
+            .refuse_unused("eval", |k| {
+                (!key_in(k, "pipeline")).then_some("it runs in-process")
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sim.world.table_z_m is not used by `eval`"),
+            "{e}"
+        );
+        assert!(
+            e.ends_with("it runs in-process; remove it from the file for `eval`"),
+            "{e}"
+        );
+        assert!(c.refuse_unused("x", |_| None).is_ok());
+        assert!(key_in("zenoh.listen", "zenoh") && key_in("record", "record"));
+        assert!(!key_in("recording", "record") && !key_in("zenoh", "zenoh.listen"));
     }
 
     #[test]

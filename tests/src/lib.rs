@@ -71,7 +71,7 @@ pub struct ScriptedOperator {
     _clock: zenoh::query::Queryable<()>,
     /// Next sequence number.
     pub seq: u64,
-    /// Which lease key [`Self::lease`] and [`Self::spawn_renewer`] query (DESIGN §4's by
+    /// Which lease key [`Self::lease`] and [`Self::spawn_renewer`] query (docs/CONTRACT.md §4's by
     /// default).
     pub lease_form: teleop_protocol::keys::LeaseForm,
 }
@@ -236,8 +236,8 @@ pub fn run_python(script: &str, args: &[&str]) -> anyhow::Result<serde_json::Val
 /// The site's defaults for a test, with `controller.realtime = "auto"` said explicitly: the
 /// simulator is as strict as a controller (one held or overwritten cycle at speed is an
 /// acceleration alarm), so every test that moves the arm needs the driver's and the simulator's
-/// cycle threads to keep time on a 2-core machine shared with other tests (issue 13 item 4: "tests
-/// run with it off unless they need it" — these do). Without the permission (not root, no rtprio
+/// cycle threads to keep time on a 2-core machine shared with other tests (tests run with it off
+/// unless they need it; these do). Without the permission (not root, no rtprio
 /// limit) it warns and runs normally. Use it wherever a test would call `SiteConfig::defaults()`.
 pub fn site_defaults() -> anyhow::Result<teleop_robot_site::config::SiteConfig> {
     let mut cfg = teleop_robot_site::config::SiteConfig::defaults()?;
@@ -355,7 +355,7 @@ pub async fn wait_state(
     anyhow::bail!("never reached {want:?}; last status {last:?}")
 }
 
-/// Starts `bin run --sim --realtime auto --listen <free port> <extra…>` as a child process (stderr
+/// Starts `bin run --sim --no-camera --realtime auto --listen <free port> <extra…>` as a child process (stderr
 /// to `log`; a later `--realtime` in `extra` wins);
 /// returns it with its endpoint once the endpoint accepts connections. A site that exits before
 /// listening (its free port was taken meanwhile) is started again on another port, twice at
@@ -370,7 +370,15 @@ pub fn spawn_site_process(
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let mut site = ChildGuard(
             std::process::Command::new(bin)
-                .args(["run", "--sim", "--realtime", "auto", "--listen", &endpoint])
+                .args([
+                    "run",
+                    "--sim",
+                    "--no-camera",
+                    "--realtime",
+                    "auto",
+                    "--listen",
+                    &endpoint,
+                ])
                 .args(extra)
                 .env("RUST_LOG", "info,zenoh=warn")
                 .stdin(std::process::Stdio::null())

@@ -2,6 +2,7 @@
 //! file filled CI's disk). A module per former test file; `scripts/test` runs one module at a time.
 
 mod camera;
+mod cli;
 mod config_props;
 mod fuzz_regressions;
 mod rosbridge_ws;

@@ -1,4 +1,4 @@
-//! Offline lockstep evaluation (DESIGN §8 `eval`) of the stack that ships: the synthetic
+//! Offline lockstep evaluation (docs/CONTRACT.md §8 `eval`) of the stack that ships: the synthetic
 //! operator, the site's intake, the control cycle and the driver's shaper against the
 //! controller-simulator core, all on one injected clock with no sockets and no threads, so a run
 //! is deterministic for its seed and runs far faster than real time.
@@ -64,8 +64,8 @@ pub enum EvalError {
     /// A filter variant name is unknown.
     #[error(
         "unknown filter variant {0:?}; expected none, paper, paper+safety, smooth, smooth-safety, \
-         or smooth~TUNE with TUNE one of s5, s9, no-euro, no-deadband, no-gate, no-tracker, \
-         no-otg, no-notch"
+         or smooth~TUNE with TUNE one of slow, no-notch-4hz, no-notch, no-euro, no-deadband, \
+         no-gate, no-tracker, no-otg"
     )]
     Variant(String),
     /// A link profile name is unknown.
@@ -101,6 +101,9 @@ pub enum EvalError {
     /// The worker pool could not be started.
     #[error("eval worker pool: {0}")]
     Pool(#[from] rayon::ThreadPoolBuildError),
+    /// The `--config` file, or a key of it eval cannot use.
+    #[error("{0}")]
+    Config(#[from] crate::config::ConfigError),
 }
 
 /// A filter with the safety layer on or off.
@@ -114,18 +117,19 @@ pub struct Variant {
     pub tune: SmoothTune,
 }
 
-/// `smooth` parameter sets for before/after and per-stage comparisons in one run (issue 16
-/// item 4): `smooth~s5` is the filter as session 5 shipped it, `smooth~s9` as session 9 did
-/// (no tremor notch, 4 Hz feed-forward); the `no-*` sets take one stage of today's filter out
-/// (`no-notch`: the tremor notch; its share of the lag or of the contact force is what they
-/// change).
+/// `smooth` parameter sets for comparisons in one run: `smooth~slow` is a slower set
+/// ([`SmoothConfig::slow`]), `smooth~no-notch-4hz` the filter without its tremor notch and with
+/// the feed-forward low-passed at 4 Hz; the other `no-*` sets take one stage of today's filter
+/// out (`no-notch`: the tremor notch alone; its share of the lag or of the contact force is what
+/// they change).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SmoothTune {
     /// Today's defaults ([`SmoothConfig::default`]).
     #[default]
     Current,
-    /// Session 5's defaults (before the lag cut).
-    Session5,
+    /// The slower set, [`SmoothConfig::slow`]: gain 5 /s, `v_max` 0.25 m/s, jerk 20 m/s³, a
+    /// 30 mm glitch gate, no tremor notch, 4 Hz feed-forward.
+    Slow,
     /// One Euro off (cut-offs far above the sample rate: the filter passes the samples).
     NoEuro,
     /// Deadband off (zero radius, no hysteresis).
@@ -136,16 +140,16 @@ pub enum SmoothTune {
     NoTracker,
     /// The OTG's jerk and acceleration limits lifted (1e6).
     NoOtg,
-    /// Session 9's defaults (before the tremor notch and the 6 Hz feed-forward).
-    Session9,
+    /// The tremor notch off and the feed-forward low-passed at 4 Hz instead of 6 Hz.
+    NoNotch4Hz,
     /// The tremor notch off (everything else as today).
     NoNotch,
 }
 
 impl SmoothTune {
     const NAMES: [(&'static str, SmoothTune); 8] = [
-        ("s5", SmoothTune::Session5),
-        ("s9", SmoothTune::Session9),
+        ("slow", SmoothTune::Slow),
+        ("no-notch-4hz", SmoothTune::NoNotch4Hz),
         ("no-notch", SmoothTune::NoNotch),
         ("no-euro", SmoothTune::NoEuro),
         ("no-deadband", SmoothTune::NoDeadband),
@@ -167,8 +171,8 @@ impl SmoothTune {
         let mut c = base.clone();
         match self {
             SmoothTune::Current => {}
-            SmoothTune::Session5 => c = SmoothConfig::session5(),
-            SmoothTune::Session9 => {
+            SmoothTune::Slow => c = SmoothConfig::slow(),
+            SmoothTune::NoNotch4Hz => {
                 c.tremor_notch_hz = 0.0;
                 c.ff_cutoff_hz = 4.0;
             }
@@ -212,7 +216,7 @@ impl Variant {
         }
     }
 
-    /// Label used in tables: `paper`, `paper+safety`, `smooth`, `smooth~s5`, …
+    /// Label used in tables: `paper`, `paper+safety`, `smooth`, `smooth~slow`, …
     pub fn label(&self) -> String {
         let f = match (self.filter, self.tune.name()) {
             (FilterKind::Smooth, Some(t)) => format!("smooth~{t}"),
@@ -290,6 +294,80 @@ pub fn parse_tasks(s: &str) -> Result<Vec<TaskName>, EvalError> {
         .collect()
 }
 
+/// `eval --filters` when neither it nor `--config` is given.
+pub const DEFAULT_FILTERS: &str = "none,paper,paper+safety,smooth";
+
+/// What an `eval` runs, from its command line: the pipeline every variant starts from, the
+/// site's `[contact]`, and the variants.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// The `[pipeline]` each variant starts from (each sets `filter` and `safety.enabled`).
+    pub base: PipelineConfig,
+    /// `[contact]` of every run.
+    pub contact: ContactConfig,
+    /// The variants, in order.
+    pub variants: Vec<Variant>,
+}
+
+impl EvalPlan {
+    /// `--config FILE`, `--filters` and `--contact` as given. The file is the site's
+    /// configuration, parsed and validated like `run`'s ([`SiteConfig::effective`]); eval uses
+    /// its `[pipeline]` and `[contact]` and refuses, by name, any other key the file sets
+    /// ([`check_eval_config`]). Without `--filters`, a file's own configuration is the one
+    /// variant run (its filter and safety switch); without either, [`DEFAULT_FILTERS`].
+    /// `--contact` sets the mode over the file's `[contact]`.
+    ///
+    /// [`SiteConfig::effective`]: crate::config::SiteConfig::effective
+    pub fn from_args(
+        config: Option<&std::path::Path>,
+        filters: Option<&str>,
+        contact: Option<&str>,
+    ) -> Result<Self, EvalError> {
+        let site = match config {
+            Some(path) => {
+                let cfg = crate::config::SiteConfig::effective(
+                    Some(path),
+                    &crate::config::Overrides::default(),
+                )?;
+                check_eval_config(&cfg)?;
+                Some(cfg)
+            }
+            None => None,
+        };
+        let (base, mut contact_cfg) = match &site {
+            Some(c) => (c.pipeline.clone(), c.contact.clone()),
+            None => (PipelineConfig::default(), ContactConfig::default()),
+        };
+        if let Some(m) = contact {
+            contact_cfg.mode = parse_contact_mode(m)?;
+        }
+        let variants = match (filters, &site) {
+            (Some(f), _) => parse_variants(f)?,
+            (None, Some(c)) => vec![Variant::new(c.pipeline.filter, c.pipeline.safety.enabled)],
+            (None, None) => parse_variants(DEFAULT_FILTERS)?,
+        };
+        Ok(EvalPlan {
+            base,
+            contact: contact_cfg,
+            variants,
+        })
+    }
+}
+
+/// Eval runs the pipeline, the driver's side and the simulator in-process on the CR800-D cycle
+/// (3.5 ms), in an empty world or the tasks' fixtures: of the site's configuration it uses
+/// `[pipeline]` and `[contact]`. Any other key set in the file is refused by name.
+pub fn check_eval_config(cfg: &crate::config::SiteConfig) -> Result<(), EvalError> {
+    use crate::config::key_in;
+    cfg.refuse_unused("eval", |k| {
+        (!(key_in(k, "pipeline") || key_in(k, "contact"))).then_some(
+            "eval runs the pipeline and the simulator in-process, in lockstep on the 3.5 ms \
+             cycle, and takes only [pipeline] and [contact] from the file",
+        )
+    })?;
+    Ok(())
+}
+
 /// One run's parameters.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
@@ -306,9 +384,9 @@ pub struct RunSpec {
     pub latency_ns: u64,
     /// The site's `[contact]` (default: stiffness mode).
     pub contact: ContactConfig,
-    /// The simulator touches the task's fixtures (`true`) or an empty world (`false`, what
-    /// `eval` and `demo` run unless `--fixtures`: with fixtures the synthetic operator's
-    /// approaches end in force holds and collision alarms today, docs/CONTACT.md).
+    /// The simulator's world holds the table and the task's fixtures as the task reaches them
+    /// (`true`, `--fixtures`: contact tasks touch them, docs/CONTACT.md) or is empty (`false`,
+    /// what `eval` and `demo` run without `--fixtures`).
     pub fixtures: bool,
 }
 
@@ -490,7 +568,7 @@ pub fn run_with(
     run_traced(spec, profile, base, dcfg, None, None)
 }
 
-/// Issue 16's ledger check on one run (today's pipeline defaults, the eval's driver): the run's
+/// The ledger check on one run (today's pipeline defaults, the eval's driver): the run's
 /// metrics and its ledger against the hand-to-motion delay measured from the run's ground truth
 /// ([`ledger_check`]).
 pub fn run_ledger_check(
@@ -671,7 +749,7 @@ fn pose_sample(t_s: f64, iso: &nalgebra::Isometry3<f64>) -> PoseSample {
 }
 
 /// Runs every (task, seed, variant) on every core and writes one table per variant, or the JSON
-/// object of DESIGN §9 when `json`. Progress goes to `progress` (stderr in the CLI).
+/// object of docs/CONTRACT.md §9 when `json`. Progress goes to `progress` (stderr in the CLI).
 pub fn run_eval(
     tasks: &[TaskName],
     seeds: u64,
@@ -716,6 +794,7 @@ pub fn run_eval_threads(
         json,
         threads,
         profile,
+        &PipelineConfig::default(),
         &ContactConfig::default(),
         false,
         out,
@@ -724,7 +803,8 @@ pub fn run_eval_threads(
 }
 
 /// [`run_eval`] on `threads` workers: 0 = one per core, 1 = sequential on the calling thread,
-/// with `[contact]` = `contact`, in the tasks' worlds (`fixtures`) or an empty one. Runs are independent and collected in (variant, task, seed)
+/// each variant applied to `base`, with `[contact]` = `contact`, in the tasks' worlds
+/// (`fixtures`) or an empty one. Runs are independent and collected in (variant, task, seed)
 /// order, so the returned metrics and everything written are the same for any `threads`;
 /// progress lines are written, in that order, once all runs are done.
 #[allow(clippy::too_many_arguments)]
@@ -736,6 +816,7 @@ pub fn run_eval_contact(
     json: bool,
     threads: usize,
     profile: Profile,
+    base: &PipelineConfig,
     contact: &ContactConfig,
     fixtures: bool,
     out: &mut impl Write,
@@ -743,7 +824,6 @@ pub fn run_eval_contact(
 ) -> Result<Vec<TaskMetrics>, EvalError> {
     use rayon::prelude::*;
 
-    let base = PipelineConfig::default();
     let mut specs = Vec::new();
     for v in variants {
         for &task in tasks {
@@ -761,7 +841,7 @@ pub fn run_eval_contact(
         }
     }
     let one = |spec: &RunSpec| -> Result<TaskMetrics, EvalError> {
-        let (mut m, _) = run_one_profile(spec, profile, &base)?;
+        let (mut m, _) = run_one_profile(spec, profile, base)?;
         m.filter = spec.variant.label();
         Ok(m)
     };
@@ -786,7 +866,7 @@ pub fn run_eval_contact(
         )?;
     }
     if json {
-        // The DESIGN §9 object, with the link profile the runs saw.
+        // The docs/CONTRACT.md §9 object, with the link profile the runs saw.
         let mut buf = Vec::new();
         crate::metrics::report::write_json(&runs, &mut buf)?;
         let mut v: serde_json::Value =
@@ -813,8 +893,53 @@ pub fn run_eval_contact(
 mod tests {
     use super::*;
 
+    /// Every `smooth~TUNE` name parses to its own set and labels back to the same name, with the
+    /// safety layer on unless `-safety` says otherwise; the two named sets that are not a single
+    /// stage taken out differ from today's defaults in what their docs say, and nothing else.
+    #[test]
+    fn smooth_tune_names_round_trip_and_the_sets_change_what_they_say() {
+        for (name, tune) in SmoothTune::NAMES {
+            let label = format!("smooth~{name}");
+            let v = parse_variants(&label).unwrap();
+            assert_eq!(
+                (v.len(), v[0].tune, v[0].safety),
+                (1, tune, true),
+                "{label}"
+            );
+            assert_eq!(v[0].label(), label);
+            let off = parse_variants(&format!("{label}-safety")).unwrap();
+            assert!(!off[0].safety, "{label}-safety");
+            assert_eq!(off[0].label(), format!("{label}-safety"));
+        }
+        assert!(matches!(
+            parse_variants("smooth~unknown"),
+            Err(EvalError::Variant(_))
+        ));
+
+        let base = SmoothConfig::default();
+        let slow = SmoothTune::Slow.apply(&base);
+        assert_eq!(slow, SmoothConfig::slow());
+        assert_eq!(
+            (slow.k_pos_per_s, slow.v_max_m_s, slow.j_max_m_s3),
+            (5.0, 0.25, 20.0)
+        );
+        assert_eq!(
+            (slow.glitch_jump_m, slow.tremor_notch_hz, slow.ff_cutoff_hz),
+            (0.03, 0.0, 4.0)
+        );
+        let n4 = SmoothTune::NoNotch4Hz.apply(&base);
+        assert_eq!((n4.tremor_notch_hz, n4.ff_cutoff_hz), (0.0, 4.0));
+        let back = SmoothConfig {
+            tremor_notch_hz: base.tremor_notch_hz,
+            ff_cutoff_hz: base.ff_cutoff_hz,
+            ..n4
+        };
+        assert_eq!(back, base);
+        assert_ne!(base.ff_cutoff_hz, 4.0);
+    }
+
     /// bandu seed 3 with its fixtures: at its last regrasp the arm stood 4.6 mm below where the
-    /// script wants it; with the old 5 mm re-aim threshold the hand went on with that offset, the
+    /// script wants it; with a 5 mm re-aim threshold the hand went on with that offset, the
     /// next approach ran onto the support at 86 mm/s and the run ended in the collision alarm at
     /// 133 N (world.rs, `REAIM_MIN_M`). Aimed out, that placement touches like the others.
     #[test]

@@ -1,4 +1,4 @@
-//! Operator input on the Zenoh side (DESIGN §4, §6.2): commands, e-stops, lease queries,
+//! Operator input on the Zenoh side (docs/CONTRACT.md §4, §6.2): commands, e-stops, lease queries,
 //! liveliness and clock replies, each judged by one [`Desk`] handler with the time injected, so
 //! every decision is unit-tested without Zenoh (like `Pipeline`). `site::net` only moves bytes
 //! in and applies what a handler returns.
@@ -26,8 +26,8 @@ use super::lease::{Lease, LeaseOutcome, parse_query};
 use crate::pipeline::intake::CmdAge;
 use crate::pipeline::latency::LatencyWindow;
 
-/// The command-latency window for the speed scale and the latency hold, ns (DESIGN §6.2: p95
-/// over 1 s).
+/// The command-latency window for the speed scale and the latency hold, ns (docs/CONTRACT.md §6.2:
+/// p95 over 1 s).
 pub const LATENCY_WINDOW_NS: u64 = 1_000_000_000;
 
 /// Longest reason text kept from a decoding error (serde echoes offending strings, which an
@@ -418,6 +418,12 @@ impl Desk {
                 forget: true,
             }
         }
+    }
+
+    /// How far `op`'s clock runs ahead of the site's (its session's clock exchange), ns; `None`
+    /// before an exchange (only the lease holder's clock is exchanged).
+    pub fn clock_offset_ns(&self, op: &OperatorId) -> Option<i64> {
+        self.clocks.get(op)?.estimate().map(|e| e.offset_ns)
     }
 
     /// Whom to exchange clocks with now (the holder) and its session's generation.

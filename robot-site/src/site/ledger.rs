@@ -1,4 +1,4 @@
-//! The latency ledger (issue 16 item 1): where the time from the hand to the arm goes, per
+//! The latency ledger: where the time from the hand to the arm goes, per
 //! command, stage by stage.
 //!
 //! Stamps, each taken on one machine's clock:
@@ -18,7 +18,7 @@
 //! `(Δp, ρ·Δθ)` with `ρ` = [`ROT_LENGTH_M`] (a set-point that stopped has reached wherever the
 //! filter settled). Without this `filter` stage the ledger ended at the servo's answer to the
 //! first set-point after the command, which carries only the first cycle of the filter's way
-//! there, and missed the filter's lag (the largest stage of all with `smooth`; issue 16's WAN
+//! there, and missed the filter's lag (the largest stage of all with `smooth`; the WAN ledger
 //! check measured it: see `eval::ledger_check`).
 //!
 //! The operator's stamps reach the site clock through the command's judged age (the clock
@@ -359,6 +359,16 @@ impl Ledger {
     }
 }
 
+/// The median and 99th percentile of `v` (nearest rank); `None` when empty.
+pub fn p50_p99(mut v: Vec<f64>) -> Option<(f64, f64)> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Some((at(0.5), at(0.99)))
+}
+
 /// The async side's window of finished entries: p50/p99 per stage over the last `window_ns`.
 #[derive(Debug, Clone)]
 pub struct LedgerWindow {
@@ -398,14 +408,7 @@ impl LedgerWindow {
         if self.entries.is_empty() {
             return None;
         }
-        let pct = |mut v: Vec<f64>| -> Option<(f64, f64)> {
-            if v.is_empty() {
-                return None;
-            }
-            v.sort_by(f64::total_cmp);
-            let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-            Some((at(0.5), at(0.99)))
-        };
+        let pct = p50_p99;
         let ms = |ns: i64| ns as f64 * 1e-6;
         let stages = (0..STAGES.len())
             .filter_map(|i| {

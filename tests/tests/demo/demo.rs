@@ -1,14 +1,12 @@
 //! A short one-command demo whose recording `metrics` and the independent Python `mcap` reader
 //! both accept; and the demo on a busy machine (one process spinning on a core) keeping the
-//! controller's cycle with `realtime = "auto"` (issue 13 item 4). Its own test binary, so it does
+//! controller's cycle with `realtime = "auto"`. Its own test binary, so it does
 //! not share the 2 cores with the CPU-heavy eval tests; its two tests run one at a time (the
 //! second is a load test: a parallel demo would be a second, uncontrolled load).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
 use teleop_operator::tasks::TaskName;
-use teleop_protocol::messages::FilterKind;
-use teleop_robot_site::melfa::realtime::RtPolicy;
 use teleop_tests::ChildGuard;
 
 /// One demo at a time in this binary.
@@ -21,10 +19,9 @@ async fn short_demo_records_a_file_that_metrics_and_python_mcap_read() {
     let spec = teleop_robot_site::demo::DemoSpec {
         tasks: vec![TaskName::PegInHole],
         seed: 1,
-        filter: FilterKind::Smooth,
+        site: crate::auto_realtime(),
         out_dir: dir.path().to_owned(),
         max_s: Some(6.0),
-        realtime: Some(RtPolicy::Auto),
         export: None,
         fixtures: false,
     };
@@ -79,8 +76,9 @@ fn spinner() -> ChildGuard {
     )
 }
 
-/// The README's first command on a busy machine: before issue 13 the demo faulted under load
-/// (link lost after 20 missed replies, then the acceleration alarm). With `realtime = "auto"`
+/// The README's first command on a busy machine: with the cycle threads on normal scheduling
+/// the demo faults under load (link lost after 20 missed replies, then the acceleration alarm).
+/// With `realtime = "auto"`
 /// (root may here; elsewhere it warns and runs normally) an 8 s demo with one core spinning ends
 /// with no fault and no link loss. Counts only, no timings (those are tests/benches/busy.rs).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -90,10 +88,9 @@ async fn the_demo_keeps_the_controller_link_with_a_core_spinning() {
     let spec = teleop_robot_site::demo::DemoSpec {
         tasks: vec![TaskName::PegInHole],
         seed: 2,
-        filter: FilterKind::Smooth,
+        site: crate::auto_realtime(),
         out_dir: dir.path().to_owned(),
         max_s: Some(8.0),
-        realtime: Some(RtPolicy::Auto),
         export: None,
         fixtures: false,
     };
