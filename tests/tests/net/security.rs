@@ -6,7 +6,7 @@
 //!
 //! Checked, for mutual TLS and for TLS + user/password alike: a client without a CA-signed
 //! certificate, or with wrong or missing credentials, never gets a session; an authenticated
-//! observer reads everything and may press the e-stop, but its commands (even forged under the
+//! observer reads everything but the video and may press the e-stop, but its commands (even forged under the
 //! lease holder's id), lease queries, clock answers and liveliness tokens never reach the
 //! site; a second operator cannot take the lease: his `acquire` is refused naming the holder,
 //! and his attempts to release or acquire it under the holder's id — on her keyed lease key
@@ -14,11 +14,19 @@
 //! — get no reply (the ACL grants each operator only its own lease key), so the holder keeps it;
 //! the operator does move the arm.
 //!
+//! The cameras (docs/SECURITY.md "Video"): an operator receives the access units and may ask
+//! for a keyframe, its draw reports reach the site; an observer gets no access unit (not
+//! through `teleop/**` either), no keyframe reply, and its draw reports (its own or forged
+//! under an operator's id) never reach the site — while it still reads the rest of the
+//! feedback.
+//!
 //! Controls, so each of those can fail: without the ACL the same forgery drives the arm, the
 //! site's `lease.legacy_selector = false` alone refuses the docs/CONTRACT.md §4 selector (naming
 //! the keyed form), and a query on the holder's keyed lease key does release her lease — so the
-//! ACL is what stops that; and a site with the docs/CONTRACT.md §4 default (`legacy_selector =
-//! true`) lets any operator release the holder's lease with `?op=alice;action=release` and take it.
+//! ACL is what stops that; a site with the docs/CONTRACT.md §4 default (`legacy_selector =
+//! true`) lets any operator release the holder's lease with `?op=alice;action=release` and take
+//! it; and without the ACL the observer watches the video, gets keyframe replies, and every one
+//! of its draw reports reaches the site.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a panic is a failure report
 
@@ -32,10 +40,12 @@ use rcgen::{
     KeyPair, KeyUsagePurpose,
 };
 use teleop_operator::link::{Mode, ZenohSettings};
+use teleop_protocol::camera::{CameraAttachment, CameraDrawn, KeyframeReply};
 use teleop_protocol::keys::{LeaseAction, LeaseForm};
 use teleop_protocol::messages::*;
 use teleop_protocol::time::unix_now_ns;
 use teleop_protocol::{decode, encode};
+use teleop_robot_site::camera::CameraConfig;
 use teleop_robot_site::config::{SiteConfig, ZenohMode};
 use teleop_robot_site::site::RunningSite;
 use teleop_tests::{ScriptedOperator, free_port};
@@ -272,6 +282,11 @@ impl Router {
     /// The site from configs/secure/cell.toml as a client of this router (over quic/), on
     /// the embedded simulator instead of the configured controller.
     async fn start_site(&self) -> RunningSite {
+        self.start_site_with(&[]).await
+    }
+
+    /// [`Router::start_site`] with `cameras`.
+    async fn start_site_with(&self, cameras: &[CameraConfig]) -> RunningSite {
         let mut cfg = SiteConfig::load(&secure_dir().join("cell.toml")).unwrap();
         assert_eq!(cfg.zenoh.mode, ZenohMode::Client);
         assert!(
@@ -290,6 +305,7 @@ impl Router {
         cfg.controller = teleop_tests::site_defaults().unwrap().controller;
         cfg.zenoh.connect = vec![self.quic.clone()];
         cfg.zenoh.config_file = Some(self.client_file("cell1-site"));
+        cfg.cameras = teleop_robot_site::camera::config::check_all(cameras).unwrap();
         teleop_robot_site::site::start(&cfg, BTreeMap::new())
             .await
             .expect("site starts behind the router")
@@ -924,4 +940,200 @@ async fn with_the_legacy_selector_any_operator_takes_the_lease() {
     assert_eq!(holder(&site).as_deref(), Some("bob"));
     drop((alice, bob));
     site.shutdown().await.unwrap();
+}
+
+/// The test camera: the `pattern` source, small and slow (the site's control thread shares the
+/// machine), an IDR every 0.5 s.
+fn small_camera() -> CameraConfig {
+    CameraConfig {
+        name: "front".into(),
+        source: "pattern".into(),
+        width: 320,
+        height: 240,
+        fps: 10,
+        keyframe_s: 0.5,
+        ..CameraConfig::sim_default()
+    }
+}
+
+/// Access units seen by one session: how many, and the newest `seq`.
+#[derive(Default)]
+struct Frames {
+    n: u64,
+    last_seq: Option<u64>,
+}
+
+/// Counts the camera access units `s` receives on `key` (any key under
+/// `teleop/cell1/site/camera/`).
+async fn count_frames(
+    s: &zenoh::Session,
+    key: &str,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Frames>>) {
+    let frames = Arc::new(Mutex::new(Frames::default()));
+    let f = frames.clone();
+    let sub = s
+        .declare_subscriber(key)
+        .callback(move |x| {
+            let k = x.key_expr().as_str();
+            if !k.starts_with("teleop/cell1/site/camera/") {
+                return;
+            }
+            let seq = x.attachment().and_then(|a| {
+                serde_json::from_slice::<CameraAttachment>(&a.to_bytes())
+                    .ok()
+                    .map(|a| a.seq)
+            });
+            let mut f = f.lock().unwrap();
+            f.n += 1;
+            f.last_seq = seq.or(f.last_seq);
+        })
+        .await
+        .unwrap();
+    (sub, frames)
+}
+
+/// The reply to a keyframe request from `s`; `None` when none came.
+async fn keyframe(s: &zenoh::Session) -> Option<KeyframeReply> {
+    let replies = s
+        .get("teleop/cell1/site/camera/front/keyframe")
+        .timeout(Duration::from_millis(800))
+        .await
+        .unwrap();
+    let reply = replies.recv_async().await.ok()?;
+    Some(decode(&reply.result().ok()?.payload().to_bytes()).unwrap())
+}
+
+/// Puts `n` draw reports of frame `seq` on `op`'s key from `s`.
+async fn report_drawn(s: &zenoh::Session, op: &str, seq: u64, n: usize) {
+    for _ in 0..n {
+        let d = CameraDrawn {
+            name: "front".into(),
+            seq,
+            t_drawn_ns: unix_now_ns(),
+            t_received_ns: None,
+        };
+        s.put(
+            format!("teleop/cell1/operator/{op}/camera_drawn"),
+            encode(&d).unwrap(),
+        )
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .unwrap();
+    }
+}
+
+/// Draw reports the site holds for the `front` camera (its status window).
+fn reports(site: &RunningSite) -> u64 {
+    site.status()
+        .camera_ms
+        .and_then(|m| m.get("front").map(|l| l.n))
+        .unwrap_or(0)
+}
+
+/// One router and a site with a camera: the operator `alice` watches, the observer does not
+/// (with `acl`), or does (the control, without it).
+async fn the_video_goes_to_viewers_only(auth: Auth, acl: bool) {
+    let _turn = HEAVY.lock().await;
+    let r = Router::start(auth, acl).await;
+    let site = r.start_site_with(&[small_camera()]).await;
+    let observer = r.client("observer-1", &r.quic).await;
+    // The observer reads the rest of the feedback through teleop/** all along.
+    let w = Watch::start(&observer).await;
+    let (_wide, seen_wide) = count_frames(&observer, "teleop/**").await;
+    let (_direct, seen_direct) = count_frames(&observer, "teleop/cell1/site/camera/front").await;
+    // alice holds the lease, as an operator watching her arm does: the site knows her clock
+    // offset, so her draw reports are judged whole (capture → drawn).
+    let alice_op =
+        ScriptedOperator::with_session(r.client("alice", &r.quic).await, "cell1", "alice")
+            .await
+            .unwrap()
+            .with_lease_form(secure_lease_form());
+    assert!(alice_op.lease(LeaseAction::Acquire).await.unwrap().granted);
+    let renewer = alice_op.spawn_renewer();
+    let alice = alice_op.session.clone();
+    // The operator agent's own subscription key (docs/CONTRACT.md §4).
+    let (_alice_sub, alice_seen) = count_frames(&alice, "teleop/cell1/site/camera/*").await;
+
+    // Two seconds of video at 10 fps reach the operator (up to 15 s on a loaded machine); the
+    // site syncs with alice's clock meanwhile.
+    let t0 = Instant::now();
+    while alice_seen.lock().unwrap().n < 20 && t0.elapsed() < Duration::from_secs(15) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (alice_n, seq) = {
+        let f = alice_seen.lock().unwrap();
+        (f.n, f.last_seq)
+    };
+    assert!(alice_n >= 20, "alice received {alice_n} access units");
+    let seq = seq.expect("every access unit has its JSON attachment");
+    let k = keyframe(&alice).await;
+    assert!(k.is_some(), "alice's keyframe request got no reply");
+    let observer_k = keyframe(&observer).await;
+
+    // Draw reports: alice's own, then the observer's forged under her id and under its own.
+    let before = reports(&site);
+    report_drawn(&alice, "alice", seq, 3).await;
+    report_drawn(&observer, "alice", seq, 5).await;
+    report_drawn(&observer, "mallory", seq, 5).await;
+    let want = before + if acl { 3 } else { 13 };
+    let t0 = Instant::now();
+    while reports(&site) < want && t0.elapsed() < Duration::from_secs(3) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Anything more on its way arrives within this; the status window is 5 s.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    let got = reports(&site) - before;
+    let whole = site.status().camera_ms.map(|m| m["front"].whole_p50);
+    let (wide, direct) = (seen_wide.lock().unwrap().n, seen_direct.lock().unwrap().n);
+    assert_eq!(w.status().unwrap().state, SiteState::Idle);
+    eprintln!(
+        "acl {acl}: alice {alice_n} access units; observer {wide} (teleop/**), {direct} \
+         (direct); draw reports at the site {got} (whole p50 {whole:?} ms); observer keyframe \
+         reply {observer_k:?}"
+    );
+    assert!(
+        whole.is_some_and(f64::is_finite),
+        "alice's reports judged on the site clock: {whole:?}"
+    );
+    if acl {
+        assert_eq!(
+            wide, 0,
+            "access units reached the observer through teleop/**"
+        );
+        assert_eq!(direct, 0, "the observer subscribed to the camera");
+        assert!(
+            observer_k.is_none(),
+            "the observer's keyframe request: {observer_k:?}"
+        );
+        assert_eq!(got, 3, "only alice's draw reports reach the site");
+    } else {
+        // Control: the same router without the ACL gives the observer everything.
+        assert!(wide > 0 && direct > 0, "{wide} / {direct}");
+        assert!(observer_k.is_some(), "the observer's keyframe request");
+        assert_eq!(got, 13, "every draw report reaches the site");
+    }
+
+    renewer.abort();
+    for s in [&alice, &observer] {
+        s.close().await.unwrap();
+    }
+    drop((alice_op, w));
+    site.shutdown().await.unwrap();
+    r.session.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mtls_acl_gives_the_video_to_operators_only() {
+    the_video_goes_to_viewers_only(Auth::Mtls, true).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn usrpwd_acl_gives_the_video_to_operators_only() {
+    the_video_goes_to_viewers_only(Auth::UsrPwd, true).await;
+}
+
+/// Control: without the ACL an authenticated observer watches the cameras.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn without_the_acl_an_observer_watches_the_video() {
+    the_video_goes_to_viewers_only(Auth::Mtls, false).await;
 }
