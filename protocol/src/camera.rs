@@ -162,6 +162,21 @@ pub struct KeyframeReply {
     pub accepted: bool,
 }
 
+/// One camera's delay ledger in `SiteStatus.camera_ms`: p50/p99 per stage over the window, and
+/// of the whole (capture → drawn on the site clock) when the viewers' clock offsets were known.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraLedgerMs {
+    /// Draw reports in the window.
+    pub n: u64,
+    /// The stages judged in the window, in order ([`CAMERA_STAGES`]).
+    pub stages: Vec<crate::messages::StageMs>,
+    /// Median of the whole, ms; `null` when no report in the window could be judged across the
+    /// clocks (the viewer's operator is not the lease holder, or not yet synced).
+    pub whole_p50: Option<f64>,
+    /// 99th percentile of the whole, ms; `null` as `whole_p50`.
+    pub whole_p99: Option<f64>,
+}
+
 /// One camera in `SiteStatus.cameras`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraStatus {

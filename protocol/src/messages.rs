@@ -314,7 +314,7 @@ pub struct SiteStatus {
     /// viewer's draw, over the last seconds of draw reports (extension); absent when no viewer
     /// reported a draw.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub camera_ms: Option<std::collections::BTreeMap<String, LedgerMs>>,
+    pub camera_ms: Option<std::collections::BTreeMap<String, crate::camera::CameraLedgerMs>>,
 }
 
 /// The latency ledger in [`SiteStatus`]: per stage, in order from the hand to the arm

@@ -92,10 +92,15 @@ fn site_status() {
                         "unsynced":9,"epoch_not_at_origin":10,"recorder_dropped":11},
             "clock_synced":true,"force_monitoring":true,"limit":"reach",
             "cameras":[{"name":"sim","fps":30.0,"kbps":1480.5,"drops":2,"frame_age_ms":12.5,
-                        "error":null}]}"#,
+                        "error":null}],
+            "camera_ms":{"sim":{"n":3,"stages":[{"stage":"operator_to_drawn","p50":9.5,"p99":12.0}],
+                                "whole_p50":null,"whole_p99":null}}}"#,
     );
     assert_eq!(s.cameras[0].name, "sim");
     assert_eq!(s.cameras[0].drops, 2);
+    // A viewer whose clock offset is unknown: the stages it can be judged on, no whole.
+    let m = &s.camera_ms.as_ref().unwrap()["sim"];
+    assert_eq!((m.n, m.whole_p50), (3, None));
     assert_eq!(s.state, SiteState::Holding);
     assert_eq!(s.filter, FilterKind::Smooth);
     assert_eq!(s.counters.faults, 8);

@@ -29,6 +29,9 @@ const opt = (name, dflt) => {
 };
 const executablePath = opt('--chromium', '/usr/bin/chromium');
 const nSamples = Number(opt('--samples', '60'));
+// --arm-check: around a move the test makes (steps `before_move`, `after_move`), report the drawn
+// picture as a coarse luma grid, so the test can see where the picture changed.
+const armCheck = argv.includes('--arm-check');
 
 const out = (obj) => process.stdout.write(`${JSON.stringify(obj)}\n`);
 const rl = readline.createInterface({ input: process.stdin });
@@ -53,6 +56,32 @@ async function waitFor(page, fn, what, timeoutMs = 30000) {
     const v = await page.evaluate(() => JSON.stringify(window.teleop && window.teleop.video));
     throw new Error(`timed out waiting for ${what} (video: ${v}): ${e.message}`);
   }
+}
+
+// In the page: the drawn picture as GRID_W x GRID_H mean-luma cells (row-major, 0..255).
+function lumaGrid() {
+  const GRID_W = 64;
+  const GRID_H = 48;
+  const c = document.getElementById('video-canvas');
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  const cw = c.width / GRID_W;
+  const ch = c.height / GRID_H;
+  const cells = [];
+  for (let gy = 0; gy < GRID_H; gy += 1) {
+    for (let gx = 0; gx < GRID_W; gx += 1) {
+      let sum = 0;
+      let n = 0;
+      for (let y = Math.floor(gy * ch); y < Math.floor((gy + 1) * ch); y += 1) {
+        for (let x = Math.floor(gx * cw); x < Math.floor((gx + 1) * cw); x += 1) {
+          const o = (y * c.width + x) * 4;
+          sum += 0.299 * d[o] + 0.587 * d[o + 1] + 0.114 * d[o + 2];
+          n += 1;
+        }
+      }
+      cells.push(Math.round(sum / Math.max(1, n)));
+    }
+  }
+  return { w: GRID_W, h: GRID_H, width: c.width, height: c.height, cells };
 }
 
 // In the page: the capture-time code of the picture on #video-canvas, and what the page says it
@@ -194,6 +223,11 @@ try {
   if (checks.stale_while_streaming) throw new Error('#video-stale shows while pictures come');
   checks.age_text = await page.evaluate(() => document.getElementById('video-age').textContent);
   await step('drawn', { drawn: await page.evaluate(() => window.teleop.video.drawn) });
+  if (armCheck) {
+    await step('before_move', { grid: await page.evaluate(lumaGrid) });
+    await sleep(500);
+    await step('after_move', { grid: await page.evaluate(lumaGrid) });
+  }
 
   // VR: the screen is shown in front of the operator and pictures keep coming.
   await page.click('#enter-vr');

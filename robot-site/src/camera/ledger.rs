@@ -16,8 +16,8 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
-use teleop_protocol::camera::{CAMERA_STAGES, CameraDrawn};
-use teleop_protocol::messages::{LedgerMs, StageMs};
+use teleop_protocol::camera::{CAMERA_STAGES, CameraDrawn, CameraLedgerMs};
+use teleop_protocol::messages::StageMs;
 
 use crate::site::ledger::p50_p99;
 
@@ -186,7 +186,7 @@ impl CameraLedger {
 
     /// `SiteStatus.camera_ms`: per camera with entries in the window ending at `now_mono_ns`,
     /// p50/p99 per stage and of the whole; `None` when no camera has any.
-    pub fn summary(&mut self, now_mono_ns: u64) -> Option<BTreeMap<String, LedgerMs>> {
+    pub fn summary(&mut self, now_mono_ns: u64) -> Option<BTreeMap<String, CameraLedgerMs>> {
         let mut out = BTreeMap::new();
         for (name, c) in &mut self.cameras {
             while c
@@ -216,11 +216,11 @@ impl CameraLedger {
             let whole = p50_p99(c.entries.iter().filter_map(|(_, e)| e.whole_ms).collect());
             out.insert(
                 name.clone(),
-                LedgerMs {
+                CameraLedgerMs {
                     n: c.entries.len() as u64,
                     stages,
-                    whole_p50: whole.map_or(f64::NAN, |w| w.0),
-                    whole_p99: whole.map_or(f64::NAN, |w| w.1),
+                    whole_p50: whole.map(|w| w.0),
+                    whole_p99: whole.map(|w| w.1),
                 },
             );
         }
@@ -317,7 +317,7 @@ mod tests {
         let m = l.summary(900 * MS).unwrap();
         assert_eq!(m["sim"].n, 10);
         assert_eq!(m["sim"].stages.len(), 4);
-        assert!((m["sim"].whole_p50 - 40.0).abs() < 1e-9);
+        assert!(m["sim"].whole_p50.is_some_and(|w| (w - 40.0).abs() < 1e-9));
         assert!(l.summary(900 * MS + WINDOW_NS + 1).is_none());
     }
 }

@@ -42,7 +42,10 @@ impl FrameOutput for SiteOutput {
             }
         }
         if let Some(l) = &self.live {
-            l.video(p.index, a.t_ns, a.seq, a.keyframe, &p.au.data);
+            if l.video(p.index, a.t_ns, a.seq, a.keyframe, &p.au.data) {
+                // A Foxglove viewer subscribed: an IDR soon (rate-limited like any request).
+                p.camera.request_keyframe(crate::melfa::mono_now_ns());
+            }
         }
     }
 }

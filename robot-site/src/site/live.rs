@@ -42,6 +42,8 @@ pub struct SiteLive {
     cameras: Vec<(CameraTopics, CameraModel)>,
     /// When the cameras' fixed frames were last sent on `/tf` (wall ns).
     camera_tf_ns: std::sync::atomic::AtomicU64,
+    /// Per camera: whether a viewer subscribed to its video at its last access unit.
+    video_wanted: Vec<std::sync::atomic::AtomicBool>,
 }
 
 /// How often the cameras' fixed frames go out on `/tf`, ns (a viewer that subscribes late has
@@ -102,22 +104,37 @@ impl SiteLive {
         Ok(Self {
             server,
             tree,
+            video_wanted: cameras.iter().map(|_| Default::default()).collect(),
             cameras,
             camera_tf_ns: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
     /// Camera `index`'s access unit, if a viewer subscribes to its channel (called from the
-    /// camera's encoder thread; never waits).
-    pub fn video(&self, index: usize, t_capture_ns: u64, seq: u64, keyframe: bool, au: &[u8]) {
+    /// camera's encoder thread; never waits). True when the video has viewers again since the
+    /// last access unit: the camera should send an IDR, so a new viewer's picture starts soon.
+    pub fn video(
+        &self,
+        index: usize,
+        t_capture_ns: u64,
+        seq: u64,
+        keyframe: bool,
+        au: &[u8],
+    ) -> bool {
         let hub = self.server.hub();
-        let Some((t, _)) = self.cameras.get(index) else {
-            return;
+        let (Some((t, _)), Some(was)) = (self.cameras.get(index), self.video_wanted.get(index))
+        else {
+            return false;
         };
-        if hub.wants_extra(2 * index) {
-            let j = camera::compressed_video(t_capture_ns, &t.frame_id, seq, keyframe, au);
-            hub.publish_extra(2 * index, t_capture_ns, &j);
+        let wanted = hub.wants_extra(2 * index);
+        let joined = wanted && !was.swap(wanted, std::sync::atomic::Ordering::Relaxed);
+        if !wanted {
+            was.store(false, std::sync::atomic::Ordering::Relaxed);
+            return false;
         }
+        let j = camera::compressed_video(t_capture_ns, &t.frame_id, seq, keyframe, au);
+        hub.publish_extra(2 * index, t_capture_ns, &j);
+        joined && !keyframe
     }
 
     /// The bound address.

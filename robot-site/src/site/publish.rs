@@ -53,7 +53,8 @@ pub struct StatusParts<'a> {
     /// The cameras (`SiteStatus.cameras`).
     pub cameras: Vec<teleop_protocol::camera::CameraStatus>,
     /// The camera delay ledger over its window (`SiteStatus.camera_ms`).
-    pub camera_ms: Option<std::collections::BTreeMap<String, LedgerMs>>,
+    pub camera_ms:
+        Option<std::collections::BTreeMap<String, teleop_protocol::camera::CameraLedgerMs>>,
     /// Wall-clock time, ns.
     pub t_ns: u64,
 }

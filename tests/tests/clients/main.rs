@@ -3,6 +3,7 @@
 //! per file filled CI's disk); `scripts/test` runs one module at a time, so a test's neighbours
 //! are the ones it had when its file was a binary of its own.
 
+mod camera_site;
 mod camera_views;
 mod foxglove;
 mod operator_check;

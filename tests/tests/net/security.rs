@@ -1083,7 +1083,7 @@ async fn the_video_goes_to_viewers_only(auth: Auth, acl: bool) {
     // Anything more on its way arrives within this; the status window is 5 s.
     tokio::time::sleep(Duration::from_millis(400)).await;
     let got = reports(&site) - before;
-    let whole = site.status().camera_ms.map(|m| m["front"].whole_p50);
+    let whole = site.status().camera_ms.and_then(|m| m["front"].whole_p50);
     let (wide, direct) = (seen_wide.lock().unwrap().n, seen_direct.lock().unwrap().n);
     assert_eq!(w.status().unwrap().state, SiteState::Idle);
     eprintln!(
