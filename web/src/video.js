@@ -298,6 +298,7 @@ export function startVideo({ scene, $, state }) {
     // Called with the HUD (10 Hz): age and the stale banner.
     hud(now) {
       v.vrScreen = screen.visible;
+      v.screenPos = screen.position.toArray();
       if (!v.camera || typeof VideoDecoder !== 'function') return;
       const since = v.lastDrawnAt ? now - v.lastDrawnAt : Infinity;
       const isStale = since > STALE_MS;

@@ -8,7 +8,8 @@
 // 0xA5, XOR) and matches the frame the page says it drew; the code against the draw time on the
 // operator clock (the page's clock sync) is the glass-to-glass delay, reported per sample;
 // #video-stale is hidden while pictures come; in (emulated) VR the screen shows and pictures
-// keep coming; after the test stops the camera, #video-stale shows.
+// keep coming, and the left controller's squeeze carries the screen; after the test stops the
+// camera, #video-stale shows.
 //
 // Protocol as web/test/page.mjs: one JSON object per line; a line with "step" waits for "ok" on
 // stdin; the last line has "result". Exit status 0 only if every check here passed.
@@ -46,9 +47,9 @@ const consoleErrors = [];
 let context;
 let failed = null;
 
-async function waitFor(page, fn, what, timeoutMs = 30000) {
+async function waitFor(page, fn, what, timeoutMs = 30000, arg = null) {
   try {
-    await page.waitForFunction(fn, null, { timeout: timeoutMs, polling: 50 });
+    await page.waitForFunction(fn, arg, { timeout: timeoutMs, polling: 50 });
   } catch (e) {
     const v = await page.evaluate(() => JSON.stringify(window.teleop && window.teleop.video));
     throw new Error(`timed out waiting for ${what} (video: ${v}): ${e.message}`);
@@ -205,6 +206,26 @@ try {
     drawnSince: window.teleop.video.drawn - n,
   }), before);
   if (!checks.vr.screen || checks.vr.drawnSince <= 0) throw new Error(`VR: ${JSON.stringify(checks.vr)}`);
+  // Grab the screen with the left squeeze, carry it 0.3 m to the left, let go.
+  await page.evaluate(() => window.teleopXR.controllers.left.position.set(-0.3, 1.3, -0.5));
+  await sleep(500);
+  const at = await page.evaluate(() => window.teleop.video.screenPos);
+  await page.evaluate(() => window.teleopXR.controllers.left.updateButtonValue('squeeze', 1));
+  await sleep(500);
+  await page.evaluate(() => window.teleopXR.controllers.left.position.set(-0.6, 1.3, -0.5));
+  await waitFor(page, (x0) => window.teleop.video.screenPos[0] < x0 - 0.25, 'the screen to follow the left hand', 20000, at[0]);
+  await page.evaluate(() => window.teleopXR.controllers.left.updateButtonValue('squeeze', 0));
+  await sleep(500);
+  await page.evaluate(() => window.teleopXR.controllers.left.position.set(-0.3, 1.3, -0.5));
+  await sleep(800);
+  checks.vr.screen_moved = await page.evaluate((a) => {
+    const p = window.teleop.video.screenPos;
+    return [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
+  }, at);
+  const [dx, dy, dz] = checks.vr.screen_moved;
+  if (Math.abs(dx + 0.3) > 0.02 || Math.abs(dy) > 0.02 || Math.abs(dz) > 0.02) {
+    throw new Error(`the screen moved ${JSON.stringify(checks.vr.screen_moved)}, not 0.3 m left and stayed`);
+  }
   // The emulated headset's overlay covers the page now: the button is clicked from inside.
   await page.evaluate(() => document.getElementById('enter-vr').click());
   await waitFor(page, () => window.teleop.mode === 'desktop', 'the end of the VR session');

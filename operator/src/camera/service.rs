@@ -388,21 +388,22 @@ impl CameraHub {
             frame = Some((au_bytes, msg));
         }
         drop(st);
+        if wish {
+            self.send_keyframe_wish(&name);
+        }
         if let Some((au, msg)) = frame {
+            // Their wishes go through the limit like any other (want_keyframe queues the query).
             if let Some(ros) = self.inner.ros.get() {
                 if ros.on_frame(&name, &a, au.clone(), msg.t_received_ns) {
-                    wish |= self.want_keyframe(&name);
+                    self.want_keyframe(&name);
                 }
             }
             let sinks = lock(&self.inner.sinks).clone();
             for s in sinks {
                 if s.on_frame(&name, &a, &au) {
-                    wish |= self.want_keyframe(&name);
+                    self.want_keyframe(&name);
                 }
             }
-        }
-        if wish {
-            self.send_keyframe_wish(&name);
         }
     }
 
@@ -856,6 +857,30 @@ mod tests {
         assert_eq!(hub.cameras()[0].width, Some(64));
         hub.unregister_viewer(v.id);
         assert!(hub.stats().viewers.is_empty());
+    }
+
+    struct WantsOnce(std::sync::atomic::AtomicBool);
+    impl FrameSink for WantsOnce {
+        fn on_frame(&self, _: &CameraName, _: &CameraAttachment, au: &Bytes) -> bool {
+            assert_eq!(au.len(), 100);
+            !self.0.swap(true, Ordering::Relaxed)
+        }
+    }
+
+    #[test]
+    fn a_sink_s_wish_is_one_rate_limited_query() {
+        let (hub, mut q) = CameraHub::new(CameraSettings::default());
+        feed(&hub, 0, true);
+        hub.add_sink(Arc::new(WantsOnce(std::sync::atomic::AtomicBool::new(
+            false,
+        ))));
+        feed(&hub, 1, false);
+        assert_eq!(q.keyframes.try_recv().unwrap(), sim());
+        assert!(q.keyframes.try_recv().is_err(), "one query, not two");
+        // A viewer connecting right after: deferred by the limit, not queued.
+        assert!(!hub.want_keyframe(&sim()));
+        assert!(q.keyframes.try_recv().is_err());
+        assert_eq!(hub.stats().streams["sim"].keyframe_requests, 1);
     }
 
     #[test]

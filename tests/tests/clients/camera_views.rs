@@ -482,6 +482,8 @@ async fn foxglove_client_gets_the_camera_from_the_operator_view() {
                 "/camera/sim",
                 "--min",
                 "20",
+                "--keyframes",
+                "1",
                 "--timeout-s",
                 "60",
             ])
@@ -504,20 +506,25 @@ async fn foxglove_client_gets_the_camera_from_the_operator_view() {
     assert_eq!(ch["schemaParses"], true, "{ch}");
     assert!(v["counts"]["/camera/sim"].as_u64().unwrap() >= 20, "{v}");
     assert!(v["decode_errors"].as_array().unwrap().is_empty(), "{v}");
-    let m = &v["samples"]["/camera/sim"];
+    // The client's per-message checks (tests/js/video.cjs): Annex B in base64, the format and
+    // frame, stamped with the log time, keyframe flags true to the NAL units, seq increasing.
+    let st = &v["video"]["/camera/sim"];
+    let n = st["messages"].as_u64().unwrap();
+    assert!(n >= 20, "{st}");
+    assert_eq!(st["annexb"], n, "{st}");
+    assert_eq!(st["stamped"], n, "{st}");
+    assert_eq!(st["formats"], json!(["h264"]), "{st}");
+    assert_eq!(st["frame_ids"], json!(["camera_sim"]), "{st}");
     assert_eq!(
-        (m["format"].as_str(), m["frame_id"].as_str()),
-        (Some("h264"), Some("camera_sim")),
-        "{m}"
+        (st["flag_mismatches"].as_u64(), st["seq_backwards"].as_u64()),
+        (Some(0), Some(0)),
+        "{st}"
     );
-    use base64::Engine as _;
-    let au = base64::engine::general_purpose::STANDARD
-        .decode(m["data"].as_str().unwrap())
-        .unwrap();
-    assert!(
-        au.starts_with(&[0, 0, 0, 1]) || au.starts_with(&[0, 0, 1]),
-        "not Annex B"
-    );
+    // The camera makes no IDR after its first frame: this one came because the subscription
+    // asked for it.
+    assert!(st["keyframes"].as_u64().unwrap() >= 1, "{st}");
+    assert_eq!(st["idr_complete"], st["keyframes"], "{st}");
+    let m = &st["sample"];
     let t = m["timestamp"]["sec"].as_u64().unwrap() * 1_000_000_000
         + m["timestamp"]["nsec"].as_u64().unwrap();
     let seq = m["seq"].as_u64().unwrap();
@@ -531,10 +538,7 @@ async fn foxglove_client_gets_the_camera_from_the_operator_view() {
         asked >= 1,
         "the Foxglove subscription asked for no keyframe"
     );
-    eprintln!(
-        "foxglove /camera/sim: {} messages, {asked} keyframe queries",
-        v["counts"]["/camera/sim"]
-    );
+    eprintln!("foxglove /camera/sim: {n} messages, {asked} keyframe queries, {st}");
     drop(camera);
     op.shutdown().await.unwrap();
 }
