@@ -78,6 +78,15 @@ async fn chromium_shows_the_sites_camera_the_arm_moves_in_it_and_the_site_accoun
         .unwrap();
     let ep = format!("tcp/127.0.0.1:{port}");
 
+    // The driver of the move: a scripted operator holding the lease, taken before the viewer's
+    // agent comes up and asks for it too.
+    let watcher = session_to(&ep).await.unwrap();
+    let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice")
+        .await
+        .unwrap();
+    assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
+    let renewer = alice.spawn_renewer();
+
     // The viewer: a real operator agent with its page.
     let mut raw = RawConfig::default();
     raw.operator.cell = "cell1".into();
@@ -92,14 +101,6 @@ async fn chromium_shows_the_sites_camera_the_arm_moves_in_it_and_the_site_accoun
     .await
     .unwrap();
     let url = format!("http://{}", op.web_addr().unwrap());
-    // The driver of the move: a scripted operator holding the lease.
-    let watcher = session_to(&ep).await.unwrap();
-    let mut alice = ScriptedOperator::connect(&ep, "cell1", "alice")
-        .await
-        .unwrap();
-    assert!(alice.lease(LeaseAction::Acquire).await.unwrap().granted);
-    let renewer = alice.spawn_renewer();
-
     let mut child = Command::new("node")
         .arg(web.join("test/camera.mjs"))
         .arg(&url)
