@@ -89,7 +89,7 @@ fn an_unknown_mode_is_refused() {
 fn config_takers() -> Vec<Vec<&'static str>> {
     let mut v = vec![vec![], vec!["run"], vec!["check"], vec!["print-config"]];
     if cfg!(feature = "lab") {
-        v.push(vec!["demo", "--realtime", "off", "--max-s", "0.1"]);
+        v.push(vec!["demo", "--no-camera", "--realtime", "off", "--max-s", "0.1"]);
         v.push(vec![
             "eval",
             "--tasks",
@@ -320,6 +320,7 @@ mod lab {
         let args = |extra: &[&'static str]| {
             let mut a = vec![
                 "demo".to_owned(),
+                "--no-camera".into(),
                 "--config".into(),
                 paper.clone(),
                 "--realtime".into(),
@@ -369,7 +370,7 @@ mod lab {
             ),
         ] {
             let file = write(dir.path(), "f.toml", text);
-            let mut args = vec!["demo", "--config", &file, "--max-s", "0.1"];
+            let mut args = vec!["demo", "--no-camera", "--config", &file, "--max-s", "0.1"];
             args.extend(extra);
             let (ok, out, err) = site(&args);
             assert!(!ok, "{text}: {out}");
