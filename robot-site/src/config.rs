@@ -631,14 +631,7 @@ impl SiteConfig {
     /// The cameras as `[[camera]]` tables, their poses resolved (so a printed configuration
     /// loads back to the same cameras).
     pub fn camera_tables(&self) -> Vec<CameraConfig> {
-        self.cameras
-            .iter()
-            .map(|c| CameraConfig {
-                pose_m: Some(c.pose_m),
-                rpy_rad: Some(c.rpy_rad),
-                ..c.table.clone()
-            })
-            .collect()
+        self.cameras.iter().map(|c| c.table.clone()).collect()
     }
 
     /// The effective configuration as a file: every key with the value it resolved to (unset

@@ -141,7 +141,7 @@ pub struct CameraSpec {
     pub name: CameraName,
     /// The source.
     pub source: SourceSpec,
-    /// The table (defaults filled in).
+    /// The table (defaults filled in, the pose resolved).
     pub table: CameraConfig,
     /// The camera frame in the base frame: origin, m.
     pub pose_m: [f64; 3],
@@ -246,7 +246,12 @@ impl CameraConfig {
         Ok(CameraSpec {
             name,
             source,
-            table: self.clone(),
+            // The pose as resolved, so the table prints and loads back to this same camera.
+            table: CameraConfig {
+                pose_m: Some(pose_m),
+                rpy_rad: Some(rpy_rad),
+                ..self.clone()
+            },
             pose_m,
             rpy_rad,
         })

@@ -258,10 +258,13 @@ fn print_config_loads_back_to_the_effective_configuration() {
             filter: Some(teleop_protocol::messages::FilterKind::Paper),
             record: Some("run.mcap".into()),
             listen: vec!["tcp/127.0.0.1:7555".into()],
+            // The command line's effective configuration, with the simulator's default camera.
+            default_camera: true,
             ..Overrides::default()
         },
     )
     .unwrap();
+    assert_eq!(expected.cameras.len(), 1, "the simulator's default camera");
 
     let bin = workspace_binary("teleop-robot-site").unwrap();
     let print = |extra: &[&str]| {
