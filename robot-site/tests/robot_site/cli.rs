@@ -89,7 +89,14 @@ fn an_unknown_mode_is_refused() {
 fn config_takers() -> Vec<Vec<&'static str>> {
     let mut v = vec![vec![], vec!["run"], vec!["check"], vec!["print-config"]];
     if cfg!(feature = "lab") {
-        v.push(vec!["demo", "--no-camera", "--realtime", "off", "--max-s", "0.1"]);
+        v.push(vec![
+            "demo",
+            "--no-camera",
+            "--realtime",
+            "off",
+            "--max-s",
+            "0.1",
+        ]);
         v.push(vec![
             "eval",
             "--tasks",
